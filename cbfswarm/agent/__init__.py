@@ -1,0 +1,1 @@
+"""Per-robot pieces: velocity commander, local CBF filter, motion mapper."""

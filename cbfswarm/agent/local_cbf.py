@@ -1,0 +1,348 @@
+"""Decentralized CBF filter: each robot solves its own 2-variable QP.
+
+Robot i keeps, for every neighbour j within its sensing radius, the half-shared row
+
+    -2 (x_i - x_j)ᵀ u_i <= rho_ij * gamma * kappa(h_ij)
+
+with responsibility rho_ij = 1/2 by default (1 for a neighbour that does not cooperate,
+e.g. stopped or failed). If both robots of a pair obey their halves (1/2 + 1/2 = 1), the
+centralized pair row of the seed's eq. 5 holds. With the box |u_i|_inf <= alpha, the QP is
+
+    minimize ||u_i - û_i||^2  subject to those rows and the box.
+
+Rows that cannot bind under the box are pruned (exact, see :mod:`cbfswarm.cbf`), and the
+rest are solved exactly by :mod:`cbfswarm.agent.qp2d` (default) or by proxsuite.
+
+Infeasibility: with every h_ij >= 0, u_i = 0 satisfies every row, so the QP is feasible.
+It can only be infeasible when a pair is already closer than Ds. Then the filter returns
+status ``infeasible`` and brakes (zero velocity): a robot standing still cannot close a
+gap through its own motion, whereas a "least violating" velocity would be computed from
+data that has just been shown to be inconsistent with the safety assumptions.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from cbfswarm import _validation
+from cbfswarm.agent.qp2d import project_onto_polygons
+from cbfswarm.cbf import ClassK, FilterParams, FilterStatus
+from cbfswarm.errors import InvalidParameterError, InvalidStateError, SolverError
+
+__all__ = ["BatchLocalResult", "LocalFilter", "LocalFilterResult"]
+
+FloatArray = NDArray[np.float64]
+Solver = Literal["exact", "proxsuite"]
+
+DEFAULT_RESPONSIBILITY = 0.5
+CHANGED_TOLERANCE_MPS = 1e-9  # below this ||u - û|| the command counts as unchanged
+
+
+@dataclass(frozen=True)
+class LocalFilterResult:
+    """One robot's filtered command.
+
+    Attributes:
+        velocity: (2,) safe velocity in the world frame (m/s); zero when not optimal.
+        status: Outcome of the solve.
+        solve_time_s: Wall time of the call, row building included (s).
+        active_neighbors: Indices (into the ``neighbor_positions`` given) of the
+            neighbours whose rows bind at the solution.
+        rows: Neighbour rows that entered the QP after sensing-radius selection and
+            pruning of rows that cannot bind.
+        modified: Whether the velocity differs from the desired one.
+    """
+
+    velocity: FloatArray
+    status: FilterStatus
+    solve_time_s: float
+    active_neighbors: tuple[int, ...]
+    rows: int
+    modified: bool
+
+
+@dataclass(frozen=True)
+class BatchLocalResult:
+    """Filtered commands of N robots, each from its own local QP.
+
+    Attributes:
+        velocities: (N, 2) safe velocities (m/s).
+        status: (N,) array of :class:`FilterStatus` values (as ``str``).
+        active_rows: (N,) number of binding neighbour rows per robot.
+        rows: (N,) number of neighbour rows per robot's QP after pruning.
+        modified: (N,) whether each robot's command changed.
+        solve_time_s: Wall time of the whole batch (s).
+    """
+
+    velocities: FloatArray
+    status: NDArray[np.str_]
+    active_rows: NDArray[np.int64]
+    rows: NDArray[np.int64]
+    modified: NDArray[np.bool_]
+    solve_time_s: float
+
+    @property
+    def infeasible_count(self) -> int:
+        """Number of robots whose QP had no solution (and that brake)."""
+        return int(np.count_nonzero(self.status == FilterStatus.INFEASIBLE.value))
+
+
+class LocalFilter:
+    """Decentralized half-shared CBF filter for one robot (or a batch of robots).
+
+    Args:
+        safety_distance: Ds, centre-to-centre distance to keep (m).
+        gamma: CBF gain (1/s for the linear class-K function).
+        max_speed: alpha, bound on each velocity component (m/s).
+        sensing_radius: Neighbours farther than this are ignored (m); ``inf`` means all.
+            See :func:`cbfswarm.cbf.safe_sensing_radius_m` for the smallest safe value and
+            :func:`cbfswarm.cbf.no_bind_radius_m` for the radius beyond which it no
+            longer changes the solution.
+        class_k: ``"linear"`` (kappa(h) = h) or ``"cubic"`` (kappa(h) = h^3).
+        solver: ``"exact"`` (closed-form 2-D projection) or ``"proxsuite"``.
+    """
+
+    def __init__(
+        self,
+        safety_distance: float,
+        gamma: float,
+        max_speed: float,
+        sensing_radius: float = float("inf"),
+        class_k: ClassK | str = ClassK.LINEAR,
+        solver: Solver = "exact",
+    ) -> None:
+        self.params = FilterParams(safety_distance, gamma, max_speed, class_k)  # type: ignore[arg-type]
+        self.sensing_radius_m = _validation.positive_or_inf("sensing_radius", sensing_radius)
+        if solver not in ("exact", "proxsuite"):
+            raise InvalidParameterError("solver", solver, "must be 'exact' or 'proxsuite'")
+        self.solver: Solver = solver
+
+    def rows(
+        self,
+        position: FloatArray,
+        neighbor_positions: FloatArray,
+        responsibility: FloatArray,
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+        """Half rows ``A u <= b`` of one robot that can bind, with their neighbour indices.
+
+        Returns:
+            (A, b, index): A (k, 2), b (k,), and for each row the index of its neighbour.
+        """
+        offsets = position[None, :] - neighbor_positions
+        normal, rhs = self.params.pair_terms(offsets)
+        bound = responsibility * rhs
+        distance = np.sqrt(np.einsum("jk,jk->j", offsets, offsets))
+        # The largest value -normalᵀu takes over the box is alpha * ||normal||_1.
+        can_bind = bound < self.params.max_speed_mps * np.abs(normal).sum(axis=1)
+        keep = np.flatnonzero((distance <= self.sensing_radius_m) & can_bind)
+        return -normal[keep], bound[keep], keep
+
+    def filter(
+        self,
+        position: ArrayLike,
+        desired: ArrayLike,
+        neighbor_positions: ArrayLike,
+        responsibility: ArrayLike | float | None = None,
+    ) -> LocalFilterResult:
+        """Closest safe velocity to ``desired`` for the robot at ``position``.
+
+        Args:
+            position: (2,) the robot's position in the world frame (m).
+            desired: (2,) desired velocity û in the world frame (m/s).
+            neighbor_positions: (k, 2) positions of the other robots it knows (m); those
+                beyond the sensing radius are ignored.
+            responsibility: Share of each pair's constraint this robot takes, scalar or
+                (k,), each in (0, 1]; default 1/2.
+
+        Raises:
+            InvalidStateError: shapes are wrong or values non-finite.
+            InvalidParameterError: a responsibility is outside (0, 1].
+        """
+        started = time.perf_counter()
+        position_a = _validation.finite_array("position", position, (2,))
+        desired_a = _validation.finite_array("desired", desired, (2,))
+        neighbors = _validation.finite_array(
+            "neighbor_positions",
+            np.reshape(neighbor_positions, (-1, 2))
+            if np.size(neighbor_positions) == 0
+            else neighbor_positions,
+            (None, 2),
+        )
+        share = _responsibility(responsibility, len(neighbors))
+        A_rows, b_rows, index = self.rows(position_a, neighbors, share)
+        box = self.params.max_speed_mps
+        if self.solver == "exact":
+            A = np.concatenate([A_rows, _BOX_NORMALS])
+            b = np.concatenate([b_rows, np.full(4, box)])
+            projection = project_onto_polygons(desired_a[None], A[None], b[None])
+            feasible = bool(projection.feasible[0])
+            velocity = projection.solution[0]
+            active_mask = projection.active[0, : len(b_rows)]
+        else:
+            feasible, velocity, active_mask = _solve_proxsuite(desired_a, A_rows, b_rows, box)
+        if not feasible:
+            velocity = np.zeros(2)
+            active_mask = np.zeros(len(b_rows), dtype=bool)
+        modified = bool(np.linalg.norm(velocity - desired_a) > CHANGED_TOLERANCE_MPS)
+        return LocalFilterResult(
+            velocity=velocity,
+            status=FilterStatus.OPTIMAL if feasible else FilterStatus.INFEASIBLE,
+            solve_time_s=time.perf_counter() - started,
+            active_neighbors=tuple(int(i) for i in index[active_mask]),
+            rows=len(b_rows),
+            modified=modified,
+        )
+
+    def filter_batch(
+        self,
+        positions: ArrayLike,
+        desired: ArrayLike,
+        cooperative: ArrayLike | None = None,
+    ) -> BatchLocalResult:
+        """Filter all N robots of an in-process simulation, each with its own neighbours.
+
+        Robot i's QP holds its half rows for every other robot within the sensing
+        radius, exactly as :meth:`filter` would build them from the positions it knows.
+
+        Args:
+            positions: (N, 2) positions in the world frame (m).
+            desired: (N, 2) desired velocities (m/s).
+            cooperative: (N,) bool; robots taking their half. A row toward a robot that
+                does not cooperate uses responsibility 1. Default: all cooperate.
+        """
+        started = time.perf_counter()
+        positions_a = _validation.finite_array("positions", positions, (None, 2))
+        count = len(positions_a)
+        desired_a = _validation.finite_array("desired", desired, (count, 2))
+        if cooperative is None:
+            share_of = np.full(count, DEFAULT_RESPONSIBILITY)
+        else:
+            coop = np.asarray(cooperative, dtype=bool)
+            if coop.shape != (count,):
+                raise InvalidStateError("cooperative", "expected shape (N,)", tuple(coop.shape))
+            share_of = np.where(coop, DEFAULT_RESPONSIBILITY, 1.0)
+
+        A_rows, b_rows, used, neighbor = self._batch_rows(positions_a, share_of)
+        box = self.params.max_speed_mps
+        rows_per_robot = used.sum(axis=1)
+        if self.solver == "exact":
+            A = np.concatenate([A_rows, np.broadcast_to(_BOX_NORMALS, (count, 4, 2))], axis=1)
+            b = np.concatenate([b_rows, np.full((count, 4), box)], axis=1)
+            mask = np.concatenate([used, np.ones((count, 4), dtype=bool)], axis=1)
+            projection = project_onto_polygons(desired_a, A, b, mask)
+            feasible = projection.feasible
+            velocities = projection.solution
+            active = projection.active[:, : A_rows.shape[1]]
+        else:
+            feasible = np.zeros(count, dtype=bool)
+            velocities = np.zeros((count, 2))
+            active = np.zeros(used.shape, dtype=bool)
+            for i in range(count):
+                rows_i = used[i]
+                ok, vel, act = _solve_proxsuite(
+                    desired_a[i], A_rows[i, rows_i], b_rows[i, rows_i], box
+                )
+                feasible[i], velocities[i] = ok, vel
+                active[i, np.flatnonzero(rows_i)] = act
+        velocities[~feasible] = 0.0
+        active &= feasible[:, None]
+        status = np.where(feasible, FilterStatus.OPTIMAL.value, FilterStatus.INFEASIBLE.value)
+        modified = np.linalg.norm(velocities - desired_a, axis=1) > CHANGED_TOLERANCE_MPS
+        del neighbor
+        return BatchLocalResult(
+            velocities=velocities,
+            status=status,
+            active_rows=active.sum(axis=1).astype(np.int64),
+            rows=rows_per_robot.astype(np.int64),
+            modified=modified,
+            solve_time_s=time.perf_counter() - started,
+        )
+
+    def _batch_rows(
+        self, positions: FloatArray, share_of: FloatArray
+    ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.int64]]:
+        """Padded rows of every robot: A (N, K, 2), b (N, K), used (N, K), neighbour (N, K)."""
+        count = len(positions)
+        first, second = _candidate_pairs(positions, self.sensing_radius_m)
+        offsets = positions[first] - positions[second]
+        normal, rhs = self.params.pair_terms(offsets)
+        limit = self.params.max_speed_mps * np.abs(normal).sum(axis=1)
+        # Robot `first` takes share_of[second] of the pair, robot `second` share_of[first].
+        owner = np.concatenate([first, second])
+        other = np.concatenate([second, first])
+        row_normal = np.concatenate([-normal, normal])
+        row_bound = np.concatenate([share_of[second] * rhs, share_of[first] * rhs])
+        row_limit = np.concatenate([limit, limit])
+        keep = row_bound < row_limit
+        owner, other, row_normal, row_bound = (
+            owner[keep],
+            other[keep],
+            row_normal[keep],
+            row_bound[keep],
+        )
+        order = np.argsort(owner, kind="stable")
+        owner, other, row_normal, row_bound = (
+            owner[order],
+            other[order],
+            row_normal[order],
+            row_bound[order],
+        )
+        per_robot = np.bincount(owner, minlength=count)
+        width = int(per_robot.max()) if len(owner) else 0
+        starts = np.concatenate([[0], np.cumsum(per_robot)[:-1]])
+        slot = np.arange(len(owner)) - starts[owner]
+        A = np.zeros((count, width, 2))
+        b = np.zeros((count, width))
+        used = np.zeros((count, width), dtype=bool)
+        neighbor = np.full((count, width), -1, dtype=np.int64)
+        A[owner, slot] = row_normal
+        b[owner, slot] = row_bound
+        used[owner, slot] = True
+        neighbor[owner, slot] = other
+        return A, b, used, neighbor
+
+
+_BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+
+
+def _candidate_pairs(
+    positions: FloatArray, radius: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Index pairs (i < j) of robots within ``radius`` of each other."""
+    count = len(positions)
+    first, second = np.triu_indices(count, k=1)
+    if np.isfinite(radius):
+        offsets = positions[first] - positions[second]
+        close = np.einsum("pk,pk->p", offsets, offsets) <= radius * radius
+        first, second = first[close], second[close]
+    return first, second
+
+
+def _responsibility(value: ArrayLike | float | None, count: int) -> FloatArray:
+    if value is None:
+        return np.full(count, DEFAULT_RESPONSIBILITY)
+    share = np.broadcast_to(np.asarray(value, dtype=np.float64), (count,)).copy()
+    if not np.all((share > 0.0) & (share <= 1.0)):
+        raise InvalidParameterError("responsibility", value, "each share must be in (0, 1]")
+    return share
+
+
+def _solve_proxsuite(
+    desired: FloatArray, A: FloatArray, b: FloatArray, box: float
+) -> tuple[bool, FloatArray, NDArray[np.bool_]]:
+    """Reference path: the same QP through proxsuite (dense, box constraints)."""
+    from cbfswarm.qp import polish, solve_dense_qp
+
+    solution = solve_dense_qp(desired[None, :].reshape(-1), A, b, box)
+    if solution.status == "infeasible":
+        return False, np.zeros(2), np.zeros(len(b), dtype=bool)
+    if solution.status != "solved":
+        raise SolverError("proxsuite", solution.status)
+    polished = polish(desired, A, b, box, solution.x, solution.z)
+    velocity = solution.x if polished is None else polished
+    return True, velocity, np.abs(A @ velocity - b) <= 1e-7 * (1.0 + np.abs(b))

@@ -1,0 +1,305 @@
+"""The ``cbfswarm`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from cbfswarm.errors import CbfSwarmError
+
+__all__ = ["main"]
+
+# CLI flag -> SimConfig field, with the help text (units included).
+_SIM_OPTIONS: list[tuple[str, str, type, str]] = [
+    (
+        "--filter",
+        "filter",
+        str,
+        "safety filter: none, central (one QP for all robots) or local "
+        "(each robot its own half-shared QP) [default: local]",
+    ),
+    (
+        "--dynamics",
+        "dynamics",
+        str,
+        "robot model: single (single integrator) or unicycle "
+        "(Duckiebot, through the motion mapper) [default: single]",
+    ),
+    (
+        "--gamma",
+        "gamma_per_s",
+        float,
+        "CBF gain gamma in 1/s; h stays >= 0 for single integrators "
+        "when gamma*dt <= 1; the seed paper's per-step gamma is gamma*dt [default: 1.0]",
+    ),
+    (
+        "--safety-distance",
+        "safety_distance_m",
+        float,
+        "Ds, centre-to-centre distance every pair keeps, in m [default: 0.17]",
+    ),
+    (
+        "--max-speed",
+        "max_speed_mps",
+        float,
+        "alpha, bound on each velocity component, in m/s [default: 0.2]",
+    ),
+    (
+        "--class-k",
+        "class_k",
+        str,
+        "class-K function: linear (kappa(h)=h) or cubic (h^3, the Robotarium's) [default: linear]",
+    ),
+    (
+        "--sensing-radius",
+        "sensing_radius_m",
+        float,
+        "local filter: neighbours beyond this "
+        "distance in m are ignored [default: the no-bind radius, where it changes nothing]",
+    ),
+    ("--dt", "dt_s", float, "control and integration step in s [default: 0.033]"),
+    ("--max-steps", "max_steps", int, "stop after this many steps [default: 6000]"),
+    ("--controller", "controller", str, "velocity commander: p or pd [default: p]"),
+    ("--gain-p", "gain_p_per_s", float, "proportional gain of the commander in 1/s [default: 1.0]"),
+    ("--gain-d", "gain_d", float, "derivative gain of the pd commander [default: 0]"),
+    (
+        "--goal-tolerance",
+        "goal_tolerance_m",
+        float,
+        "a robot this close to its goal (m) has reached it [default: 0.05]",
+    ),
+    (
+        "--mapper",
+        "mapper",
+        str,
+        "unicycle motion mapper: algorithm1 (seed) or near_identity "
+        "(Robotarium) [default: algorithm1]",
+    ),
+    (
+        "--theta-max",
+        "theta_max_rad",
+        float,
+        "Algorithm 1: heading errors beyond this (rad) rotate in place [default: pi/2]",
+    ),
+    ("--gain-v", "gain_v", float, "Algorithm 1: P_v, forward-speed gain [default: 1.0]"),
+    (
+        "--gain-theta",
+        "gain_theta_per_s",
+        float,
+        "Algorithm 1: P_theta, turn gain in 1/s [default: 4.0]",
+    ),
+    (
+        "--deadlock",
+        "deadlock",
+        str,
+        "deadlock handling: right_hand (blocked robots keep right) or "
+        "none (the plain formulation) [default: right_hand]",
+    ),
+]
+
+
+def _add_scenario_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("scenario")
+    group.add_argument(
+        "--scenario",
+        default="circle",
+        help="circle (swap to antipodes, the seed's experiment), swaps (random "
+        "pairwise swaps), crossing (two groups at right angles) or head_on "
+        "(two robots on a line) [default: circle]",
+    )
+    group.add_argument(
+        "--scenario-file",
+        type=Path,
+        default=None,
+        help="TOML file with [[robot]] start/goal entries and an optional "
+        "[options] table of these flags (flags given here win); replaces --scenario",
+    )
+    group.add_argument("--agents", type=int, default=8, help="number of robots [default: 8]")
+    group.add_argument(
+        "--radius",
+        type=float,
+        default=1.0,
+        help="circle radius in m (head_on: half the distance) [default: 1.0]",
+    )
+    group.add_argument(
+        "--noise",
+        type=float,
+        default=0.001,
+        help="std of the start perturbation in m; 0 keeps perfect symmetry [default: 0.001]",
+    )
+    group.add_argument("--seed", type=int, default=0, help="random seed [default: 0]")
+
+
+def _add_sim_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("filter, robots and controller")
+    for flag, dest, kind, text in _SIM_OPTIONS:
+        group.add_argument(flag, dest=dest, type=kind, default=None, help=text)
+
+
+def _sim_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = sub.add_parser(
+        "sim",
+        help="simulate a swarm in-process and write metrics, trajectory and plots",
+        description="Simulate a swarm in one process: P commander -> CBF filter -> "
+        "(unicycle: motion mapper) -> exact dynamics. Writes metrics.json, trajectory.npz and, "
+        "with matplotlib installed, trajectories.png, min_distance.png and run.gif.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    _add_scenario_options(parser)
+    _add_sim_options(parser)
+    out = parser.add_argument_group("output")
+    out.add_argument("--out", type=Path, default=Path("results/sim"), help="output directory")
+    out.add_argument("--no-plots", action="store_true", help="skip the PNG plots and the GIF")
+    out.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    out.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    parser.set_defaults(handler=_run_sim)
+
+
+def build_scenario_and_config(args: argparse.Namespace) -> tuple[Any, Any]:
+    """Scenario and SimConfig from parsed flags (file options < explicit flags)."""
+    from cbfswarm.sim.runner import SimConfig
+    from cbfswarm.sim.scenarios import build_scenario, load_scenario_file
+
+    if args.scenario_file is not None:
+        scenario = load_scenario_file(args.scenario_file)
+    else:
+        scenario = build_scenario(
+            args.scenario, args.agents, seed=args.seed, noise_m=args.noise, radius_m=args.radius
+        )
+    known = {f.name for f in fields(SimConfig)}
+    options: dict[str, Any] = {}
+    for key, value in scenario.options.items():
+        if key not in known:
+            from cbfswarm.errors import ConfigError
+
+            raise ConfigError(
+                f"unknown option {key!r} in the scenario file; known: {sorted(known)}"
+            )
+        options[key] = value
+    for _, dest, _, _ in _SIM_OPTIONS:
+        value = getattr(args, dest, None)
+        if value is not None:
+            options[dest] = value
+    return scenario, SimConfig(**options)
+
+
+def _run_sim(args: argparse.Namespace) -> int:
+    from cbfswarm.sim.runner import simulate
+
+    scenario, config = build_scenario_and_config(args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    progress, close = _progress_bar(config.max_steps, "sim", args.quiet)
+    try:
+        result = simulate(scenario, config, progress=progress)
+    finally:
+        close()
+    write_run_outputs(
+        result.trajectory,
+        result.metrics.to_dict(),
+        args.out,
+        plots=not args.no_plots,
+        gif=not args.no_gif,
+        quiet=args.quiet,
+    )
+    if not args.quiet:
+        _print_summary(result.metrics.to_dict(), args.out)
+    return 0
+
+
+def write_run_outputs(
+    trajectory: Any, metrics: dict[str, Any], out: Path, *, plots: bool, gif: bool, quiet: bool
+) -> None:
+    """metrics.json, trajectory.npz and (if matplotlib is installed) the plots."""
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+    trajectory.save(out / "trajectory.npz")
+    if plots:
+        try:
+            from cbfswarm.sim.plots import write_run_plots
+
+            write_run_plots(trajectory, out, gif=gif)
+        except ModuleNotFoundError as error:
+            if not quiet:
+                print(f"plots skipped: {error}", file=sys.stderr)
+
+
+def _print_summary(metrics: dict[str, Any], out: Path) -> None:
+    def fmt(value: Any, unit: str = "", digits: int = 3) -> str:
+        if value is None:
+            return "-"
+        if isinstance(value, float):
+            return f"{value:.{digits}f}{unit}"
+        return f"{value}{unit}"
+
+    ratio = metrics.get("reach_time_ratio")
+    lines = [
+        f"agents               {metrics['agents']}",
+        f"steps                {metrics['steps']}",
+        f"min pair distance    {fmt(metrics['min_pair_distance_m'], ' m', 4)}",
+        f"collisions           {metrics['collision_steps']} steps, "
+        f"{metrics['collision_pairs']} pairs",
+        f"all goals reached    {metrics['reached_all']} "
+        f"({metrics['agents_at_goal']}/{metrics['agents']} at goal)",
+        f"reach time           {fmt(metrics['reach_time_s'], ' s', 2)}"
+        + (f" ({ratio:.2f}x a lone robot)" if ratio else ""),
+        f"filter intervened    {100 * metrics['intervention_fraction']:.1f} % of robot-steps",
+        f"solve time / step    median {1e3 * metrics['solve_time_median_s']:.3f} ms, "
+        f"p99 {1e3 * metrics['solve_time_p99_s']:.3f} ms",
+        f"infeasible           {metrics['infeasible_count']}",
+        f"deadlock events      {metrics['deadlock_events']}",
+        f"written to           {out}",
+    ]
+    print("\n".join(lines))
+
+
+def _progress_bar(total: int, label: str, quiet: bool) -> tuple[Any, Any]:
+    """A tqdm bar that only appears for runs longer than a second."""
+    if quiet:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    # disable=None: no bar when stderr is not a terminal (logs, CI).
+    bar = tqdm(
+        total=total, desc=label, unit="step", delay=1.0, leave=False, file=sys.stderr, disable=None
+    )
+    state = {"done": 0}
+
+    def update(done: int) -> None:
+        bar.update(done - state["done"])
+        state["done"] = done
+
+    return update, bar.close
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser (exposed for documentation and tests)."""
+    parser = argparse.ArgumentParser(
+        prog="cbfswarm",
+        description="Control-barrier-function safety layer for robot swarms: simulate, run "
+        "agents over Zenoh, compare filters.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _sim_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``cbfswarm`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args))
+    except CbfSwarmError as error:
+        print(f"cbfswarm {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"cbfswarm {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Base-station pieces: centralized CBF filter, goal issuing."""

@@ -1,0 +1,1 @@
+"""In-process swarm simulator, scenarios, metrics and plots."""

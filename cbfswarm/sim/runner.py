@@ -1,0 +1,428 @@
+"""In-process swarm simulation: commander -> CBF filter -> mapper -> dynamics, per step."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfswarm import _validation
+from cbfswarm.agent.controller import PController, PDController
+from cbfswarm.agent.deadlock import DeadlockResolver
+from cbfswarm.agent.local_cbf import LocalFilter
+from cbfswarm.agent.mapper import MapperConfig, algorithm1_batch, near_identity_batch
+from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m, safe_sensing_radius_m
+from cbfswarm.coordinator.central_cbf import CentralFilter
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.sim.scenarios import Scenario
+from cbfswarm.sim.trajectory import Trajectory
+from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle, pair_distances
+
+__all__ = ["RunMetrics", "SimConfig", "SimResult", "simulate"]
+
+FloatArray = NDArray[np.float64]
+
+COLLISION_TOLERANCE_M = 1e-9
+"""A pair counts as colliding when closer than Ds by more than this (rounding) (m)."""
+
+FilterName = Literal["none", "central", "local"]
+Dynamics = Literal["single", "unicycle"]
+MapperName = Literal["algorithm1", "near_identity"]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Settings of one simulated run. Units are in the names.
+
+    Attributes:
+        filter: ``none`` (raw commands), ``central`` (one QP for all) or ``local``
+            (each robot its own half-shared QP).
+        dynamics: ``single`` (single integrator, x' = u) or ``unicycle`` (Duckiebot:
+            the filter's planar velocity goes through the motion mapper).
+        dt_s: Control and integration step (s).
+        max_steps: The run stops after this many steps if goals are not all reached.
+        safety_distance_m: Ds (m).
+        gamma_per_s: CBF gain (1/s); with single integrators h stays >= 0 exactly when
+            gamma_per_s * dt_s <= 1. The seed's per-step gamma is gamma_per_s * dt_s.
+        max_speed_mps: Box bound on each velocity component (m/s); the commander's
+            output is saturated to this Euclidean speed.
+        class_k: ``linear`` or ``cubic``.
+        sensing_radius_m: Local filter only: neighbours beyond are ignored (m). ``None``
+            picks the no-bind radius, where sensing no longer changes the solution.
+        controller: ``p`` or ``pd``.
+        gain_p_per_s: Proportional gain of the commander (1/s).
+        gain_d: Derivative gain of the PD commander (dimensionless).
+        goal_tolerance_m: A robot within this distance of its goal has reached it (m).
+        mapper: ``algorithm1`` (seed) or ``near_identity`` (Robotarium), unicycle only.
+        theta_max_rad, gain_v, gain_theta_per_s: Algorithm 1's parameters.
+        projection_distance_m: Near-identity map's look-ahead distance (m).
+        omega_max_radps: Turn-rate limit applied after the mapper (rad/s).
+        stop_when_reached: End the run as soon as every robot has reached its goal.
+        deadlock: ``right_hand`` (detect blocked robots and let them keep right, see
+            :mod:`cbfswarm.agent.deadlock`) or ``none`` (the plain formulation).
+    """
+
+    filter: FilterName = "local"
+    dynamics: Dynamics = "single"
+    dt_s: float = 0.033
+    max_steps: int = 6000
+    safety_distance_m: float = 0.17
+    gamma_per_s: float = 1.0
+    max_speed_mps: float = 0.2
+    class_k: str = "linear"
+    sensing_radius_m: float | None = None
+    controller: Literal["p", "pd"] = "p"
+    gain_p_per_s: float = 1.0
+    gain_d: float = 0.0
+    goal_tolerance_m: float = 0.05
+    mapper: MapperName = "algorithm1"
+    theta_max_rad: float = math.pi / 2.0
+    gain_v: float = 1.0
+    gain_theta_per_s: float = 4.0
+    projection_distance_m: float = 0.05
+    omega_max_radps: float = 8.0
+    stop_when_reached: bool = True
+    deadlock: Literal["none", "right_hand"] = "right_hand"
+
+    def __post_init__(self) -> None:
+        _choice("deadlock", self.deadlock, ("none", "right_hand"))
+        _choice("filter", self.filter, ("none", "central", "local"))
+        _choice("dynamics", self.dynamics, ("single", "unicycle"))
+        _choice("controller", self.controller, ("p", "pd"))
+        _choice("mapper", self.mapper, ("algorithm1", "near_identity"))
+        _validation.positive("dt_s", self.dt_s)
+        if not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise InvalidParameterError("max_steps", self.max_steps, "must be an integer >= 1")
+        self.filter_params()  # validates Ds, gamma, speed, class_k
+        if self.sensing_radius_m is not None:
+            _validation.positive_or_inf("sensing_radius_m", self.sensing_radius_m)
+        _validation.positive("gain_p_per_s", self.gain_p_per_s)
+        _validation.non_negative("gain_d", self.gain_d)
+        _validation.positive("goal_tolerance_m", self.goal_tolerance_m)
+        _validation.positive("projection_distance_m", self.projection_distance_m)
+        _validation.positive("omega_max_radps", self.omega_max_radps)
+        self.mapper_config()
+
+    def filter_params(self) -> FilterParams:
+        """The filters' parameters."""
+        return FilterParams(
+            self.safety_distance_m, self.gamma_per_s, self.max_speed_mps, ClassK(self.class_k)
+        )
+
+    def mapper_config(self) -> MapperConfig:
+        """Algorithm 1's parameters."""
+        return MapperConfig(self.theta_max_rad, self.gain_v, self.gain_theta_per_s)
+
+    def effective_sensing_radius_m(self) -> float:
+        """The sensing radius the local filter uses (m)."""
+        if self.sensing_radius_m is not None:
+            return self.sensing_radius_m
+        return no_bind_radius_m(self.filter_params())
+
+    def with_options(self, **options: Any) -> SimConfig:
+        """A copy with some fields replaced (validated again)."""
+        return replace(self, **options)
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """What a run achieved. Distances in m, times in s, velocities in m/s.
+
+    Attributes:
+        agents: N.
+        steps: Control steps simulated.
+        min_pair_distance_m: Smallest centre-to-centre distance over the run.
+        collision_steps: Steps (states) where some pair was closer than Ds.
+        collision_pairs: Distinct pairs that were ever closer than Ds.
+        reached_all: Whether every robot got within the goal tolerance.
+        reach_time_s: Time at which every robot was within tolerance (None if never).
+        lone_reach_time_s: Time the slowest robot needs alone (same controller, no
+            other robots), or None when not computed.
+        reach_time_ratio: reach_time_s / lone_reach_time_s.
+        agents_at_goal: Robots within tolerance at the end.
+        mean_deviation_mps, max_deviation_mps: ||u - û|| over all robot-steps.
+        intervention_fraction: Share of robot-steps where the filter changed û.
+        solve_time_median_s, solve_time_p99_s: Filter time per step (whole swarm).
+        infeasible_count: Robot-steps (local) or steps (central) with no QP solution.
+        solver_failed_count: Steps where the solver failed (central).
+        safe_sensing_radius_m, sensing_radius_m: Local filter's radii (None otherwise).
+        deadlock_events: Times a robot was found blocked (right-hand rule triggered).
+        perturbed_fraction: Share of robot-steps with a rotated desired velocity.
+    """
+
+    agents: int
+    steps: int
+    min_pair_distance_m: float
+    collision_steps: int
+    collision_pairs: int
+    reached_all: bool
+    reach_time_s: float | None
+    lone_reach_time_s: float | None
+    reach_time_ratio: float | None
+    agents_at_goal: int
+    mean_deviation_mps: float
+    max_deviation_mps: float
+    intervention_fraction: float
+    solve_time_median_s: float
+    solve_time_p99_s: float
+    infeasible_count: int
+    solver_failed_count: int
+    safe_sensing_radius_m: float | None
+    sensing_radius_m: float | None
+    deadlock_events: int
+    perturbed_fraction: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary (infinities become None)."""
+        return {
+            k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in asdict(self).items()
+        }
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """A finished run."""
+
+    trajectory: Trajectory
+    metrics: RunMetrics
+    config: SimConfig = field(repr=False)
+
+
+def simulate(
+    scenario: Scenario,
+    config: SimConfig,
+    progress: Callable[[int], None] | None = None,
+    lone_baseline: bool = True,
+) -> SimResult:
+    """Run a scenario in-process and return its trajectory and metrics.
+
+    Args:
+        scenario: Starts and goals.
+        config: Filter, dynamics and parameters.
+        progress: Called after each step with the step count (for a progress bar).
+        lone_baseline: Also run every robot alone (filter ``none``) to get the lone
+            reach time that ``reach_time_ratio`` compares against.
+    """
+    count = scenario.count
+    params = config.filter_params()
+    positions = scenario.start_positions.astype(np.float64).copy()
+    headings = scenario.start_headings.astype(np.float64).copy()
+    goals = scenario.goals.astype(np.float64)
+    dt = config.dt_s
+    controller: PController | PDController
+    if config.controller == "p":
+        controller = PController(config.gain_p_per_s, config.max_speed_mps)
+    else:
+        controller = PDController(config.gain_p_per_s, config.gain_d, config.max_speed_mps)
+    step_filter = _make_filter(config)
+    resolver = DeadlockResolver(count, dt) if config.deadlock == "right_hand" else None
+    mapper_config = config.mapper_config()
+
+    positions_log = [positions.copy()]
+    headings_log = [headings.copy()]
+    desired_log: list[FloatArray] = []
+    safe_log: list[FloatArray] = []
+    solve_times: list[float] = []
+    modified_total = 0
+    infeasible = 0
+    failed = 0
+    reach_step: int | None = 0 if _reached(positions, goals, config) else None
+
+    for step in range(config.max_steps):
+        if reach_step is not None and config.stop_when_reached:
+            break
+        if isinstance(controller, PDController):
+            desired = controller.command_batch(positions, goals, dt)
+        else:
+            desired = controller.command_batch(positions, goals)
+        if resolver is not None:
+            desired, _ = resolver.adjust(positions, goals, desired)
+        outcome = step_filter(positions, desired)
+        if resolver is not None:
+            resolver.observe(outcome.active_rows)
+        safe = outcome.velocities
+        solve_times.append(outcome.solve_time_s)
+        modified_total += outcome.modified_count
+        infeasible += outcome.infeasible
+        failed += outcome.failed
+        if config.dynamics == "single":
+            positions = integrate_single_integrator(positions, safe, dt)
+        else:
+            if config.mapper == "algorithm1":
+                v, omega = algorithm1_batch(safe, headings, mapper_config)
+            else:
+                v, omega = near_identity_batch(safe, headings, config.projection_distance_m)
+            omega = np.clip(omega, -config.omega_max_radps, config.omega_max_radps)
+            positions, headings = integrate_unicycle(positions, headings, v, omega, dt)
+        desired_log.append(desired)
+        safe_log.append(safe)
+        positions_log.append(positions.copy())
+        headings_log.append(headings.copy())
+        if reach_step is None and _reached(positions, goals, config):
+            reach_step = step + 1
+        if progress is not None:
+            progress(step + 1)
+
+    steps = len(desired_log)
+    trajectory = Trajectory(
+        times_s=dt * np.arange(steps + 1, dtype=np.float64),
+        positions=np.array(positions_log),
+        headings_rad=np.array(headings_log),
+        desired=np.array(desired_log).reshape(steps, count, 2),
+        safe=np.array(safe_log).reshape(steps, count, 2),
+        goals=goals.copy(),
+        robot_ids=scenario.robot_ids,
+        safety_distance_m=config.safety_distance_m,
+        config={"scenario": scenario.name, **asdict(config)},
+    )
+    lone_time: float | None = None
+    if lone_baseline:
+        # Unfiltered robots ignore each other, so this is every robot driving alone.
+        lone = simulate(scenario, replace(config, filter="none"), lone_baseline=False)
+        lone_time = lone.metrics.reach_time_s
+    reach_time = None if reach_step is None else reach_step * dt
+    metrics = _metrics(
+        trajectory,
+        config,
+        solve_times,
+        modified_total,
+        infeasible,
+        failed,
+        reach_time,
+        lone_time,
+        params,
+    )
+    if resolver is not None:
+        metrics = replace(
+            metrics,
+            deadlock_events=int(resolver.events.sum()),
+            perturbed_fraction=float(resolver.perturbed_steps.sum()) / max(1, steps * count),
+        )
+    return SimResult(trajectory, metrics, config)
+
+
+@dataclass(frozen=True)
+class _StepOutcome:
+    velocities: FloatArray
+    solve_time_s: float
+    modified_count: int
+    infeasible: int
+    failed: int
+    active_rows: NDArray[np.int64]
+
+
+def _make_filter(config: SimConfig) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
+    if config.filter == "none":
+        return lambda positions, desired: _StepOutcome(
+            desired, 0.0, 0, 0, 0, np.zeros(len(desired), np.int64)
+        )
+    if config.filter == "central":
+        central = CentralFilter(
+            config.safety_distance_m, config.gamma_per_s, config.max_speed_mps, config.class_k
+        )
+
+        def central_step(positions: FloatArray, desired: FloatArray) -> _StepOutcome:
+            result = central.filter(positions, desired)
+            return _StepOutcome(
+                result.velocities,
+                result.solve_time_s,
+                int(np.count_nonzero(result.modified)),
+                int(result.status is FilterStatus.INFEASIBLE),
+                int(result.status is FilterStatus.SOLVER_FAILED),
+                result.active_rows,
+            )
+
+        return central_step
+    local = LocalFilter(
+        config.safety_distance_m,
+        config.gamma_per_s,
+        config.max_speed_mps,
+        config.effective_sensing_radius_m(),
+        config.class_k,
+    )
+
+    def local_step(positions: FloatArray, desired: FloatArray) -> _StepOutcome:
+        result = local.filter_batch(positions, desired)
+        return _StepOutcome(
+            result.velocities,
+            result.solve_time_s,
+            int(np.count_nonzero(result.modified)),
+            result.infeasible_count,
+            0,
+            result.active_rows,
+        )
+
+    return local_step
+
+
+def _reached(positions: FloatArray, goals: FloatArray, config: SimConfig) -> bool:
+    gaps = positions - goals
+    return bool(np.all(np.einsum("nk,nk->n", gaps, gaps) <= config.goal_tolerance_m**2))
+
+
+def _metrics(
+    trajectory: Trajectory,
+    config: SimConfig,
+    solve_times: list[float],
+    modified_total: int,
+    infeasible: int,
+    failed: int,
+    reach_time: float | None,
+    lone_time: float | None,
+    params: FilterParams,
+) -> RunMetrics:
+    count = trajectory.positions.shape[1]
+    steps = trajectory.steps
+    ds = config.safety_distance_m
+    collision_steps = 0
+    ever_close = np.zeros(count * (count - 1) // 2, dtype=bool)
+    min_distance = math.inf
+    for state in trajectory.positions:
+        if count < 2:
+            break
+        distances = pair_distances(state)
+        close = distances < ds - COLLISION_TOLERANCE_M
+        collision_steps += int(close.any())
+        ever_close |= close
+        min_distance = min(min_distance, float(distances.min()))
+    deviation = (
+        np.linalg.norm(trajectory.safe - trajectory.desired, axis=2)
+        if steps
+        else np.zeros((0, count))
+    )
+    final_gap = np.linalg.norm(trajectory.positions[-1] - trajectory.goals, axis=1)
+    times = np.array(solve_times) if solve_times else np.zeros(1)
+    local = config.filter == "local"
+    return RunMetrics(
+        agents=count,
+        steps=steps,
+        min_pair_distance_m=min_distance,
+        collision_steps=collision_steps,
+        collision_pairs=int(np.count_nonzero(ever_close)),
+        reached_all=reach_time is not None,
+        reach_time_s=reach_time,
+        lone_reach_time_s=lone_time,
+        reach_time_ratio=(reach_time / lone_time) if reach_time is not None and lone_time else None,
+        agents_at_goal=int(np.count_nonzero(final_gap <= config.goal_tolerance_m)),
+        mean_deviation_mps=float(deviation.mean()) if deviation.size else 0.0,
+        max_deviation_mps=float(deviation.max()) if deviation.size else 0.0,
+        intervention_fraction=modified_total / max(1, steps * count),
+        solve_time_median_s=float(np.median(times)),
+        solve_time_p99_s=float(np.percentile(times, 99)),
+        infeasible_count=infeasible,
+        solver_failed_count=failed,
+        safe_sensing_radius_m=safe_sensing_radius_m(params, config.dt_s) if local else None,
+        sensing_radius_m=config.effective_sensing_radius_m() if local else None,
+        deadlock_events=0,
+        perturbed_fraction=0.0,
+    )
+
+
+def _choice(name: str, value: object, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise InvalidParameterError(name, value, f"must be one of {allowed}")
