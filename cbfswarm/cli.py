@@ -193,7 +193,7 @@ def _run_sim(args: argparse.Namespace) -> int:
 
     scenario, config = build_scenario_and_config(args)
     args.out.mkdir(parents=True, exist_ok=True)
-    progress, close = _progress_bar(config.max_steps, "sim", args.quiet)
+    progress, close = progress_bar(config.max_steps, "sim", args.quiet)
     try:
         result = simulate(scenario, config, progress=progress)
     finally:
@@ -207,7 +207,7 @@ def _run_sim(args: argparse.Namespace) -> int:
         quiet=args.quiet,
     )
     if not args.quiet:
-        _print_summary(result.metrics.to_dict(), args.out)
+        print_summary(result.metrics.to_dict(), args.out)
     return 0
 
 
@@ -227,7 +227,7 @@ def write_run_outputs(
                 print(f"plots skipped: {error}", file=sys.stderr)
 
 
-def _print_summary(metrics: dict[str, Any], out: Path) -> None:
+def print_summary(metrics: dict[str, Any], out: Path) -> None:
     def fmt(value: Any, unit: str = "", digits: int = 3) -> str:
         if value is None:
             return "-"
@@ -256,7 +256,7 @@ def _print_summary(metrics: dict[str, Any], out: Path) -> None:
     print("\n".join(lines))
 
 
-def _progress_bar(total: int, label: str, quiet: bool) -> tuple[Any, Any]:
+def progress_bar(total: int, label: str, quiet: bool, unit: str = "step") -> tuple[Any, Any]:
     """A tqdm bar that only appears for runs longer than a second."""
     if quiet:
         return None, lambda: None
@@ -264,7 +264,7 @@ def _progress_bar(total: int, label: str, quiet: bool) -> tuple[Any, Any]:
 
     # disable=None: no bar when stderr is not a terminal (logs, CI).
     bar = tqdm(
-        total=total, desc=label, unit="step", delay=1.0, leave=False, file=sys.stderr, disable=None
+        total=total, desc=label, unit=unit, delay=1.0, leave=False, file=sys.stderr, disable=None
     )
     state = {"done": 0}
 
@@ -273,6 +273,243 @@ def _progress_bar(total: int, label: str, quiet: bool) -> tuple[Any, Any]:
         state["done"] = done
 
     return update, bar.close
+
+
+def _add_zenoh_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("zenoh")
+    group.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to listen on (repeatable) [default: tcp/127.0.0.1:0, "
+        "any free loopback port]",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="Zenoh JSON5 config file (multi-machine, router, TLS); --connect "
+        "and --listen still apply on top of it",
+    )
+    group.add_argument(
+        "--lease-ms",
+        type=int,
+        default=None,
+        help="Zenoh transport lease in ms: how soon a frozen peer counts as gone "
+        "[default: Zenoh's 10000]",
+    )
+
+
+def _session(args: argparse.Namespace) -> Any:
+    from cbfswarm.transport import LOOPBACK_LISTEN, open_session
+
+    listen = (
+        args.listen if args.listen is not None else ([] if args.zenoh_config else [LOOPBACK_LISTEN])
+    )
+    return open_session(listen, args.connect, args.zenoh_config, args.lease_ms)
+
+
+def _agent_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = sub.add_parser(
+        "agent",
+        help="run one robot's agent: Zenoh poses -> local CBF -> wheels",
+        description="One robot's agent process. Subscribes to the swarm's poses and its own "
+        "goal, runs P commander -> deadlock rule -> local CBF (half-shared rows) -> motion "
+        "mapper, publishes wheel commands and status. SIGINT/SIGTERM brake and exit.",
+    )
+    parser.add_argument("--id", dest="robot", required=True, help="this robot's id")
+    parser.add_argument("--swarm", default="swarm", help="swarm namespace [default: swarm]")
+    parser.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="realtime",
+        help="lockstep: answer the simulator's ticks; realtime: own timer [default: realtime]",
+    )
+    parser.add_argument(
+        "--rate", type=float, default=None, help="realtime control rate in Hz [default: 1/dt]"
+    )
+    _add_scenario_options(parser)
+    _add_sim_options(parser)
+    _add_zenoh_options(parser)
+    parser.set_defaults(handler=_run_agent)
+
+
+def _run_agent(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from cbfswarm.agent.runtime import Agent, AgentOptions
+
+    _, config = build_scenario_and_config(args)
+    options = AgentOptions(robot=args.robot, swarm=args.swarm, clock=args.clock, rate_hz=args.rate)
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        session = _session(args)
+        try:
+            await Agent(options, config, session).run(stop)
+        finally:
+            session.close()
+
+    asyncio.run(main())
+    return 0
+
+
+def _simulator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from cbfswarm.sim import process
+
+    parser = sub.add_parser(
+        "simulator",
+        help="run the simulator process (world + motion-capture stand-in) for agents",
+        description="The world of a multi-process swarm: integrates every robot's wheel "
+        "command and publishes poses as a motion-capture rig would (lockstep or realtime).",
+    )
+    process.add_arguments(parser)
+    _add_scenario_options(parser)
+    _add_sim_options(parser)
+    _add_zenoh_options(parser)
+    parser.add_argument("--out", type=Path, default=Path("results/swarm"), help="output directory")
+    parser.set_defaults(handler=_run_simulator)
+
+
+def _run_simulator(args: argparse.Namespace) -> int:
+    import signal
+
+    from cbfswarm.sim import process
+
+    scenario, config = build_scenario_and_config(args)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    session = _session(args)
+    try:
+        return int(process.run_from_args(args, scenario, config, session))
+    finally:
+        session.close()
+
+
+def _coordinator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from cbfswarm.coordinator import process
+
+    parser = sub.add_parser(
+        "coordinator",
+        help="issue goals to a live swarm (scenario or waypoint file) and report progress",
+        description="Sends every robot its goal (from the scenario, or a TOML waypoint "
+        "list), re-sending until acknowledged, and follows progress until all arrive.",
+    )
+    process.add_coordinator_arguments(parser)
+    _add_scenario_options(parser)
+    _add_sim_options(parser)
+    _add_zenoh_options(parser)
+    parser.add_argument("--clock", default=None, help=argparse.SUPPRESS)
+    parser.set_defaults(handler=_run_coordinator)
+
+
+def _run_coordinator(args: argparse.Namespace) -> int:
+    import signal
+
+    from cbfswarm.coordinator import process
+
+    scenario, _ = build_scenario_and_config(args)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    session = _session(args)
+    try:
+        return int(process.run_coordinator(args, scenario, session))
+    finally:
+        session.close()
+
+
+def _goto_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from cbfswarm.coordinator import process
+
+    parser = sub.add_parser(
+        "goto",
+        help="send one robot of a live swarm to a point",
+        description="Send ROBOT a goal (x, y in m, world frame) and wait for its answer.",
+    )
+    process.add_goto_arguments(parser)
+    _add_zenoh_options(parser)
+    parser.set_defaults(handler=_run_goto)
+
+
+def _run_goto(args: argparse.Namespace) -> int:
+    from cbfswarm.coordinator import process
+
+    session = _session(args)
+    try:
+        return int(process.run_goto(args, session))
+    finally:
+        session.close()
+
+
+_SCENARIO_FLAGS = [
+    ("--scenario", "scenario"),
+    ("--scenario-file", "scenario_file"),
+    ("--agents", "agents"),
+    ("--radius", "radius"),
+    ("--noise", "noise"),
+    ("--seed", "seed"),
+]
+
+
+def _launch_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    parser = sub.add_parser(
+        "launch",
+        help="run a multi-process swarm on this machine (simulator, coordinator, one agent "
+        "per robot) and write metrics, trajectory and plots",
+        description="Starts the simulator, the coordinator and one agent process per robot on "
+        "loopback (Zenoh peers, no router), shows progress, collects telemetry, writes "
+        "metrics.json, trajectory.npz and plots like `cbfswarm sim`, and stops every process "
+        "it started, also on Ctrl-C or when a child fails.",
+    )
+    parser.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: the simulator waits for every agent each tick "
+        "(reproducible); realtime: wall-clock stepping [default: lockstep]",
+    )
+    parser.add_argument("--swarm", default="swarm", help="swarm namespace [default: swarm]")
+    parser.add_argument(
+        "--timeout",
+        type=float,
+        default=None,
+        help="give up after this many seconds of wall time [default: none]",
+    )
+    _add_scenario_options(parser)
+    _add_sim_options(parser)
+    out = parser.add_argument_group("output")
+    out.add_argument("--out", type=Path, default=Path("results/swarm"), help="output directory")
+    out.add_argument("--no-plots", action="store_true", help="skip the PNG plots and the GIF")
+    out.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    out.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    parser.set_defaults(handler=_run_launch)
+
+
+def _run_launch(args: argparse.Namespace) -> int:
+    from cbfswarm.launch import launch
+
+    scenario, config = build_scenario_and_config(args)
+    passthrough: list[str] = []
+    for flag, dest in _SCENARIO_FLAGS:
+        value = getattr(args, dest)
+        if value is not None:
+            passthrough += [flag, str(value)]
+    for flag, dest, _, _ in _SIM_OPTIONS:
+        value = getattr(args, dest)
+        if value is not None:
+            passthrough += [flag, str(value)]
+    return launch(args, scenario, config, passthrough)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -284,6 +521,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _sim_parser(sub)
+    _launch_parser(sub)
+    _agent_parser(sub)
+    _simulator_parser(sub)
+    _coordinator_parser(sub)
+    _goto_parser(sub)
     return parser
 
 

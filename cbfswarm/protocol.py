@@ -668,6 +668,11 @@ class WheelCommand(_MessageBase):
         v_mps: Forward speed, m/s.
         omega_radps: Yaw rate, rad/s (counter-clockwise positive).
         tick: Simulation tick this command answers in lockstep mode, else ``None``.
+        vx_mps: Planar velocity x (world frame), m/s, for simulated holonomic
+            (single-integrator) robots; ``None`` for wheeled robots.
+        vy_mps: Planar velocity y, m/s, or ``None``.
+        pose_stamp_s: ``Pose.stamp_s`` of the own pose the command was computed from, so
+            the receiver can measure pose-to-command latency; ``None`` if unknown.
     """
 
     TYPE_TAG: ClassVar[str] = "wheels"
@@ -679,6 +684,9 @@ class WheelCommand(_MessageBase):
         _Field("v_mps", "lin", _FINITE),
         _Field("omega_radps", "ang", _FINITE),
         _Field("tick", "k", _optional(_int)),
+        _Field("vx_mps", "vx", _optional(_FINITE)),
+        _Field("vy_mps", "vy", _optional(_FINITE)),
+        _Field("pose_stamp_s", "ps", _optional(_NON_NEGATIVE)),
     )
 
     robot: str
@@ -688,6 +696,9 @@ class WheelCommand(_MessageBase):
     v_mps: float
     omega_radps: float
     tick: int | None = None
+    vx_mps: float | None = None
+    vy_mps: float | None = None
+    pose_stamp_s: float | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -788,6 +799,7 @@ class AgentStatus(_MessageBase):
         min_barrier: Smallest barrier value h(x) over the constraints (< 0 means the
             safety set is violated), or ``None``.
         uptime_s: Seconds since the agent started (>= 0).
+        deadlock_events: Times the deadlock rule found this robot blocked (>= 0).
     """
 
     TYPE_TAG: ClassVar[str] = "status"
@@ -818,6 +830,7 @@ class AgentStatus(_MessageBase):
         _Field("min_neighbor_distance_m", "dmin", _optional(_NON_NEGATIVE)),
         _Field("min_barrier", "hmin", _optional(_FINITE)),
         _Field("uptime_s", "up", _NON_NEGATIVE),
+        _Field("deadlock_events", "dl", _int),
     )
 
     robot: str
@@ -846,6 +859,7 @@ class AgentStatus(_MessageBase):
     min_neighbor_distance_m: float | None = None
     min_barrier: float | None = None
     uptime_s: float = 0.0
+    deadlock_events: int = 0
 
 
 @dataclass(frozen=True, slots=True)

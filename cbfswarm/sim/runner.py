@@ -219,8 +219,12 @@ def simulate(
         controller = PController(config.gain_p_per_s, config.max_speed_mps)
     else:
         controller = PDController(config.gain_p_per_s, config.gain_d, config.max_speed_mps)
-    step_filter = _make_filter(config)
-    resolver = DeadlockResolver(count, dt) if config.deadlock == "right_hand" else None
+    step_filter = make_step_filter(config)
+    resolver = (
+        DeadlockResolver(count, dt, robot_ids=scenario.robot_ids)
+        if config.deadlock == "right_hand"
+        else None
+    )
     mapper_config = config.mapper_config()
 
     positions_log = [positions.copy()]
@@ -231,7 +235,7 @@ def simulate(
     modified_total = 0
     infeasible = 0
     failed = 0
-    reach_step: int | None = 0 if _reached(positions, goals, config) else None
+    reach_step: int | None = 0 if all_reached(positions, goals, config) else None
 
     for step in range(config.max_steps):
         if reach_step is not None and config.stop_when_reached:
@@ -263,7 +267,7 @@ def simulate(
         safe_log.append(safe)
         positions_log.append(positions.copy())
         headings_log.append(headings.copy())
-        if reach_step is None and _reached(positions, goals, config):
+        if reach_step is None and all_reached(positions, goals, config):
             reach_step = step + 1
         if progress is not None:
             progress(step + 1)
@@ -316,7 +320,7 @@ class _StepOutcome:
     active_rows: NDArray[np.int64]
 
 
-def _make_filter(config: SimConfig) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
+def make_step_filter(config: SimConfig) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
     if config.filter == "none":
         return lambda positions, desired: _StepOutcome(
             desired, 0.0, 0, 0, 0, np.zeros(len(desired), np.int64)
@@ -360,7 +364,8 @@ def _make_filter(config: SimConfig) -> Callable[[FloatArray, FloatArray], _StepO
     return local_step
 
 
-def _reached(positions: FloatArray, goals: FloatArray, config: SimConfig) -> bool:
+def all_reached(positions: FloatArray, goals: FloatArray, config: SimConfig) -> bool:
+    """Whether every robot is within the goal tolerance of its goal."""
     gaps = positions - goals
     return bool(np.all(np.einsum("nk,nk->n", gaps, gaps) <= config.goal_tolerance_m**2))
 
@@ -409,8 +414,8 @@ def _metrics(
         lone_reach_time_s=lone_time,
         reach_time_ratio=(reach_time / lone_time) if reach_time is not None and lone_time else None,
         agents_at_goal=int(np.count_nonzero(final_gap <= config.goal_tolerance_m)),
-        mean_deviation_mps=float(deviation.mean()) if deviation.size else 0.0,
-        max_deviation_mps=float(deviation.max()) if deviation.size else 0.0,
+        mean_deviation_mps=float(np.nanmean(deviation)) if np.isfinite(deviation).any() else 0.0,
+        max_deviation_mps=float(np.nanmax(deviation)) if np.isfinite(deviation).any() else 0.0,
         intervention_fraction=modified_total / max(1, steps * count),
         solve_time_median_s=float(np.median(times)),
         solve_time_p99_s=float(np.percentile(times, 99)),
@@ -426,3 +431,45 @@ def _metrics(
 def _choice(name: str, value: object, allowed: tuple[str, ...]) -> None:
     if value not in allowed:
         raise InvalidParameterError(name, value, f"must be one of {allowed}")
+
+
+def metrics_from_trajectory(
+    trajectory: Trajectory,
+    config: SimConfig,
+    solve_times_s: list[float],
+    infeasible_count: int = 0,
+    scenario: Scenario | None = None,
+) -> RunMetrics:
+    """Metrics of a run recorded elsewhere (the multi-process swarm's simulator).
+
+    Args:
+        trajectory: The recorded run; NaN desired or safe entries (a status that never
+            arrived) count as unchanged commands.
+        config: The run's settings.
+        solve_times_s: Every filter solve time reported by the agents (s).
+        infeasible_count: Infeasible solves the agents reported.
+        scenario: If given, the lone-robot baseline is simulated for the reach ratio.
+    """
+    reach_time = None
+    gaps = np.linalg.norm(trajectory.positions - trajectory.goals[None], axis=2)
+    reached = np.flatnonzero(np.all(gaps <= config.goal_tolerance_m, axis=1))
+    if len(reached):
+        reach_time = float(trajectory.times_s[reached[0]])
+    lone_time = None
+    if scenario is not None:
+        lone_time = simulate(
+            scenario, replace(config, filter="none"), lone_baseline=False
+        ).metrics.reach_time_s
+    deviation = np.linalg.norm(trajectory.safe - trajectory.desired, axis=2)
+    modified = int(np.count_nonzero(np.nan_to_num(deviation, nan=0.0) > 1e-9))
+    return _metrics(
+        trajectory,
+        config,
+        solve_times_s,
+        modified,
+        infeasible_count,
+        0,
+        reach_time,
+        lone_time,
+        config.filter_params(),
+    )

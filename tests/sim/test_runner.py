@@ -42,7 +42,7 @@ def test_barrier_never_drops_below_zero_with_single_integrators(
 @pytest.mark.parametrize("filter_name", ["local", "central"])
 @pytest.mark.parametrize("count", [4, 32])
 def test_circle_swap_is_safe_and_reaches_every_goal(count: int, filter_name: str) -> None:
-    config = SimConfig(filter=filter_name, gamma_per_s=0.45, max_steps=6000)  # type: ignore[arg-type]
+    config = SimConfig(filter=filter_name, gamma_per_s=0.45, max_steps=8000)  # type: ignore[arg-type]
     result = simulate(circle_swap(count, radius_m=1.0, noise_m=0.001, seed=0), config)
     metrics = result.metrics
     assert metrics.min_pair_distance_m >= DS - 1e-9

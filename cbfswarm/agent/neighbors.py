@@ -1,0 +1,137 @@
+"""Neighbour table: the latest pose of every other robot, with its age.
+
+Zenoh delivers poses on its own threads while the control loop reads the table, so
+every access takes a lock. A pose older than the one stored (by ``stamp_s``) is an
+out-of-order delivery and is dropped; the table counts such drops.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfswarm.protocol import Pose
+
+__all__ = ["NeighborPose", "NeighborTable", "NeighborView"]
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class NeighborPose:
+    """A robot's latest known pose.
+
+    Attributes:
+        robot: Robot id.
+        position_in_world: (2,) position (m).
+        heading_rad: Heading (rad).
+        stamp_s: When it was measured (the pose's own stamp, s).
+        received_s: When this process received it (``time.monotonic()``, s).
+        tick: Simulation tick in lockstep mode, else ``None``.
+    """
+
+    robot: str
+    position_in_world: FloatArray
+    heading_rad: float
+    stamp_s: float
+    received_s: float
+    tick: int | None
+
+    def age_s(self, now_s: float) -> float:
+        """Time since reception (s), on the same clock as ``received_s``."""
+        return max(0.0, now_s - self.received_s)
+
+
+@dataclass(frozen=True)
+class NeighborView:
+    """The neighbours a robot's QP uses, in a stable order (sorted by id).
+
+    Attributes:
+        robots: Their ids.
+        positions: (k, 2) positions (m).
+        ages_s: (k,) ages since reception (s).
+    """
+
+    robots: tuple[str, ...]
+    positions: FloatArray
+    ages_s: FloatArray
+
+
+class NeighborTable:
+    """Latest pose per robot, shared between Zenoh callbacks and the control loop."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._poses: dict[str, NeighborPose] = {}
+        self.out_of_order = 0
+        """Poses dropped because a newer one was already stored."""
+
+    def update(self, pose: Pose, received_s: float) -> bool:
+        """Store ``pose`` unless a newer pose of that robot is already known."""
+        entry = NeighborPose(
+            pose.robot,
+            np.array([pose.x_m, pose.y_m]),
+            pose.theta_rad,
+            pose.stamp_s,
+            received_s,
+            pose.tick,
+        )
+        with self._lock:
+            known = self._poses.get(pose.robot)
+            if known is not None and pose.stamp_s < known.stamp_s:
+                self.out_of_order += 1
+                return False
+            self._poses[pose.robot] = entry
+            return True
+
+    def get(self, robot: str) -> NeighborPose | None:
+        """The latest pose of ``robot``, or ``None`` if never heard of."""
+        with self._lock:
+            return self._poses.get(robot)
+
+    def remove(self, robot: str) -> None:
+        """Forget ``robot`` (only once it can no longer be there)."""
+        with self._lock:
+            self._poses.pop(robot, None)
+
+    def robots(self) -> tuple[str, ...]:
+        """Every robot with a known pose, sorted."""
+        with self._lock:
+            return tuple(sorted(self._poses))
+
+    def within(
+        self,
+        position_in_world: FloatArray,
+        radius_m: float,
+        now_s: float,
+        exclude: str | None = None,
+    ) -> NeighborView:
+        """Robots within ``radius_m`` of ``position_in_world``, sorted by id."""
+        with self._lock:
+            entries = sorted(
+                (p for r, p in self._poses.items() if r != exclude), key=lambda p: p.robot
+            )
+        if not entries:
+            return NeighborView((), np.zeros((0, 2)), np.zeros(0))
+        positions = np.array([p.position_in_world for p in entries])
+        gap = positions - position_in_world
+        near = (
+            np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2) <= radius_m
+            if math.isfinite(radius_m)
+            else np.ones(len(entries), bool)
+        )
+        chosen = [p for p, keep in zip(entries, near, strict=True) if keep]
+        return NeighborView(
+            tuple(p.robot for p in chosen),
+            positions[near],
+            np.array([p.age_s(now_s) for p in chosen]),
+        )
+
+    def older_than(self, now_s: float, age_s: float) -> tuple[str, ...]:
+        """Robots whose latest pose is older than ``age_s`` (s)."""
+        with self._lock:
+            return tuple(sorted(r for r, p in self._poses.items() if p.age_s(now_s) > age_s))

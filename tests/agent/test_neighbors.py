@@ -1,0 +1,76 @@
+"""The neighbour table: ages, sensing-radius selection, out-of-order and silent robots."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from cbfswarm.agent.neighbors import NeighborTable
+from cbfswarm.protocol import Pose
+
+
+def pose(robot: str, x: float, y: float, stamp: float) -> Pose:
+    return Pose(
+        robot=robot, stamp_s=stamp, frame="world", x_m=x, y_m=y, theta_rad=0.0, source="sim"
+    )
+
+
+def test_latest_pose_and_age() -> None:
+    table = NeighborTable()
+    assert table.update(pose("a", 0.0, 0.0, 1.0), received_s=10.0)
+    assert table.update(pose("a", 1.0, 0.0, 2.0), received_s=11.0)
+    entry = table.get("a")
+    assert entry is not None
+    np.testing.assert_array_equal(entry.position_in_world, [1.0, 0.0])
+    assert entry.age_s(11.5) == 0.5 and entry.age_s(10.0) == 0.0
+    assert table.get("b") is None
+
+
+def test_out_of_order_pose_is_dropped_and_counted() -> None:
+    table = NeighborTable()
+    table.update(pose("a", 1.0, 0.0, 2.0), received_s=1.0)
+    assert not table.update(pose("a", 0.0, 0.0, 1.0), received_s=2.0)
+    assert table.out_of_order == 1
+    np.testing.assert_array_equal(table.get("a").position_in_world, [1.0, 0.0])  # type: ignore[union-attr]
+
+
+def test_within_selects_by_radius_excludes_self_and_sorts() -> None:
+    table = NeighborTable()
+    for robot, x in [("c", 0.5), ("me", 0.0), ("a", 0.2), ("far", 3.0)]:
+        table.update(pose(robot, x, 0.0, 1.0), received_s=5.0)
+    view = table.within(np.array([0.0, 0.0]), 1.0, now_s=6.0, exclude="me")
+    assert view.robots == ("a", "c")
+    np.testing.assert_array_equal(view.positions, [[0.2, 0.0], [0.5, 0.0]])
+    np.testing.assert_array_equal(view.ages_s, [1.0, 1.0])
+    everyone = table.within(np.array([0.0, 0.0]), float("inf"), now_s=6.0, exclude="me")
+    assert everyone.robots == ("a", "c", "far")
+
+
+def test_a_robot_that_stops_publishing_ages_and_is_reported() -> None:
+    table = NeighborTable()
+    table.update(pose("quiet", 0.0, 0.0, 1.0), received_s=0.0)
+    table.update(pose("chatty", 1.0, 0.0, 1.0), received_s=0.0)
+    table.update(pose("chatty", 1.0, 0.0, 2.0), received_s=4.0)
+    assert table.older_than(now_s=5.0, age_s=2.0) == ("quiet",)
+    # It stays in the table (it may still be there) until removed explicitly.
+    assert "quiet" in table.robots()
+    table.remove("quiet")
+    assert table.robots() == ("chatty",)
+
+
+def test_concurrent_updates_are_safe() -> None:
+    table = NeighborTable()
+
+    def writer(name: str) -> None:
+        for k in range(2000):
+            table.update(pose(name, float(k), 0.0, float(k)), received_s=float(k))
+
+    threads = [threading.Thread(target=writer, args=(f"r{i}",)) for i in range(4)]
+    for thread in threads:
+        thread.start()
+    for _ in range(200):
+        table.within(np.zeros(2), 1e9, now_s=0.0)
+    for thread in threads:
+        thread.join()
+    assert all(table.get(f"r{i}").stamp_s == 1999.0 for i in range(4))  # type: ignore[union-attr]

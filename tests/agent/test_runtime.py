@@ -1,0 +1,161 @@
+"""The agent runtime over real Zenoh sessions (loopback), driven by a stand-in simulator."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from cbfswarm import protocol
+from cbfswarm.agent.pipeline import RobotController
+from cbfswarm.agent.runtime import Agent, AgentOptions
+from cbfswarm.sim.runner import SimConfig
+from tests.zenoh_helpers import Inbox, session_pair
+
+SWARM = "t"
+
+
+def pose(
+    robot: str, x: float, y: float, tick: int | None = None, stamp: float | None = None
+) -> protocol.Pose:
+    return protocol.Pose(
+        robot=robot,
+        stamp_s=time.time() if stamp is None else stamp,
+        frame="world",
+        x_m=x,
+        y_m=y,
+        theta_rad=0.0,
+        source="sim",
+        tick=tick,
+    )
+
+
+async def until(predicate, timeout_s: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time")
+        await asyncio.sleep(0.02)
+
+
+@pytest.mark.asyncio
+async def test_lockstep_agent_answers_ticks_with_the_pipeline_command() -> None:
+    config = SimConfig(filter="local", gamma_per_s=1.0)
+    with session_pair() as (agent_session, sim, _):
+        wheels = Inbox(protocol.WheelCommand.decode)
+        acks = Inbox(protocol.GoalAck.decode)
+        statuses = Inbox(protocol.AgentStatus.decode)
+        subs = [
+            sim.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
+            sim.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
+            sim.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
+        ]
+        agent = Agent(AgentOptions("r0", SWARM, clock="lockstep"), config, agent_session)
+        stop = asyncio.Event()
+        task = asyncio.create_task(agent.run(stop))
+        try:
+            goal = protocol.Goal(
+                robot="r0", x_m=1.0, y_m=0.0, heading_rad=None, stamp_s=1.0, issuer="test"
+            )
+            await until(lambda: _put_until_acked(sim, goal, acks))
+            assert acks.items[-1].accepted
+            # Idle heartbeat carries the goal (the simulator waits for it before tick 0).
+            await asyncio.to_thread(statuses.wait_for, lambda s: s.goal_x_m == 1.0)
+            poses = (pose("r0", 0.0, 0.0, tick=0), pose("r1", 0.4, 0.05, tick=0))
+            sim.put(
+                protocol.sim_tick_key(SWARM),
+                protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses).encode(),
+            )
+            command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 0)
+            expected = RobotController(config).step(
+                np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([[0.4, 0.05]])
+            )
+            assert command.vx_mps == expected.safe[0] and command.vy_mps == expected.safe[1]
+            status = await asyncio.to_thread(
+                statuses.wait_for, lambda s: s.tick == 0 and s.filter_status == "optimal"
+            )
+            assert status.safe_vx_mps == expected.safe[0]
+            assert status.x_m == 0.0 and status.neighbors_seen == 1
+        finally:
+            stop.set()
+            report = await asyncio.wait_for(task, 5.0)
+        # Shutdown brakes: the last command is all zeros.
+        last = await asyncio.to_thread(
+            wheels.wait_for, lambda c: c.tick is None and c.vx_mps == 0.0
+        )
+        assert last.left == 0.0 and last.right == 0.0 and last.v_mps == 0.0
+        assert report.steps == 1 and report.goals_accepted >= 1
+        for sub in subs:
+            sub.undeclare()
+
+
+def _put_until_acked(session, goal, acks: Inbox) -> bool:
+    if acks.items:
+        return True
+    session.put(protocol.goal_key(SWARM, goal.robot), goal.encode())
+    time.sleep(0.1)
+    return bool(acks.items)
+
+
+@pytest.mark.asyncio
+async def test_bad_goal_is_rejected_and_garbage_is_counted() -> None:
+    with session_pair() as (agent_session, tool, _):
+        acks = Inbox(protocol.GoalAck.decode)
+        sub = tool.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks)
+        agent = Agent(
+            AgentOptions("r0", SWARM, clock="realtime", arena_half_size_m=5.0),
+            SimConfig(),
+            agent_session,
+        )
+        stop = asyncio.Event()
+        task = asyncio.create_task(agent.run(stop))
+        try:
+            far = protocol.Goal(
+                robot="r0", x_m=50.0, y_m=0.0, heading_rad=None, stamp_s=2.0, issuer="test"
+            )
+            await until(lambda: _put_until_acked(tool, far, acks))
+            assert not acks.items[-1].accepted and "outside the arena" in acks.items[-1].reason
+            tool.put(protocol.pose_key(SWARM, "r1"), b"\x00garbage")
+            tool.put(
+                protocol.pose_key(SWARM, "r2"), pose("r9", 0.0, 0.0).encode()
+            )  # key/payload mismatch
+            await until(lambda: agent.report.decode_errors >= 2)
+            assert agent.neighbors.robots() == ()
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+            sub.undeclare()
+
+
+@pytest.mark.asyncio
+async def test_realtime_agent_drives_from_latest_pose() -> None:
+    config = SimConfig(gamma_per_s=1.0, dt_s=0.05)
+    with session_pair() as (agent_session, sim, _):
+        wheels = Inbox(protocol.WheelCommand.decode)
+        acks = Inbox(protocol.GoalAck.decode)
+        subs = [
+            sim.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
+            sim.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
+        ]
+        agent = Agent(AgentOptions("r0", SWARM, clock="realtime"), config, agent_session)
+        stop = asyncio.Event()
+        task = asyncio.create_task(agent.run(stop))
+        try:
+            goal = protocol.Goal(
+                robot="r0", x_m=0.0, y_m=1.0, heading_rad=None, stamp_s=3.0, issuer="test"
+            )
+            await until(lambda: _put_until_acked(sim, goal, acks))
+            stamp = time.time()
+            sim.put(
+                protocol.pose_key(SWARM, "r0"), pose("r0", 0.0, 0.0, tick=7, stamp=stamp).encode()
+            )
+            command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 7)
+            assert command.pose_stamp_s == stamp
+            assert command.vy_mps == pytest.approx(0.2) and command.vx_mps == 0.0
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+            for sub in subs:
+                sub.undeclare()

@@ -1,0 +1,508 @@
+"""The simulator process over real Zenoh sessions on loopback, with fake agents."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from cbfswarm.agent.controller import PController
+from cbfswarm.agent.deadlock import DeadlockResolver
+from cbfswarm.agent.mapper import algorithm1_batch
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.protocol import (
+    AgentStatus,
+    Pose,
+    SimTick,
+    WheelCommand,
+    alive_key,
+    pose_key,
+    sim_tick_key,
+    status_key,
+    wheels_key,
+)
+from cbfswarm.sim.process import (
+    SimulatorOptions,
+    SimulatorProcess,
+    SimulatorReport,
+    add_arguments,
+    run_from_args,
+)
+from cbfswarm.sim.runner import SimConfig, make_step_filter, simulate
+from cbfswarm.sim.scenarios import Scenario, circle_swap
+from cbfswarm.sim.trajectory import Trajectory
+from cbfswarm.sim.world import integrate_single_integrator
+from cbfswarm.transport import free_tcp_port, open_session
+
+SWARM = "test"
+RUN_TIMEOUT_S = 15.0
+BLOCK = zenoh.CongestionControl.BLOCK
+
+# A reply to one SimTick (or pose): robot -> (command, status), robots left out stay quiet.
+Responder = Callable[[SimTick], dict[str, tuple[WheelCommand, AgentStatus]]]
+
+
+@pytest.fixture
+def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """(simulator session listening on a free port, agents' session connected to it)."""
+    port = free_tcp_port()
+    sim = open_session(listen=[f"tcp/127.0.0.1:{port}"])
+    try:
+        agents = open_session(connect=[f"tcp/127.0.0.1:{port}"])
+        try:
+            yield sim, agents
+        finally:
+            agents.close()
+    finally:
+        sim.close()
+
+
+def line_scenario(count: int, far: bool = True) -> Scenario:
+    starts = np.array([[0.5 * i, 0.1 * i] for i in range(count)], dtype=np.float64)
+    goals = starts + (100.0 if far else 0.0)
+    return Scenario("line", starts, np.zeros(count), goals, tuple(f"r{i}" for i in range(count)))
+
+
+def command(
+    robot: str, tick: int | None, vx: float, vy: float, pose_stamp_s: float
+) -> WheelCommand:
+    return WheelCommand(robot, time.time(), 0.0, 0.0, 0.0, 0.0, tick, vx, vy, pose_stamp_s)
+
+
+def status(
+    robot: str, tick: int, goal: tuple[float, float], desired: Any = (0.0, 0.0), safe: Any = None
+) -> AgentStatus:
+    safe = desired if safe is None else safe
+    return AgentStatus(
+        robot=robot,
+        stamp_s=time.time(),
+        tick=tick,
+        filter_status="ok",
+        desired_vx_mps=float(desired[0]),
+        desired_vy_mps=float(desired[1]),
+        safe_vx_mps=float(safe[0]),
+        safe_vy_mps=float(safe[1]),
+        goal_x_m=float(goal[0]),
+        goal_y_m=float(goal[1]),
+    )
+
+
+class FakeAgents:
+    """Agents of several robots in one session, driven by Zenoh callbacks.
+
+    Lockstep: answer each SimTick with ``respond``; realtime: answer each pose. Before the
+    run, each startup pose is answered with a status carrying the robot's goal.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        scenario: Scenario,
+        respond: Responder,
+        *,
+        realtime: bool = False,
+    ) -> None:
+        self.session = session
+        self.goals = {r: tuple(scenario.goals[i]) for i, r in enumerate(scenario.robot_ids)}
+        self.respond = respond
+        self.started = threading.Event()
+        self.tokens: dict[str, Any] = {}
+        self.errors: list[BaseException] = []
+        self.subscribers = [
+            session.declare_subscriber(pose_key(SWARM, "*"), self._on_pose),
+            session.declare_subscriber(sim_tick_key(SWARM), self._on_tick),
+        ]
+        self.realtime = realtime
+        for robot in scenario.robot_ids:
+            self.tokens[robot] = session.liveliness().declare_token(alive_key(SWARM, robot))
+
+    def drop(self, robot: str) -> None:
+        """The agent of ``robot`` goes away (its liveliness token disappears)."""
+        token = self.tokens.pop(robot, None)
+        if token is not None:
+            token.undeclare()
+
+    def close(self) -> None:
+        for subscriber in self.subscribers:
+            subscriber.undeclare()
+        for robot in list(self.tokens):
+            self.drop(robot)
+
+    def _send(self, replies: dict[str, tuple[WheelCommand, AgentStatus]]) -> None:
+        for robot, (wheels, agent_status) in replies.items():
+            self.session.put(wheels_key(SWARM, robot), wheels.encode(), congestion_control=BLOCK)
+            self.session.put(
+                status_key(SWARM, robot), agent_status.encode(), congestion_control=BLOCK
+            )
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        try:
+            pose = Pose.decode(sample.payload.to_bytes())
+            if pose.tick is None and not self.started.is_set():
+                if pose.robot in self.tokens:
+                    goal = self.goals[pose.robot]
+                    self.session.put(
+                        status_key(SWARM, pose.robot), status(pose.robot, 0, goal).encode()
+                    )
+            elif self.realtime and pose.tick is not None:
+                self._send(self.respond(SimTick(pose.tick, 0.0, pose.stamp_s, (pose,))))
+        except BaseException as error:  # surfaced by the test, not swallowed by Zenoh
+            self.errors.append(error)
+
+    def _on_tick(self, sample: zenoh.Sample) -> None:
+        try:
+            self.started.set()
+            if not self.realtime:
+                self._send(self.respond(SimTick.decode(sample.payload.to_bytes())))
+        except BaseException as error:
+            self.errors.append(error)
+
+
+def constant(
+    scenario: Scenario, velocities: dict[str, tuple[float, float]], quiet_from: dict[str, int]
+) -> Responder:
+    """Each robot answers with a fixed (vx, vy) until tick ``quiet_from[robot]``."""
+
+    def respond(tick: SimTick) -> dict[str, tuple[WheelCommand, AgentStatus]]:
+        replies = {}
+        for pose in tick.poses:
+            robot = pose.robot
+            if robot not in velocities or tick.tick >= quiet_from.get(robot, 1 << 62):
+                continue
+            vx, vy = velocities[robot]
+            i = scenario.robot_ids.index(robot)
+            replies[robot] = (
+                command(robot, tick.tick, vx, vy, pose.stamp_s),
+                status(robot, tick.tick, tuple(scenario.goals[i]), (vx, vy)),
+            )
+        return replies
+
+    return respond
+
+
+def run_in_thread(
+    process: SimulatorProcess, stop: threading.Event | None = None
+) -> tuple[SimulatorReport, float]:
+    """Run the simulator in a thread; (report, seconds it took). Fails if it hangs."""
+    stop = stop or threading.Event()
+    result: dict[str, Any] = {}
+
+    def target() -> None:
+        try:
+            result["report"] = process.run(stop)
+        except BaseException as error:
+            result["error"] = error
+
+    began = time.monotonic()
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(RUN_TIMEOUT_S)
+    if thread.is_alive():
+        stop.set()
+        thread.join(5.0)
+        pytest.fail("the simulator did not finish")
+    if "error" in result:
+        raise result["error"]
+    return result["report"], time.monotonic() - began
+
+
+def options(tmp_path: Path | None, **overrides: Any) -> SimulatorOptions:
+    values: dict[str, Any] = {"swarm": SWARM, "start_timeout_s": 10.0, "out_dir": tmp_path}
+    values.update(overrides)
+    return SimulatorOptions(**values)
+
+
+# --------------------------------------------------------------------------------------
+
+
+def test_lockstep_applies_the_commands_exactly_and_writes_outputs(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    sim_session, agent_session = sessions
+    scenario = line_scenario(2)
+    velocity = {"r0": (0.1, -0.05), "r1": (-0.2, 0.15)}
+    config = SimConfig(dt_s=0.05, max_steps=20)
+    agents = FakeAgents(agent_session, scenario, constant(scenario, velocity, {}))
+    garbage_sent = threading.Event()
+
+    def on_tick(sample: zenoh.Sample) -> None:
+        if not garbage_sent.is_set():
+            garbage_sent.set()
+            agent_session.put(wheels_key(SWARM, "r0"), b"\xc1garbage")
+            wrong = command("r1", 0, 9.0, 9.0, 0.0)  # payload robot does not match the key
+            agent_session.put(wheels_key(SWARM, "r0"), wrong.encode())
+
+    saboteur = agent_session.declare_subscriber(sim_tick_key(SWARM), on_tick)
+    try:
+        report, _ = run_in_thread(
+            SimulatorProcess(scenario, config, options(tmp_path), sim_session)
+        )
+    finally:
+        saboteur.undeclare()
+        agents.close()
+    assert not agents.errors
+    assert report.started and report.end_reason == "max_steps"
+    assert report.ticks == 20
+    assert report.timeouts == 0
+    assert report.decode_errors == 2
+    assert not report.reached_all and report.reach_time_s is None
+    assert report.tick_rate_hz > 0
+    assert report.latency_median_s is not None and report.latency_median_s > 0
+
+    trajectory = Trajectory.load(tmp_path / "trajectory.npz")
+    v = np.array([velocity["r0"], velocity["r1"]])
+    expected = [scenario.start_positions.astype(np.float64)]
+    for _ in range(20):
+        expected.append(integrate_single_integrator(expected[-1], v, config.dt_s))
+    np.testing.assert_array_equal(trajectory.positions, np.array(expected))  # bitwise
+    k = np.arange(21)[:, None, None]
+    np.testing.assert_allclose(
+        trajectory.positions, scenario.start_positions + k * config.dt_s * v, atol=1e-12
+    )
+    np.testing.assert_array_equal(trajectory.times_s, config.dt_s * np.arange(21))
+    np.testing.assert_array_equal(trajectory.desired, np.broadcast_to(v, (20, 2, 2)))
+    np.testing.assert_array_equal(trajectory.safe, np.broadcast_to(v, (20, 2, 2)))
+    np.testing.assert_array_equal(trajectory.headings_rad, np.zeros((21, 2)))
+    assert trajectory.robot_ids == ("r0", "r1")
+    assert trajectory.config["clock"] == "lockstep"
+    assert trajectory.config["swarm"] == SWARM
+    assert trajectory.config["scenario"] == "line"
+    assert trajectory.config["dt_s"] == config.dt_s
+    saved = json.loads((tmp_path / "sim_report.json").read_text())
+    assert saved == report.to_dict()
+
+
+class Mirror:
+    """Agents that compute exactly what ``simulate()`` computes, from the SimTick poses."""
+
+    def __init__(self, scenario: Scenario, config: SimConfig) -> None:
+        self.scenario = scenario
+        self.config = config
+        self.controller = PController(config.gain_p_per_s, config.max_speed_mps)
+        self.filter = make_step_filter(config)
+        self.resolver = DeadlockResolver(scenario.count, config.dt_s)
+        self.goals = scenario.goals.astype(np.float64)
+
+    def __call__(self, tick: SimTick) -> dict[str, tuple[WheelCommand, AgentStatus]]:
+        positions = np.array([[p.x_m, p.y_m] for p in tick.poses])
+        headings = np.array([p.theta_rad for p in tick.poses])
+        desired = self.controller.command_batch(positions, self.goals)
+        desired, _ = self.resolver.adjust(positions, self.goals, desired)
+        outcome = self.filter(positions, desired)
+        self.resolver.observe(outcome.active_rows)
+        safe = outcome.velocities
+        v, omega = algorithm1_batch(safe, headings, self.config.mapper_config())
+        omega = np.clip(omega, -self.config.omega_max_radps, self.config.omega_max_radps)
+        replies = {}
+        for i, pose in enumerate(tick.poses):
+            wheels = WheelCommand(
+                pose.robot,
+                time.time(),
+                0.0,
+                0.0,
+                float(v[i]),
+                float(omega[i]),
+                tick.tick,
+                float(safe[i, 0]),
+                float(safe[i, 1]),
+                tick.stamp_s,
+            )
+            goal = (self.goals[i, 0], self.goals[i, 1])
+            replies[pose.robot] = (wheels, status(pose.robot, tick.tick, goal, desired[i], safe[i]))
+        return replies
+
+
+@pytest.mark.parametrize("dynamics", ["single", "unicycle"])
+def test_lockstep_reproduces_the_in_process_run_bitwise(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path, dynamics: str
+) -> None:
+    sim_session, agent_session = sessions
+    scenario = circle_swap(4, radius_m=0.35, seed=1)
+    config = SimConfig(filter="local", dynamics=dynamics, dt_s=0.1, max_steps=150)  # type: ignore[arg-type]
+    expected = simulate(scenario, config, lone_baseline=False)
+    agents = FakeAgents(agent_session, scenario, Mirror(scenario, config))
+    try:
+        report, _ = run_in_thread(
+            SimulatorProcess(scenario, config, options(tmp_path), sim_session)
+        )
+    finally:
+        agents.close()
+    assert not agents.errors
+    trajectory = Trajectory.load(tmp_path / "trajectory.npz")
+    assert expected.metrics.reached_all
+    assert report.ticks == expected.trajectory.steps
+    assert report.end_reason == "reached"
+    assert report.reached_all
+    assert report.reach_time_s == expected.metrics.reach_time_s
+    assert report.timeouts == 0
+    np.testing.assert_array_equal(trajectory.positions, expected.trajectory.positions)
+    np.testing.assert_array_equal(trajectory.headings_rad, expected.trajectory.headings_rad)
+    np.testing.assert_array_equal(trajectory.desired, expected.trajectory.desired)
+    np.testing.assert_array_equal(trajectory.safe, expected.trajectory.safe)
+
+
+def test_a_silent_agent_is_counted_as_timeouts_and_brakes(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    sim_session, agent_session = sessions
+    scenario = line_scenario(2)
+    velocity = {"r0": (0.1, 0.0), "r1": (0.0, 0.1)}
+    config = SimConfig(dt_s=0.05, max_steps=8)
+    agents = FakeAgents(agent_session, scenario, constant(scenario, velocity, {"r1": 3}))
+    try:
+        opts = options(tmp_path, tick_timeout_s=0.2)
+        report, took = run_in_thread(SimulatorProcess(scenario, config, opts, sim_session))
+    finally:
+        agents.close()
+    assert report.ticks == 8
+    assert report.timeouts == 5  # r1 answered ticks 0, 1, 2
+    assert took < 8.0
+    trajectory = Trajectory.load(tmp_path / "trajectory.npz")
+    r1 = trajectory.positions[:, 1]
+    np.testing.assert_allclose(r1[3], scenario.start_positions[1] + 3 * 0.05 * np.array([0, 0.1]))
+    np.testing.assert_array_equal(r1[3:], np.broadcast_to(r1[3], (6, 2)))  # braked
+    assert np.isnan(trajectory.desired[3:, 1]).all()  # no status for unanswered ticks
+    assert not np.isnan(trajectory.desired[:, 0]).any()
+    np.testing.assert_allclose(trajectory.positions[-1, 0], scenario.start_positions[0] + [0.04, 0])
+
+
+def test_an_agent_whose_token_disappears_is_no_longer_waited_for(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    sim_session, agent_session = sessions
+    scenario = line_scenario(2)
+    velocity = {"r0": (0.1, 0.0), "r1": (0.0, 0.1)}
+    answer = constant(scenario, velocity, {"r1": 3})
+    agents: FakeAgents
+
+    def respond(tick: SimTick) -> dict[str, tuple[WheelCommand, AgentStatus]]:
+        if tick.tick == 3:
+            agents.drop("r1")
+        return answer(tick)
+
+    agents = FakeAgents(agent_session, scenario, respond)
+    config = SimConfig(dt_s=0.05, max_steps=10)
+    try:
+        opts = options(tmp_path, tick_timeout_s=30.0)
+        report, took = run_in_thread(SimulatorProcess(scenario, config, opts, sim_session))
+    finally:
+        agents.close()
+    assert not agents.errors
+    assert report.ticks == 10
+    assert report.timeouts == 7  # r1's ticks 3..9, not waited for
+    assert took < 8.0
+
+
+def test_every_agent_leaving_ends_the_run(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    sim_session, agent_session = sessions
+    scenario = line_scenario(1)
+    answer = constant(scenario, {"r0": (0.1, 0.0)}, {"r0": 2})
+    agents: FakeAgents
+
+    def respond(tick: SimTick) -> dict[str, tuple[WheelCommand, AgentStatus]]:
+        if tick.tick == 2:
+            agents.drop("r0")
+        return answer(tick)
+
+    agents = FakeAgents(agent_session, scenario, respond)
+    try:
+        opts = options(tmp_path, tick_timeout_s=30.0)
+        report, took = run_in_thread(SimulatorProcess(scenario, SimConfig(), opts, sim_session))
+    finally:
+        agents.close()
+    assert report.end_reason == "agents_lost"
+    assert 2 <= report.ticks <= 3  # tick 2 may start before the token's removal arrives
+    assert took < 8.0
+
+
+def test_realtime_run_keeps_the_rate_and_measures_latency(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    sim_session, agent_session = sessions
+    scenario = line_scenario(2)
+    velocity = {"r0": (0.1, 0.0), "r1": (0.0, -0.1)}
+    agents = FakeAgents(agent_session, scenario, constant(scenario, velocity, {}), realtime=True)
+    config = SimConfig(dt_s=0.05, max_steps=20)
+    try:
+        opts = options(tmp_path, clock="realtime")
+        report, _ = run_in_thread(SimulatorProcess(scenario, config, opts, sim_session))
+    finally:
+        agents.close()
+    assert not agents.errors
+    assert report.ticks == 20
+    assert report.end_reason == "max_steps"
+    assert report.tick_rate_hz == pytest.approx(20.0, rel=0.1)
+    assert report.latency_median_s is not None and report.latency_median_s > 0
+    assert report.latency_p99_s is not None and report.latency_p99_s >= report.latency_median_s
+    assert report.latency_median_s < 0.05
+    assert report.missed_ticks <= 4  # a loaded CI machine may miss one now and then
+    assert report.overruns <= 2
+    assert report.timeouts == 0
+    trajectory = Trajectory.load(tmp_path / "trajectory.npz")
+    assert trajectory.config["clock"] == "realtime"
+    steps = np.diff(trajectory.positions, axis=0)
+    v = np.array([velocity["r0"], velocity["r1"]]) * config.dt_s
+    # Each step applied either the agent's command or a brake.
+    moved = np.isclose(steps, v, atol=1e-12).all(axis=2)
+    still = np.isclose(steps, 0.0, atol=1e-15).all(axis=2)
+    assert (moved | still).all()
+    assert moved.sum() >= 2 * 20 - report.missed_ticks
+
+
+def test_start_timeout_returns_1_from_the_cli(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path
+) -> None:
+    sim_session, _ = sessions
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--swarm", SWARM, "--start-timeout", "0.3"])
+    assert args.clock == "lockstep" and args.tick_timeout == 2.0
+    args.out = tmp_path / "out"
+    began = time.monotonic()
+    code = run_from_args(args, line_scenario(2), SimConfig(), sim_session)
+    assert code == 1
+    assert time.monotonic() - began < 3.0
+    saved = json.loads((args.out / "sim_report.json").read_text())
+    assert saved["started"] is False and saved["end_reason"] == "start_timeout"
+    assert not (args.out / "trajectory.npz").exists()
+
+
+def test_stop_event_ends_the_wait_for_agents(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    sim_session, _ = sessions
+    stop = threading.Event()
+    timer = threading.Timer(0.2, stop.set)
+    timer.start()
+    try:
+        process = SimulatorProcess(line_scenario(1), SimConfig(), options(None), sim_session)
+        report, took = run_in_thread(process, stop)
+    finally:
+        timer.cancel()
+    assert report.end_reason == "stopped" and not report.started and report.ticks == 0
+    assert took < 2.0
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"swarm": "a/b"},
+        {"clock": "fast"},
+        {"tick_timeout_s": 0.0},
+        {"start_timeout_s": float("nan")},
+        {"tick_timeout_s": True},
+    ],
+)
+def test_options_are_validated(overrides: dict[str, Any]) -> None:
+    with pytest.raises(InvalidParameterError):
+        SimulatorOptions(**{"swarm": SWARM, **overrides})

@@ -1,0 +1,198 @@
+"""The multi-process swarm: real agent, simulator and coordinator processes on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbfswarm.sim.runner import SimConfig, simulate
+from cbfswarm.sim.scenarios import circle_swap
+from cbfswarm.sim.trajectory import Trajectory
+
+DS = 0.17
+
+
+def launch(out: Path, *flags: str, timeout_s: float = 300) -> subprocess.CompletedProcess[str]:
+    argv = [
+        sys.executable,
+        "-m",
+        "cbfswarm.cli",
+        "launch",
+        "--out",
+        str(out),
+        "--quiet",
+        "--no-gif",
+        *flags,
+    ]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s)
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie is not running either (it only waits for its parent to reap it).
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
+            return stat.read().split()[2] != "Z"
+    except OSError:
+        return False
+
+
+def assert_all_stopped(out: Path) -> None:
+    pids = json.loads((out / "processes.json").read_text())
+    still = {name: pid for name, pid in pids.items() if alive(pid)}
+    assert not still, f"processes outlived the launcher: {still}"
+
+
+def test_lockstep_swarm_equals_the_in_process_run(tmp_path: Path) -> None:
+    out = tmp_path / "lockstep"
+    done = launch(
+        out,
+        "--agents",
+        "4",
+        "--scenario",
+        "circle",
+        "--clock",
+        "lockstep",
+        "--seed",
+        "0",
+        "--gamma",
+        "1.0",
+        "--no-plots",
+    )
+    assert done.returncode == 0, done.stderr
+    assert_all_stopped(out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["collision_steps"] == 0 and metrics["reached_all"]
+    assert metrics["min_pair_distance_m"] >= DS - 1e-9
+    assert metrics["simulator"]["timeouts"] == 0
+    multi = Trajectory.load(out / "trajectory.npz")
+    single = simulate(
+        circle_swap(4, noise_m=0.001, seed=0),
+        SimConfig(filter="local", gamma_per_s=1.0),
+        lone_baseline=False,
+    ).trajectory
+    assert multi.positions.shape == single.positions.shape
+    np.testing.assert_allclose(multi.positions, single.positions, atol=1e-9, rtol=0)
+
+
+def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:
+    out = tmp_path / "realtime"
+    done = launch(
+        out,
+        "--agents",
+        "8",
+        "--scenario",
+        "circle",
+        "--clock",
+        "realtime",
+        "--gamma",
+        "1.0",
+        "--max-steps",
+        "2400",
+    )
+    assert done.returncode == 0, done.stderr
+    assert_all_stopped(out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    # Realtime: commands come from poses up to a tick old, so the discrete-time proof
+    # does not hold exactly; the violation stays at rounding level with the margin here.
+    assert metrics["min_pair_distance_m"] >= DS - 1e-3
+    assert metrics["reached_all"]
+    assert metrics["reach_time_s"] <= 3.0 * metrics["lone_reach_time_s"] + 30.0
+    for name in ("trajectories.png", "min_distance.png", "trajectory.npz"):
+        assert (out / name).stat().st_size > 0
+    assert metrics["simulator"]["latency_p99_s"] is not None
+
+
+def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:
+    out = tmp_path / "crash"
+    argv = [
+        sys.executable,
+        "-m",
+        "cbfswarm.cli",
+        "launch",
+        "--out",
+        str(out),
+        "--quiet",
+        "--no-plots",
+        "--agents",
+        "3",
+        "--clock",
+        "realtime",
+        "--max-steps",
+        "100000",
+    ]
+    launcher = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        processes = out / "processes.json"
+        deadline = time.monotonic() + 60
+        while not processes.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(3.0)  # let the swarm start moving
+        victim = json.loads(processes.read_text())["agent-r1"]
+        os.kill(victim, signal.SIGKILL)
+        _, stderr = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 1
+    assert "agent-r1" in stderr and "every process stopped" in stderr
+    assert_all_stopped(out)
+
+
+def test_ctrl_c_on_the_launcher_stops_everything(tmp_path: Path) -> None:
+    out = tmp_path / "interrupt"
+    argv = [
+        sys.executable,
+        "-m",
+        "cbfswarm.cli",
+        "launch",
+        "--out",
+        str(out),
+        "--quiet",
+        "--no-plots",
+        "--agents",
+        "2",
+        "--clock",
+        "realtime",
+        "--max-steps",
+        "100000",
+    ]
+    launcher = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not (out / "processes.json").exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(2.0)
+        launcher.send_signal(signal.SIGINT)
+        _, stderr = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait()
+    assert launcher.returncode == 130
+    assert "interrupted" in stderr
+    assert_all_stopped(out)
+
+
+@pytest.mark.parametrize("flag", ["--clock"])
+def test_launch_help_explains(flag: str) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "cbfswarm.cli", "launch", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+    )
+    assert flag in done.stdout and "lockstep" in done.stdout
