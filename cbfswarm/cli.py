@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
@@ -384,18 +384,21 @@ def _simulator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     parser.set_defaults(handler=_run_simulator)
 
 
-def _run_simulator(args: argparse.Namespace) -> int:
-    import signal
+def _in_session(args: argparse.Namespace, run: Callable[[Any], int]) -> int:
+    """Run ``run(session)`` with a Zenoh session from the flags, closed afterwards
+    (an open session keeps the process alive)."""
+    session = _session(args)
+    try:
+        return int(run(session))
+    finally:
+        session.close()
 
+
+def _run_simulator(args: argparse.Namespace) -> int:
     from cbfswarm.sim import process
 
     scenario, config = build_scenario_and_config(args)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
-    session = _session(args)
-    try:
-        return int(process.run_from_args(args, scenario, config, session))
-    finally:
-        session.close()
+    return _in_session(args, lambda session: process.run_from_args(args, scenario, config, session))
 
 
 def _coordinator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -411,7 +414,6 @@ def _coordinator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]
     _add_scenario_options(parser)
     _add_sim_options(parser)
     _add_zenoh_options(parser)
-    parser.add_argument("--clock", default=None, help=argparse.SUPPRESS)
     parser.set_defaults(handler=_run_coordinator)
 
 
@@ -421,12 +423,9 @@ def _run_coordinator(args: argparse.Namespace) -> int:
     from cbfswarm.coordinator import process
 
     scenario, _ = build_scenario_and_config(args)
+    # SIGTERM (the launcher's stop) unwinds like Ctrl-C, so subscribers get closed.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    session = _session(args)
-    try:
-        return int(process.run_coordinator(args, scenario, session))
-    finally:
-        session.close()
+    return _in_session(args, lambda session: process.run_coordinator(args, scenario, session))
 
 
 def _goto_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -445,11 +444,7 @@ def _goto_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> No
 def _run_goto(args: argparse.Namespace) -> int:
     from cbfswarm.coordinator import process
 
-    session = _session(args)
-    try:
-        return int(process.run_goto(args, session))
-    finally:
-        session.close()
+    return _in_session(args, lambda session: process.run_goto(args, session))
 
 
 _SCENARIO_FLAGS = [
