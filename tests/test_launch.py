@@ -8,6 +8,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -114,8 +116,10 @@ def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:
     assert metrics["simulator"]["latency_p99_s"] is not None
 
 
-def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:
-    out = tmp_path / "crash"
+@contextmanager
+def running_swarm(out: Path, agents: int) -> Iterator[tuple[subprocess.Popen[str], dict[str, int]]]:
+    """A realtime launcher in the background, once all its children are up; the
+    launcher is killed afterwards if the test left it running."""
     argv = [
         sys.executable,
         "-m",
@@ -126,7 +130,7 @@ def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:
         "--quiet",
         "--no-plots",
         "--agents",
-        "3",
+        str(agents),
         "--clock",
         "realtime",
         "--max-steps",
@@ -138,14 +142,19 @@ def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:
         deadline = time.monotonic() + 60
         while not processes.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
-        time.sleep(3.0)  # let the swarm start moving
-        victim = json.loads(processes.read_text())["agent-r1"]
-        os.kill(victim, signal.SIGKILL)
-        _, stderr = launcher.communicate(timeout=60)
+        time.sleep(2.0)  # let the swarm start moving
+        yield launcher, json.loads(processes.read_text())
     finally:
         if launcher.poll() is None:
             launcher.kill()
             launcher.wait()
+
+
+def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:
+    out = tmp_path / "crash"
+    with running_swarm(out, agents=3) as (launcher, pids):
+        os.kill(pids["agent-r1"], signal.SIGKILL)
+        _, stderr = launcher.communicate(timeout=60)
     assert launcher.returncode == 1
     assert "agent-r1" in stderr and "every process stopped" in stderr
     assert_all_stopped(out)
@@ -153,34 +162,9 @@ def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:
 
 def test_ctrl_c_on_the_launcher_stops_everything(tmp_path: Path) -> None:
     out = tmp_path / "interrupt"
-    argv = [
-        sys.executable,
-        "-m",
-        "cbfswarm.cli",
-        "launch",
-        "--out",
-        str(out),
-        "--quiet",
-        "--no-plots",
-        "--agents",
-        "2",
-        "--clock",
-        "realtime",
-        "--max-steps",
-        "100000",
-    ]
-    launcher = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        deadline = time.monotonic() + 60
-        while not (out / "processes.json").exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        time.sleep(2.0)
+    with running_swarm(out, agents=2) as (launcher, _):
         launcher.send_signal(signal.SIGINT)
         _, stderr = launcher.communicate(timeout=60)
-    finally:
-        if launcher.poll() is None:
-            launcher.kill()
-            launcher.wait()
     assert launcher.returncode == 130
     assert "interrupted" in stderr
     assert_all_stopped(out)
