@@ -198,6 +198,7 @@ def simulate(
     config: SimConfig,
     progress: Callable[[int], None] | None = None,
     lone_baseline: bool = True,
+    observer: Callable[[int, FloatArray, FloatArray, FloatArray], None] | None = None,
 ) -> SimResult:
     """Run a scenario in-process and return its trajectory and metrics.
 
@@ -205,6 +206,9 @@ def simulate(
         scenario: Starts and goals.
         config: Filter, dynamics and parameters.
         progress: Called after each step with the step count (for a progress bar).
+        observer: Called every step, before integration, as ``observer(step, positions,
+            desired, safe)`` (arrays of shape (N, 2); for analyses such as comparing the
+            local solution with the central optimum in the same state).
         lone_baseline: Also run every robot alone (filter ``none``) to get the lone
             reach time that ``reach_time_ratio`` compares against.
     """
@@ -247,6 +251,8 @@ def simulate(
         if resolver is not None:
             desired, _ = resolver.adjust(positions, goals, desired)
         outcome = step_filter(positions, desired)
+        if observer is not None:
+            observer(step, positions, desired, outcome.velocities)
         if resolver is not None:
             resolver.observe(outcome.active_rows)
         safe = outcome.velocities
