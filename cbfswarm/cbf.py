@@ -58,6 +58,8 @@ class FilterStatus(StrEnum):
     """No velocity satisfies the rows; the robot brakes (zero velocity)."""
     SOLVER_FAILED = "solver_failed"
     """The solver did not converge; the robot brakes (zero velocity)."""
+    NO_ANSWER = "no_answer"
+    """The centralized filter did not answer in time; the robot brakes (zero velocity)."""
 
 
 def class_k_value(h: FloatArray | float, kind: ClassK) -> FloatArray:

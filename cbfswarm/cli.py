@@ -411,6 +411,13 @@ def _coordinator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]
         "list), re-sending until acknowledged, and follows progress until all arrive.",
     )
     process.add_coordinator_arguments(parser)
+    parser.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="realtime",
+        help="with --filter central: serve the simulator's ticks (lockstep) or "
+        "solve on a timer of period dt (realtime) [default: realtime]",
+    )
     _add_scenario_options(parser)
     _add_sim_options(parser)
     _add_zenoh_options(parser)
@@ -422,10 +429,40 @@ def _run_coordinator(args: argparse.Namespace) -> int:
 
     from cbfswarm.coordinator import process
 
-    scenario, _ = build_scenario_and_config(args)
+    scenario, config = build_scenario_and_config(args)
     # SIGTERM (the launcher's stop) unwinds like Ctrl-C, so subscribers get closed.
     signal.signal(signal.SIGTERM, signal.default_int_handler)
-    return _in_session(args, lambda session: process.run_coordinator(args, scenario, session))
+    if config.filter != "central":
+        return _in_session(args, lambda session: process.run_coordinator(args, scenario, session))
+    return _in_session(
+        args, lambda session: _coordinate_with_central_filter(args, scenario, config, session)
+    )
+
+
+def _coordinate_with_central_filter(
+    args: argparse.Namespace, scenario: Any, config: Any, session: Any
+) -> int:
+    """Issue goals and serve the centralized QP; keep serving after the goals are reached
+    (robots parked at their goals still need answers) until interrupted."""
+    import threading
+
+    from cbfswarm.coordinator import process
+    from cbfswarm.coordinator.central_service import CentralService
+
+    service = CentralService(session, args.swarm, scenario.robot_ids, config, args.clock)
+    stop = threading.Event()
+    serving = threading.Thread(target=service.run, args=(stop,), name="central-filter", daemon=True)
+    serving.start()
+    try:
+        code = int(process.run_coordinator(args, scenario, session))
+        while serving.is_alive():
+            serving.join(0.5)
+        return code
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        stop.set()
+        serving.join(5.0)
 
 
 def _goto_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -124,16 +124,7 @@ def launch(args: argparse.Namespace, scenario: Any, config: Any, passthrough: li
         ),
         ChildProcess(
             "coordinator",
-            [
-                *python,
-                "coordinator",
-                "--swarm",
-                swarm,
-                "--connect",
-                endpoint,
-                "--quiet",
-                *passthrough,
-            ],
+            [*python, "coordinator", *common, "--quiet", *passthrough],
             logs / "coordinator.log",
         ),
     ]

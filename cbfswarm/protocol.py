@@ -901,7 +901,9 @@ class SafeVelocity(_MessageBase):
         tick: :attr:`DesiredVelocity.tick` it answers.
         vx_mps: Safe velocity x (world frame), m/s.
         vy_mps: Safe velocity y (world frame), m/s.
-        status: Filter outcome token (``"ok"``, ``"infeasible"``, ...).
+        status: Filter outcome token (``"optimal"``, ``"infeasible"``, ...).
+        active_rows: Binding pair rows that involve this robot (>= 0).
+        solve_time_s: Wall time of the centralized solve, seconds (>= 0).
     """
 
     TYPE_TAG: ClassVar[str] = "safe_velocity"
@@ -912,6 +914,8 @@ class SafeVelocity(_MessageBase):
         _Field("vx_mps", "vx", _FINITE),
         _Field("vy_mps", "vy", _FINITE),
         _Field("status", "fs", _token),
+        _Field("active_rows", "ac", _int),
+        _Field("solve_time_s", "st", _NON_NEGATIVE),
     )
 
     robot: str
@@ -920,6 +924,8 @@ class SafeVelocity(_MessageBase):
     vx_mps: float
     vy_mps: float
     status: str
+    active_rows: int = 0
+    solve_time_s: float = 0.0
 
 
 def _check_poses(value: object) -> tuple[Pose, ...]:

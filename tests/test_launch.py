@@ -56,10 +56,13 @@ def assert_all_stopped(out: Path) -> None:
     assert not still, f"processes outlived the launcher: {still}"
 
 
-def test_lockstep_swarm_equals_the_in_process_run(tmp_path: Path) -> None:
+@pytest.mark.parametrize("filter_name", ["local", "central"])
+def test_lockstep_swarm_equals_the_in_process_run(tmp_path: Path, filter_name: str) -> None:
     out = tmp_path / "lockstep"
     done = launch(
         out,
+        "--filter",
+        filter_name,
         "--agents",
         "4",
         "--scenario",
@@ -81,7 +84,7 @@ def test_lockstep_swarm_equals_the_in_process_run(tmp_path: Path) -> None:
     multi = Trajectory.load(out / "trajectory.npz")
     single = simulate(
         circle_swap(4, noise_m=0.001, seed=0),
-        SimConfig(filter="local", gamma_per_s=1.0),
+        SimConfig(filter=filter_name, gamma_per_s=1.0),  # type: ignore[arg-type]
         lone_baseline=False,
     ).trajectory
     assert multi.positions.shape == single.positions.shape

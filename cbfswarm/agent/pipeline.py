@@ -14,13 +14,14 @@ from numpy.typing import NDArray
 
 from cbfswarm.agent.controller import PController, PDController
 from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.local_cbf import LocalFilter, LocalFilterResult
+from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.agent.mapper import (
     WheelCalibration,
     algorithm1_batch,
     near_identity_batch,
     unicycle_to_wheels,
 )
+from cbfswarm.cbf import FilterStatus
 from cbfswarm.sim.runner import SimConfig
 
 __all__ = ["RobotController", "StepCommand"]
@@ -37,7 +38,9 @@ class StepCommand:
         safe: (2,) filtered velocity (m/s, world frame).
         v_mps, omega_radps: Unicycle command (zero v and omega for single integrators).
         left, right: Wheel duty cycles in [-1, 1] (Duckietown kinematics).
-        filter: The local filter's result.
+        status: The filter's outcome.
+        solve_time_s: The filter's solve time (s).
+        active_rows: Binding rows of this robot at the solution.
         perturbed: Whether the deadlock rule rotated the desired velocity.
     """
 
@@ -47,12 +50,19 @@ class StepCommand:
     omega_radps: float
     left: float
     right: float
-    filter: LocalFilterResult
+    status: FilterStatus
+    solve_time_s: float
+    active_rows: int
     perturbed: bool
 
 
 class RobotController:
-    """Stateful control step of one robot (the commander's and deadlock rule's state)."""
+    """Stateful control step of one robot (the commander's and deadlock rule's state).
+
+    A step is :meth:`desired` (commander and deadlock rule), a filter (the local one in
+    :meth:`step`, or the coordinator's centralized QP), then :meth:`finish` (the deadlock
+    rule learns the binding rows; the mapper turns the safe velocity into wheels).
+    """
 
     def __init__(
         self, config: SimConfig, robot: str = "r0", calibration: WheelCalibration | None = None
@@ -90,29 +100,35 @@ class RobotController:
         if isinstance(self.commander, PDController):
             self.commander.reset()
 
-    def step(
-        self,
-        position_in_world: FloatArray,
-        heading_rad: float,
-        goal_in_world: FloatArray,
-        neighbor_positions: FloatArray,
-        responsibility: FloatArray | None = None,
-    ) -> StepCommand:
-        """Compute this step's command from the robot's pose, goal and neighbours."""
+    def desired(
+        self, position_in_world: FloatArray, goal_in_world: FloatArray
+    ) -> tuple[FloatArray, bool]:
+        """Desired velocity (m/s) toward the goal, after the deadlock rule; and whether
+        the rule rotated it."""
         position = position_in_world.reshape(1, 2)
         goal = goal_in_world.reshape(1, 2)
         if isinstance(self.commander, PDController):
             desired = self.commander.command_batch(position, goal, self.config.dt_s)
         else:
             desired = self.commander.command_batch(position, goal)
-        perturbed = False
+        if self.resolver is None:
+            return desired[0], False
+        adjusted, rotated = self.resolver.adjust(position, goal, desired)
+        return adjusted[0], bool(rotated[0])
+
+    def finish(
+        self,
+        desired: FloatArray,
+        safe: FloatArray,
+        heading_rad: float,
+        status: FilterStatus,
+        active_rows: int,
+        solve_time_s: float,
+        perturbed: bool,
+    ) -> StepCommand:
+        """Close the step: record binding rows, map the safe velocity to wheels."""
         if self.resolver is not None:
-            desired, rotated = self.resolver.adjust(position, goal, desired)
-            perturbed = bool(rotated[0])
-        result = self.filter.filter(position[0], desired[0], neighbor_positions, responsibility)
-        if self.resolver is not None:
-            self.resolver.observe(np.array([len(result.active_neighbors)]))
-        safe = result.velocity
+            self.resolver.observe(np.array([active_rows]))
         v = omega = 0.0
         if self.config.dynamics == "unicycle":
             headings = np.array([heading_rad])
@@ -123,8 +139,39 @@ class RobotController:
                     safe[None, :], headings, self.config.projection_distance_m
                 )
             v = float(v_a[0])
-            omega = float(
-                np.clip(omega_a[0], -self.config.omega_max_radps, self.config.omega_max_radps)
-            )
+            limit = self.config.omega_max_radps
+            omega = float(np.clip(omega_a[0], -limit, limit))
         wheels = unicycle_to_wheels(v, omega, self.calibration)
-        return StepCommand(desired[0], safe, v, omega, wheels.left, wheels.right, result, perturbed)
+        return StepCommand(
+            desired,
+            safe,
+            v,
+            omega,
+            wheels.left,
+            wheels.right,
+            status,
+            solve_time_s,
+            active_rows,
+            perturbed,
+        )
+
+    def step(
+        self,
+        position_in_world: FloatArray,
+        heading_rad: float,
+        goal_in_world: FloatArray,
+        neighbor_positions: FloatArray,
+        responsibility: FloatArray | None = None,
+    ) -> StepCommand:
+        """A whole step with the local filter, from the robot's pose, goal and neighbours."""
+        desired, perturbed = self.desired(position_in_world, goal_in_world)
+        result = self.filter.filter(position_in_world, desired, neighbor_positions, responsibility)
+        return self.finish(
+            desired,
+            result.velocity,
+            heading_rad,
+            result.status,
+            len(result.active_neighbors),
+            result.solve_time_s,
+            perturbed,
+        )

@@ -30,6 +30,7 @@ from cbfswarm import protocol
 from cbfswarm.agent.drivers import SimWheelDriver, WheelDriver
 from cbfswarm.agent.neighbors import NeighborTable
 from cbfswarm.agent.pipeline import RobotController, StepCommand
+from cbfswarm.cbf import FilterStatus
 from cbfswarm.errors import DecodeError
 from cbfswarm.sim.runner import SimConfig
 
@@ -54,6 +55,8 @@ class AgentOptions:
         rate_hz: Realtime control rate (Hz); default 1 / dt.
         arena_half_size_m: Goals farther than this from the origin on either axis are
             rejected (m).
+        central_timeout_s: With ``filter = "central"`` in lockstep: how long to wait for
+            the coordinator's safe velocity before braking (s).
     """
 
     robot: str
@@ -61,6 +64,7 @@ class AgentOptions:
     clock: Clock = "lockstep"
     rate_hz: float | None = None
     arena_half_size_m: float = 100.0
+    central_timeout_s: float = 2.0
 
 
 @dataclass
@@ -72,6 +76,8 @@ class AgentReport:
     decode_errors: int = 0
     goals_accepted: int = 0
     goals_rejected: int = 0
+    central_timeouts: int = 0
+    """Steps braked because the centralized filter's answer did not come in time."""
     last_error: str | None = None
     solve_times_s: list[float] = field(default_factory=list)
 
@@ -103,6 +109,9 @@ class Agent:
         self._tick = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._ticks: asyncio.Queue[protocol.SimTick] | None = None
+        self._safe: dict[int, protocol.SafeVelocity] = {}
+        self._safe_arrived: asyncio.Event | None = None
+        self._desired_publisher: Any = None
         self._declared: list[Any] = []
 
     # ----------------------------------------------------------------- callbacks
@@ -162,6 +171,19 @@ class Agent:
         )
         self.session.put(protocol.goal_ack_key(self.swarm, self.robot), ack.encode())
 
+    def _on_safe(self, sample: zenoh.Sample) -> None:
+        answer = self._decode(protocol.SafeVelocity, sample)
+        if answer is None or answer.robot != self.robot or self._loop is None:
+            return
+        self._loop.call_soon_threadsafe(self._store_safe, answer)
+
+    def _store_safe(self, answer: protocol.SafeVelocity) -> None:
+        self._safe[answer.tick] = answer
+        for old in [k for k in self._safe if k < answer.tick - 2]:
+            del self._safe[old]
+        if self._safe_arrived is not None:
+            self._safe_arrived.set()
+
     def _on_tick(self, sample: zenoh.Sample) -> None:
         tick = self._decode(protocol.SimTick, sample)
         if tick is None or self._loop is None or self._ticks is None:
@@ -182,6 +204,18 @@ class Agent:
             self._declared.append(
                 self.session.declare_subscriber(protocol.sim_tick_key(swarm), self._on_tick)
             )
+        self._safe_arrived = asyncio.Event()
+        if self.config.filter == "central":
+            self._declared.append(
+                self.session.declare_subscriber(
+                    protocol.safe_velocity_key(swarm, self.robot), self._on_safe
+                )
+            )
+            self._desired_publisher = self.session.declare_publisher(
+                protocol.desired_key(swarm, self.robot),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            self._declared.append(self._desired_publisher)
         # Lockstep: a dropped status or command stalls a tick; block instead of dropping.
         self._status_publisher = self.session.declare_publisher(
             protocol.status_key(swarm, self.robot),
@@ -216,11 +250,11 @@ class Agent:
                     self._publish_status(None)
                     continue
                 tick = getter.result()
-                self._step_from_tick(tick)
+                await self._step_from_tick(tick)
         finally:
             stopping.cancel()
 
-    def _step_from_tick(self, tick: protocol.SimTick) -> None:
+    async def _step_from_tick(self, tick: protocol.SimTick) -> None:
         now = time.monotonic()
         own: protocol.Pose | None = None
         others = []
@@ -234,7 +268,7 @@ class Agent:
             self._note_error(f"tick {tick.tick} has no pose of {self.robot}")
             return
         neighbor_positions = np.array(others, dtype=np.float64).reshape(-1, 2)
-        self._step(own, neighbor_positions, tick.tick)
+        await self._step(own, neighbor_positions, tick.tick)
 
     async def _run_realtime(self, stop: asyncio.Event) -> None:
         period = 1.0 / (self.options.rate_hz or 1.0 / self.config.dt_s)
@@ -268,9 +302,11 @@ class Agent:
                 source="sim",
                 tick=own.tick,
             )
-            self._step(pose, view.positions, own.tick)
+            await self._step(pose, view.positions, own.tick)
 
-    def _step(self, own: protocol.Pose, neighbor_positions: FloatArray, tick: int | None) -> None:
+    async def _step(
+        self, own: protocol.Pose, neighbor_positions: FloatArray, tick: int | None
+    ) -> None:
         position = np.array([own.x_m, own.y_m])
         with self._lock:
             goal = self._goal
@@ -279,11 +315,14 @@ class Agent:
             self.controller.new_goal()
         if goal is None:
             goal = position  # no goal yet: hold position
-        command = self.controller.step(position, own.theta_rad, goal, neighbor_positions)
+        if self.config.filter == "local":
+            command = self.controller.step(position, own.theta_rad, goal, neighbor_positions)
+        else:
+            command = await self._step_without_local_filter(position, own.theta_rad, goal, tick)
         self._last = command
         self.report.steps += 1
-        self.report.solve_times_s.append(command.filter.solve_time_s)
-        if command.filter.status.value != "optimal":
+        self.report.solve_times_s.append(command.solve_time_s)
+        if command.status is not FilterStatus.OPTIMAL:
             self.report.infeasible += 1
         single = self.config.dynamics == "single"
         self.driver.send(
@@ -302,6 +341,58 @@ class Agent:
         )
         self._tick = tick if tick is not None else self._tick + 1
         self._publish_status(own, neighbor_positions)
+
+    async def _step_without_local_filter(
+        self, position: FloatArray, heading_rad: float, goal: FloatArray, tick: int | None
+    ) -> StepCommand:
+        """Filter ``none`` (desired passes) or ``central`` (ask the coordinator's QP)."""
+        desired, perturbed = self.controller.desired(position, goal)
+        if self.config.filter == "none":
+            return self.controller.finish(
+                desired, desired, heading_rad, FilterStatus.OPTIMAL, 0, 0.0, perturbed
+            )
+        step_tick = self._tick + 1 if tick is None else tick
+        request = protocol.DesiredVelocity(
+            robot=self.robot,
+            stamp_s=time.time(),
+            tick=step_tick,
+            vx_mps=float(desired[0]),
+            vy_mps=float(desired[1]),
+        )
+        self._desired_publisher.put(request.encode())
+        answer = await self._central_answer(step_tick)
+        if answer is None:
+            self.report.central_timeouts += 1
+            self._note_error(f"no safe velocity for tick {step_tick}: braking")
+            return self.controller.finish(
+                desired, np.zeros(2), heading_rad, FilterStatus.NO_ANSWER, 0, 0.0, perturbed
+            )
+        return self.controller.finish(
+            desired,
+            np.array([answer.vx_mps, answer.vy_mps]),
+            heading_rad,
+            FilterStatus(answer.status),
+            answer.active_rows,
+            answer.solve_time_s,
+            perturbed,
+        )
+
+    async def _central_answer(self, tick: int) -> protocol.SafeVelocity | None:
+        """Lockstep: wait for the answer to ``tick``. Realtime: the newest answer, if it
+        is at most two ticks old (the service runs on its own timer)."""
+        assert self._safe_arrived is not None
+        if self.options.clock == "realtime":
+            recent = [k for k in self._safe if k >= tick - 2]
+            return self._safe[max(recent)] if recent else None
+        deadline = time.monotonic() + self.options.central_timeout_s
+        while tick not in self._safe:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self._safe_arrived.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._safe_arrived.wait(), timeout=left)
+        return self._safe.pop(tick)
 
     def _publish_status(
         self, own: protocol.Pose | None, neighbor_positions: FloatArray | None = None
@@ -323,9 +414,9 @@ class Agent:
             robot=self.robot,
             stamp_s=time.time(),
             tick=self._tick,
-            filter_status=command.filter.status.value if command else "idle",
-            active_constraints=len(command.filter.active_neighbors) if command else 0,
-            solve_time_s=command.filter.solve_time_s if command else 0.0,
+            filter_status=command.status.value if command else "idle",
+            active_constraints=command.active_rows if command else 0,
+            solve_time_s=command.solve_time_s if command else 0.0,
             neighbors_seen=max(0, len(self.neighbors.robots()) - (own_entry is not None)),
             last_error=last_error[: protocol.MAX_TEXT_LEN] if last_error else None,
             desired_vx_mps=float(command.desired[0]) if command else 0.0,

@@ -1,0 +1,230 @@
+"""The centralized filter as a live service: the seed's base-station architecture.
+
+Agents publish their desired velocities (``desired``); the service solves one QP over
+the whole swarm with the robots' poses and answers each robot on ``safe_velocity``. The
+agents then map and drive as usual. Clocks:
+
+- ``lockstep``: positions come from the simulator's tick k; the service solves tick k
+  once it has every robot's desired velocity for that tick (or after ``gather_s``,
+  treating a silent robot's desired velocity as zero).
+- ``realtime``: on its own timer, with the latest pose and desired velocity of each
+  robot; every answer echoes the tick of the desired velocity it used.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import zenoh
+
+from cbfswarm import protocol
+from cbfswarm.coordinator.central_cbf import CentralFilter
+from cbfswarm.errors import DecodeError
+from cbfswarm.sim.runner import SimConfig
+
+__all__ = ["CentralService", "CentralServiceReport"]
+
+log = logging.getLogger("cbfswarm.central")
+
+
+@dataclass
+class CentralServiceReport:
+    """Counters of a centralized-filter service run."""
+
+    solves: int = 0
+    incomplete: int = 0
+    """Lockstep solves that went ahead without every robot's desired velocity."""
+    decode_errors: int = 0
+    solve_times_s: list[float] = field(default_factory=list)
+
+
+class CentralService:
+    """Solve the centralized QP for a live swarm (see the module docstring).
+
+    Args:
+        session: Zenoh session (owned by the caller).
+        swarm: Swarm id.
+        robots: The swarm's robot ids, in the order the QP stacks them.
+        config: Filter parameters (Ds, gamma, max speed, class-K) and dt.
+        clock: ``lockstep`` or ``realtime``.
+        gather_s: Lockstep: how long to wait for the desired velocities of a tick.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        swarm: str,
+        robots: Sequence[str],
+        config: SimConfig,
+        clock: Literal["lockstep", "realtime"] = "lockstep",
+        gather_s: float = 1.0,
+    ) -> None:
+        self.session = session
+        self.swarm = protocol.validate_id("swarm", swarm)
+        self.robots = tuple(protocol.validate_id("robot", r) for r in robots)
+        self.index = {robot: i for i, robot in enumerate(self.robots)}
+        self.config = config
+        self.clock = clock
+        self.gather_s = gather_s
+        self.filter = CentralFilter(
+            config.safety_distance_m, config.gamma_per_s, config.max_speed_mps, config.class_k
+        )
+        self.report = CentralServiceReport()
+        self._cond = threading.Condition()
+        self._desired: dict[int, dict[str, protocol.DesiredVelocity]] = {}
+        self._latest_desired: dict[str, protocol.DesiredVelocity] = {}
+        self._poses: dict[str, protocol.Pose] = {}
+        self._ticks: list[protocol.SimTick] = []
+
+    # Zenoh threads: decode, store, notify; never raise.
+    def _on_desired(self, sample: zenoh.Sample) -> None:
+        try:
+            message = protocol.DesiredVelocity.decode(sample.payload.to_bytes())
+        except DecodeError:
+            with self._cond:
+                self.report.decode_errors += 1
+            return
+        if message.robot not in self.index:
+            return
+        with self._cond:
+            self._desired.setdefault(message.tick, {})[message.robot] = message
+            self._latest_desired[message.robot] = message
+            self._cond.notify_all()
+
+    def _on_tick(self, sample: zenoh.Sample) -> None:
+        try:
+            tick = protocol.SimTick.decode(sample.payload.to_bytes())
+        except DecodeError:
+            with self._cond:
+                self.report.decode_errors += 1
+            return
+        with self._cond:
+            self._ticks.append(tick)
+            self._cond.notify_all()
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        try:
+            pose = protocol.Pose.decode(sample.payload.to_bytes())
+        except DecodeError:
+            with self._cond:
+                self.report.decode_errors += 1
+            return
+        with self._cond:
+            self._poses[pose.robot] = pose
+
+    def run(self, stop: threading.Event) -> CentralServiceReport:
+        """Serve until ``stop`` is set."""
+        swarm = self.swarm
+        declared = [
+            self.session.declare_subscriber(protocol.desired_key(swarm, "*"), self._on_desired)
+        ]
+        if self.clock == "lockstep":
+            declared.append(
+                self.session.declare_subscriber(protocol.sim_tick_key(swarm), self._on_tick)
+            )
+        else:
+            declared.append(
+                self.session.declare_subscriber(protocol.pose_key(swarm, "*"), self._on_pose)
+            )
+        publishers = {
+            robot: self.session.declare_publisher(
+                protocol.safe_velocity_key(swarm, robot),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+            )
+            for robot in self.robots
+        }
+        try:
+            if self.clock == "lockstep":
+                self._serve_lockstep(stop, publishers)
+            else:
+                self._serve_realtime(stop, publishers)
+        finally:
+            for subscriber in declared:
+                subscriber.undeclare()
+            for publisher in publishers.values():
+                publisher.undeclare()
+        return self.report
+
+    def _serve_lockstep(
+        self, stop: threading.Event, publishers: dict[str, zenoh.Publisher]
+    ) -> None:
+        while not stop.is_set():
+            with self._cond:
+                if not self._ticks:
+                    self._cond.wait(0.1)
+                    continue
+                tick = self._ticks.pop(0)
+                deadline = time.monotonic() + self.gather_s
+                present = {p.robot for p in tick.poses if p.robot in self.index}
+                while not stop.is_set():
+                    got = self._desired.get(tick.tick, {})
+                    if present <= got.keys() or time.monotonic() > deadline:
+                        break
+                    self._cond.wait(max(0.0, deadline - time.monotonic()))
+                desired = self._desired.pop(tick.tick, {})
+                # Older ticks can no longer be answered usefully.
+                for stale in [k for k in self._desired if k < tick.tick]:
+                    del self._desired[stale]
+            if not present <= desired.keys():
+                self.report.incomplete += 1
+            poses = {p.robot: p for p in tick.poses}
+            self._solve_and_answer(poses, desired, publishers, {r: tick.tick for r in self.robots})
+
+    def _serve_realtime(
+        self, stop: threading.Event, publishers: dict[str, zenoh.Publisher]
+    ) -> None:
+        period = self.config.dt_s
+        start = time.monotonic()
+        k = 0
+        while not stop.wait(max(0.0, start + k * period - time.monotonic())):
+            k += 1
+            with self._cond:
+                poses = dict(self._poses)
+                desired = dict(self._latest_desired)
+            if not desired:
+                continue
+            ticks = {robot: message.tick for robot, message in desired.items()}
+            self._solve_and_answer(poses, desired, publishers, ticks)
+
+    def _solve_and_answer(
+        self,
+        poses: dict[str, protocol.Pose],
+        desired: dict[str, protocol.DesiredVelocity],
+        publishers: dict[str, zenoh.Publisher],
+        ticks: dict[str, int],
+    ) -> None:
+        robots = [r for r in self.robots if r in poses]
+        if not robots:
+            return
+        positions = np.array([[poses[r].x_m, poses[r].y_m] for r in robots], dtype=np.float64)
+        wanted = np.array(
+            [
+                [desired[r].vx_mps, desired[r].vy_mps] if r in desired else [0.0, 0.0]
+                for r in robots
+            ],
+            dtype=np.float64,
+        )
+        result = self.filter.filter(positions, wanted)
+        self.report.solves += 1
+        self.report.solve_times_s.append(result.solve_time_s)
+        now = time.time()
+        for i, robot in enumerate(robots):
+            if robot not in ticks or robot not in desired:
+                continue
+            answer = protocol.SafeVelocity(
+                robot=robot,
+                stamp_s=now,
+                tick=ticks[robot],
+                vx_mps=float(result.velocities[i, 0]),
+                vy_mps=float(result.velocities[i, 1]),
+                status=result.status.value,
+                active_rows=int(result.active_rows[i]),
+                solve_time_s=result.solve_time_s,
+            )
+            publishers[robot].put(answer.encode())
