@@ -159,3 +159,42 @@ async def test_realtime_agent_drives_from_latest_pose() -> None:
             await asyncio.wait_for(task, 5.0)
             for sub in subs:
                 sub.undeclare()
+
+
+@pytest.mark.asyncio
+async def test_central_mode_brakes_and_counts_without_an_answer() -> None:
+    config = SimConfig(filter="central", gamma_per_s=1.0)
+    with session_pair() as (agent_session, sim, _):
+        wheels = Inbox(protocol.WheelCommand.decode)
+        desired = Inbox(protocol.DesiredVelocity.decode)
+        statuses = Inbox(protocol.AgentStatus.decode)
+        subs = [
+            sim.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
+            sim.declare_subscriber(protocol.desired_key(SWARM, "r0"), desired),
+            sim.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
+        ]
+        options = AgentOptions("r0", SWARM, clock="lockstep", central_timeout_s=0.3)
+        agent = Agent(options, config, agent_session)
+        stop = asyncio.Event()
+        task = asyncio.create_task(agent.run(stop))
+        try:
+            await asyncio.to_thread(statuses.wait_for, lambda s: s.filter_status == "idle")
+            poses = (pose("r0", 0.0, 0.0, tick=0), pose("r1", 0.5, 0.0, tick=0))
+            tick = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+            sim.put(protocol.sim_tick_key(SWARM), tick.encode())
+            asked = await asyncio.to_thread(desired.wait_for, lambda d: d.tick == 0)
+            assert (asked.vx_mps, asked.vy_mps) == (0.0, 0.0)  # no goal yet: hold position
+            command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 0)
+            assert command.vx_mps == 0.0 and command.vy_mps == 0.0
+            status = await asyncio.to_thread(
+                statuses.wait_for, lambda s: s.tick == 0 and s.filter_status != "idle"
+            )
+            assert status.filter_status == "no_answer" and "no safe velocity" in (
+                status.last_error or ""
+            )
+            assert agent.report.central_timeouts == 1
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+            for sub in subs:
+                sub.undeclare()
