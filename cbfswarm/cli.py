@@ -544,6 +544,20 @@ def _run_launch(args: argparse.Namespace) -> int:
     return launch(args, scenario, config, passthrough)
 
 
+def _compare_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from cbfswarm import compare
+
+    parser = sub.add_parser(
+        "compare",
+        help="run a suite of scenarios under no filter, central, local and local "
+        "multi-process, and write a table, JSON/CSV and a Markdown report with plots",
+        description="Compare the decentralized filter against the centralized one on the "
+        "same runs (see docs/compare.md for how to read the report).",
+    )
+    compare.add_arguments(parser)
+    parser.set_defaults(handler=compare.run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (exposed for documentation and tests)."""
     parser = argparse.ArgumentParser(
@@ -558,6 +572,7 @@ def build_parser() -> argparse.ArgumentParser:
     _simulator_parser(sub)
     _coordinator_parser(sub)
     _goto_parser(sub)
+    _compare_parser(sub)
     return parser
 
 
