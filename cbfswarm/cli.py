@@ -337,6 +337,14 @@ def _agent_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     parser.add_argument(
         "--rate", type=float, default=None, help="realtime control rate in Hz [default: 1/dt]"
     )
+    parser.add_argument(
+        "--pose-source",
+        choices=("poses", "frames"),
+        default="poses",
+        help="poses: one message per robot on its pose key (as a mocap relay sends them); "
+        "frames: the simulator's tick message with every pose, one message per tick "
+        "(cheaper with many robots) [default: poses]",
+    )
     _add_scenario_options(parser)
     _add_sim_options(parser)
     _add_zenoh_options(parser)
@@ -350,7 +358,13 @@ def _run_agent(args: argparse.Namespace) -> int:
     from cbfswarm.agent.runtime import Agent, AgentOptions
 
     _, config = build_scenario_and_config(args)
-    options = AgentOptions(robot=args.robot, swarm=args.swarm, clock=args.clock, rate_hz=args.rate)
+    options = AgentOptions(
+        robot=args.robot,
+        swarm=args.swarm,
+        clock=args.clock,
+        rate_hz=args.rate,
+        pose_source=args.pose_source,
+    )
 
     async def main() -> None:
         stop = asyncio.Event()

@@ -131,7 +131,9 @@ def launch(args: argparse.Namespace, scenario: Any, config: Any, passthrough: li
     children += [
         ChildProcess(
             f"agent-{robot}",
-            [*python, "agent", "--id", robot, *common, *passthrough],
+            # The simulator publishes frames (every pose in one tick message): one
+            # delivery per agent per tick instead of one per robot.
+            [*python, "agent", "--id", robot, "--pose-source", "frames", *common, *passthrough],
             logs / f"agent-{robot}.log",
         )
         for robot in scenario.robot_ids

@@ -57,6 +57,10 @@ class AgentOptions:
             rejected (m).
         central_timeout_s: With ``filter = "central"`` in lockstep: how long to wait for
             the coordinator's safe velocity before braking (s).
+        pose_source: ``poses`` (one message per robot on its pose key, as a mocap relay
+            publishes them) or ``frames`` (the simulator's tick message with every
+            pose at once: one message per tick instead of N, so N agents cost the
+            publisher N deliveries per tick instead of N^2).
     """
 
     robot: str
@@ -65,6 +69,7 @@ class AgentOptions:
     rate_hz: float | None = None
     arena_half_size_m: float = 100.0
     central_timeout_s: float = 2.0
+    pose_source: Literal["poses", "frames"] = "poses"
 
 
 @dataclass
@@ -190,6 +195,14 @@ class Agent:
             return
         self._loop.call_soon_threadsafe(self._ticks.put_nowait, tick)
 
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        frame = self._decode(protocol.SimTick, sample)
+        if frame is None:
+            return
+        now = time.monotonic()
+        for pose in frame.poses:
+            self.neighbors.update(pose, now)
+
     # ---------------------------------------------------------------- main loop
     async def run(self, stop: asyncio.Event) -> AgentReport:
         """Run the control loop until ``stop`` is set; brakes before returning."""
@@ -197,12 +210,19 @@ class Agent:
         self._ticks = asyncio.Queue()
         swarm = self.swarm
         self._declared = [
-            self.session.declare_subscriber(protocol.pose_key(swarm, "*"), self._on_pose),
             self.session.declare_subscriber(protocol.goal_key(swarm, self.robot), self._on_goal),
         ]
+        if self.options.pose_source == "poses":
+            self._declared.append(
+                self.session.declare_subscriber(protocol.pose_key(swarm, "*"), self._on_pose)
+            )
         if self.options.clock == "lockstep":
             self._declared.append(
                 self.session.declare_subscriber(protocol.sim_tick_key(swarm), self._on_tick)
+            )
+        elif self.options.pose_source == "frames":
+            self._declared.append(
+                self.session.declare_subscriber(protocol.sim_tick_key(swarm), self._on_frame)
             )
         self._safe_arrived = asyncio.Event()
         if self.config.filter == "central":
