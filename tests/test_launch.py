@@ -22,18 +22,13 @@ from cbfswarm.sim.trajectory import Trajectory
 DS = 0.17
 
 
+def launch_argv(out: Path, *flags: str) -> list[str]:
+    """``cbfswarm launch`` writing to ``out``, quiet, with extra flags."""
+    return [sys.executable, "-m", "cbfswarm.cli", "launch", "--out", str(out), "--quiet", *flags]
+
+
 def launch(out: Path, *flags: str, timeout_s: float = 300) -> subprocess.CompletedProcess[str]:
-    argv = [
-        sys.executable,
-        "-m",
-        "cbfswarm.cli",
-        "launch",
-        "--out",
-        str(out),
-        "--quiet",
-        "--no-gif",
-        *flags,
-    ]
+    argv = launch_argv(out, "--no-gif", *flags)
     return subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s)
 
 
@@ -123,22 +118,9 @@ def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:
 def running_swarm(out: Path, agents: int) -> Iterator[tuple[subprocess.Popen[str], dict[str, int]]]:
     """A realtime launcher in the background, once all its children are up; the
     launcher is killed afterwards if the test left it running."""
-    argv = [
-        sys.executable,
-        "-m",
-        "cbfswarm.cli",
-        "launch",
-        "--out",
-        str(out),
-        "--quiet",
-        "--no-plots",
-        "--agents",
-        str(agents),
-        "--clock",
-        "realtime",
-        "--max-steps",
-        "100000",
-    ]
+    argv = launch_argv(
+        out, "--no-plots", "--agents", str(agents), "--clock", "realtime", "--max-steps", "100000"
+    )
     launcher = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         processes = out / "processes.json"
