@@ -99,6 +99,26 @@ Outcome = Literal["completed", "rejected", "timeout", "stopped"]
 # --------------------------------------------------------------------------------------
 
 
+def _decode_robot_sample(
+    sample: zenoh.Sample, kind: Any, what: str, only: Any = None
+) -> tuple[Any, Any] | None:
+    """(key, message) of a per-robot sample, or None (logged) if it does not decode.
+
+    With ``only``, a sample for a robot not in it is not decoded: ``(None, None)``.
+    Runs on Zenoh threads, so it never raises.
+    """
+    try:
+        key = parse_robot_key(str(sample.key_expr))
+        if only is not None and key.robot not in only:
+            return None, None
+        return key, kind.decode(sample.payload.to_bytes())
+    except DecodeError as error:
+        log.debug("dropping %s on %s: %s", what, sample.key_expr, error.reason)
+    except Exception:
+        log.exception("unexpected error decoding a %s", what)
+    return None
+
+
 @dataclass
 class _Pending:
     """The current goal of one robot and its delivery state (guarded by the lock)."""
@@ -330,19 +350,12 @@ class GoalIssuer:
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         # Zenoh thread: never raise.
-        try:
-            key = parse_robot_key(str(sample.key_expr))
-            ack = GoalAck.decode(sample.payload.to_bytes())
-        except DecodeError as error:
+        decoded = _decode_robot_sample(sample, GoalAck, "goal ack")
+        if decoded is None:
             with self._cond:
                 self.decode_errors += 1
-            log.debug("dropping goal ack on %s: %s", sample.key_expr, error.reason)
             return
-        except Exception:
-            with self._cond:
-                self.decode_errors += 1
-            log.exception("unexpected error decoding a goal ack")
-            return
+        key, ack = decoded
         with self._cond:
             entry = self._goals.get(key.robot)
             if (
@@ -670,20 +683,13 @@ class Coordinator:
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         # Zenoh thread: never raise.
-        try:
-            key = parse_robot_key(str(sample.key_expr))
-            if key.robot not in self.plan:
-                return
-            pose = Pose.decode(sample.payload.to_bytes())
-        except DecodeError as error:
+        decoded = _decode_robot_sample(sample, Pose, "pose", only=self.plan)
+        if decoded is None:
             with self._cond:
                 self._decode_errors += 1
-            log.debug("dropping pose on %s: %s", sample.key_expr, error.reason)
             return
-        except Exception:
-            with self._cond:
-                self._decode_errors += 1
-            log.exception("unexpected error decoding a pose")
+        key, pose = decoded
+        if key is None:  # a robot outside the plan
             return
         with self._cond:
             previous = self._poses.get(key.robot)
