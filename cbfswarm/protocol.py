@@ -800,6 +800,11 @@ class AgentStatus(_MessageBase):
             safety set is violated), or ``None``.
         uptime_s: Seconds since the agent started (>= 0).
         deadlock_events: Times the deadlock rule found this robot blocked (>= 0).
+        stale_neighbors: Neighbours in range whose pose is older than the stale
+            threshold: their safety distance is inflated (>= 0).
+        uncooperative_neighbors: Neighbours in range this robot takes full
+            responsibility for (agent dead or frozen, no liveliness token, or pose
+            older than the static threshold) (>= 0).
     """
 
     TYPE_TAG: ClassVar[str] = "status"
@@ -831,6 +836,8 @@ class AgentStatus(_MessageBase):
         _Field("min_barrier", "hmin", _optional(_FINITE)),
         _Field("uptime_s", "up", _NON_NEGATIVE),
         _Field("deadlock_events", "dl", _int),
+        _Field("stale_neighbors", "stn", _int),
+        _Field("uncooperative_neighbors", "unc", _int),
     )
 
     robot: str
@@ -860,6 +867,8 @@ class AgentStatus(_MessageBase):
     min_barrier: float | None = None
     uptime_s: float = 0.0
     deadlock_events: int = 0
+    stale_neighbors: int = 0
+    uncooperative_neighbors: int = 0
 
 
 @dataclass(frozen=True, slots=True)
