@@ -17,7 +17,6 @@ from cbfswarm.agent.mapper import (
     unicycle_to_wheels,
 )
 from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m, safe_sensing_radius_m
-from cbfswarm.coordinator.central_cbf import CentralFilter, CentralFilterResult
 from cbfswarm.errors import (
     CbfSwarmError,
     ConfigError,
@@ -32,6 +31,21 @@ from cbfswarm.sim.scenarios import Scenario, build_scenario, circle_swap, load_s
 from cbfswarm.sim.trajectory import Trajectory
 
 __version__ = "0.1.0"
+
+_LAZY = {
+    "CentralFilter": "cbfswarm.coordinator.central_cbf",
+    "CentralFilterResult": "cbfswarm.coordinator.central_cbf",
+}
+
+
+def __getattr__(name: str) -> object:
+    # The centralized filter pulls in proxsuite; agent processes never need it, and
+    # every MiB of an agent's memory counts on a robot.
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'cbfswarm' has no attribute {name!r}")
 
 __all__ = [
     "BatchLocalResult",

@@ -100,14 +100,23 @@ class FilterParams:
             ) from None
         object.__setattr__(self, "class_k", kind)
 
-    def pair_terms(self, offsets: FloatArray) -> tuple[FloatArray, FloatArray]:
+    def pair_terms(
+        self, offsets: FloatArray, safety_distance_m: FloatArray | None = None
+    ) -> tuple[FloatArray, FloatArray]:
         """Barrier data for offsets d = x_i - x_j of shape (..., 2).
+
+        Args:
+            offsets: (..., 2) offsets d (m).
+            safety_distance_m: Per-pair distance to keep, broadcast against
+                ``offsets[..., 0]`` (m); default Ds. Larger values are used for
+                neighbours whose pose is stale (see :mod:`cbfswarm.agent.staleness`).
 
         Returns:
             (normal, rhs): ``normal = 2 d`` (so a robot's own row reads
             ``-normalᵀ u_i <= share * rhs``) and ``rhs = gamma * kappa(h)``.
         """
-        h = offsets[..., 0] ** 2 + offsets[..., 1] ** 2 - self.safety_distance_m**2
+        distance = self.safety_distance_m if safety_distance_m is None else safety_distance_m
+        h = offsets[..., 0] ** 2 + offsets[..., 1] ** 2 - np.square(distance)
         # A pair held at exactly Ds drifts to h = -1e-17 by rounding; reading that as a
         # violation would make the QP spuriously infeasible.
         h = np.where((h < 0.0) & (h > -BARRIER_ROUNDING_M2), 0.0, h)

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from cbfswarm.errors import CbfSwarmError
+from cbfswarm.faults import add_fault_arguments, faults_from_args
 
 __all__ = ["main"]
 
@@ -251,6 +252,9 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
         f"p99 {1e3 * metrics['solve_time_p99_s']:.3f} ms",
         f"infeasible           {metrics['infeasible_count']}",
         f"deadlock events      {metrics['deadlock_events']}",
+        f"deadlock episodes    {metrics.get('deadlock_episodes', 0)}: "
+        f"{metrics.get('deadlock_resolved', 0)} resolved, "
+        f"{metrics.get('deadlock_unresolved', 0)} unresolved",
         f"written to           {out}",
     ]
     print("\n".join(lines))
@@ -339,16 +343,150 @@ def _agent_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
     )
     parser.add_argument(
         "--pose-source",
-        choices=("poses", "frames"),
+        choices=("poses", "frames", "cells"),
         default="poses",
         help="poses: one message per robot on its pose key (as a mocap relay sends them); "
         "frames: the simulator's tick message with every pose, one message per tick "
-        "(cheaper with many robots) [default: poses]",
+        "(cheaper with many robots); cells (realtime): its own pose plus the frame of the "
+        "grid cell it is in, so what it receives does not grow with the swarm (the "
+        "simulator needs --cell-frames) [default: poses]",
+    )
+    parser.add_argument(
+        "--cell-size",
+        type=float,
+        default=None,
+        metavar="M",
+        help="grid cell size for --pose-source cells, m; must match the simulator's "
+        "[default: sensing radius + 0.2]",
+    )
+    parser.add_argument(
+        "--status-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="realtime: publish status at most this often [default: after every step]",
+    )
+    parser.add_argument(
+        "--trigger",
+        choices=("timer", "pose"),
+        default=None,
+        help="realtime: step every period (timer) or as soon as a new pose/frame "
+        "arrives (pose) [default: pose with frames or cells, timer with poses]",
+    )
+    safety = parser.add_argument_group("stale data and lost agents (see cbfswarm.agent.staleness)")
+    safety.add_argument(
+        "--stale-after",
+        type=float,
+        default=0.1,
+        metavar="S",
+        help="a neighbour pose older than this inflates the distance kept from it by "
+        "sqrt(2)*alpha*age [default: 0.1]",
+    )
+    safety.add_argument(
+        "--static-after",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="a neighbour pose older than this makes it a static obstacle this robot "
+        "avoids with full responsibility [default: 1.0]",
+    )
+    safety.add_argument(
+        "--own-pose-timeout",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="realtime: brake and report stale_pose when this robot's own pose is older "
+        "[default: 0.5]",
     )
     _add_scenario_options(parser)
     _add_sim_options(parser)
     _add_zenoh_options(parser)
+    add_fault_arguments(parser)
+    _add_driver_options(parser)
     parser.set_defaults(handler=_run_agent)
+
+
+def _add_driver_options(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("wheels")
+    group.add_argument(
+        "--driver",
+        choices=("sim", "duckiebot"),
+        default="sim",
+        help="sim: publish wheel commands for the simulator; duckiebot: drive a DB21M/DB21J "
+        "over DTPS (needs pip install 'cbfswarm[duckiebot]' and --dynamics unicycle) "
+        "[default: sim]",
+    )
+    group.add_argument(
+        "--robot-name",
+        default=None,
+        metavar="NAME",
+        help="duckiebot: the robot's Duckietown name (its hostname) [default: --id]",
+    )
+    group.add_argument(
+        "--robot-host",
+        default=None,
+        metavar="HOST",
+        help="duckiebot: the robot's host name or IP [default: NAME.local]",
+    )
+    group.add_argument(
+        "--robot-port",
+        type=int,
+        default=11911,
+        metavar="PORT",
+        help="duckiebot: DTPS port of the robot's switchboard [default: 11911]",
+    )
+    group.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="duckiebot: kinematics calibration YAML (gain, trim, baseline, radius, k, limit; "
+        "on the robot /data/config/calibrations/kinematics/NAME.yaml) "
+        "[default: Duckietown's default calibration]",
+    )
+
+
+def _agent_driver(args: argparse.Namespace, config: Any) -> Any:
+    """The wheel driver the flags ask for (``None``: the agent's simulator driver)."""
+    from cbfswarm.errors import ConfigError
+
+    if args.driver == "sim":
+        given = [
+            flag
+            for flag, value in (
+                ("--robot-host", args.robot_host),
+                ("--robot-name", args.robot_name),
+                ("--calibration", args.calibration),
+            )
+            if value is not None
+        ]
+        if given:
+            raise ConfigError(f"{', '.join(given)} only apply with --driver duckiebot")
+        return None
+    if config.dynamics != "unicycle":
+        raise ConfigError(
+            "--driver duckiebot needs --dynamics unicycle: a Duckiebot is a unicycle, and "
+            "single-integrator commands carry no (v, omega) for its wheels"
+        )
+    from cbfswarm.agent.duckiebot import (
+        DuckiebotConnection,
+        DuckiebotWheelDriver,
+        load_kinematics_calibration,
+    )
+
+    calibration = None
+    if args.calibration is not None:
+        calibration = load_kinematics_calibration(args.calibration)
+    else:
+        print(
+            "cbfswarm agent: no --calibration: using Duckietown's default wheel calibration",
+            file=sys.stderr,
+        )
+    name = args.robot_name or args.robot
+    connection = DuckiebotConnection(
+        args.robot_host or f"{name}.local", args.robot_port, vehicle=name
+    )
+    return DuckiebotWheelDriver(args.robot, connection, calibration)
 
 
 def _run_agent(args: argparse.Namespace) -> int:
@@ -364,18 +502,42 @@ def _run_agent(args: argparse.Namespace) -> int:
         clock=args.clock,
         rate_hz=args.rate,
         pose_source=args.pose_source,
+        stale_after_s=args.stale_after,
+        static_after_s=args.static_after,
+        own_pose_timeout_s=args.own_pose_timeout,
+        faults=faults_from_args(args),
+        cell_size_m=args.cell_size,
+        trigger=args.trigger,
+        status_period_s=None if not args.status_rate else 1.0 / args.status_rate,
     )
+
+    driver = _agent_driver(args, config)  # connects (with retries) before the loop starts
 
     async def main() -> None:
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        session = _session(args)
         try:
-            await Agent(options, config, session).run(stop)
+            session = _session(args)
+        except BaseException:
+            if driver is not None:
+                driver.close()
+            raise
+        agent = Agent(options, config, session, driver)
+        try:
+            report = await agent.run(stop)
         finally:
             session.close()
+        messages_per_s, bytes_per_s = report.pose_message_rate_per_s()
+        print(
+            f"agent {args.robot}: {report.steps} steps, {report.infeasible} braked "
+            f"(infeasible or no answer), {report.stale_pose_steps} braked for a stale own pose, "
+            f"{report.decode_errors} bad messages dropped, {len(report.agents_lost)} agents "
+            f"lost; {report.pose_messages} pose messages received "
+            f"({messages_per_s:.1f} per s, {bytes_per_s / 1024:.1f} KiB/s while running)",
+            flush=True,
+        )
 
     asyncio.run(main())
     return 0
@@ -394,6 +556,7 @@ def _simulator_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     _add_scenario_options(parser)
     _add_sim_options(parser)
     _add_zenoh_options(parser)
+    add_fault_arguments(parser)
     parser.add_argument("--out", type=Path, default=Path("results/swarm"), help="output directory")
     parser.set_defaults(handler=_run_simulator)
 
@@ -532,8 +695,44 @@ def _launch_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         default=None,
         help="give up after this many seconds of wall time [default: none]",
     )
+    parser.add_argument(
+        "--lease-ms",
+        type=int,
+        default=None,
+        help="Zenoh transport lease of every process in ms: how soon a frozen agent "
+        "counts as gone [default: Zenoh's 10000]",
+    )
+    parser.add_argument(
+        "--pose-source",
+        choices=("frames", "cells", "poses"),
+        default="frames",
+        help="how agents get poses: frames (one message per tick with every pose), "
+        "cells (realtime; each agent hears only the grid cell it is in) or poses (one "
+        "message per robot per tick, as from a mocap relay) [default: frames]",
+    )
+    parser.add_argument(
+        "--trigger",
+        choices=("timer", "pose"),
+        default=None,
+        help="agents' realtime stepping: own timer, or on each new frame "
+        "[default: the agents' default]",
+    )
+    parser.add_argument(
+        "--status-rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="agents' realtime status rate [default: after every step]",
+    )
+    parser.add_argument(
+        "--restart-agents",
+        action="store_true",
+        help="start an agent again when it dies (up to 3 times each) instead of stopping "
+        "the swarm; the others treat it as a static obstacle meanwhile",
+    )
     _add_scenario_options(parser)
     _add_sim_options(parser)
+    add_fault_arguments(parser)
     out = parser.add_argument_group("output")
     out.add_argument("--out", type=Path, default=Path("results/swarm"), help="output directory")
     out.add_argument("--no-plots", action="store_true", help="skip the PNG plots and the GIF")
@@ -555,7 +754,27 @@ def _run_launch(args: argparse.Namespace) -> int:
         value = getattr(args, dest)
         if value is not None:
             passthrough += [flag, str(value)]
-    return launch(args, scenario, config, passthrough)
+    if args.lease_ms is not None:
+        passthrough += ["--lease-ms", str(args.lease_ms)]
+    faults = faults_from_args(args)
+    fault_flags: list[str] = []
+    if faults is not None:
+        fault_flags = [
+            "--drop",
+            str(faults.drop),
+            "--delay-ms",
+            str(faults.delay_ms),
+            "--jitter-ms",
+            str(faults.jitter_ms),
+        ]
+        if faults.seed is not None:
+            fault_flags += ["--fault-seed", str(faults.seed)]
+    agent_flags: list[str] = []
+    if args.trigger is not None:
+        agent_flags += ["--trigger", args.trigger]
+    if args.status_rate is not None:
+        agent_flags += ["--status-rate", str(args.status_rate)]
+    return launch(args, scenario, config, passthrough, fault_flags, agent_flags)
 
 
 def _compare_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -572,6 +791,44 @@ def _compare_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) ->
     parser.set_defaults(handler=compare.run)
 
 
+def _mocap_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from cbfswarm.coordinator import mocap
+
+    parser = sub.add_parser(
+        "mocap",
+        help="relay a motion-capture rig (vicon, optitrack, qualisys, vrpn, mock) as robot poses",
+        description=mocap.MOCAP_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    mocap.add_mocap_arguments(parser)
+    _add_zenoh_options(parser)
+    parser.set_defaults(handler=_run_mocap)
+
+
+def _run_mocap(args: argparse.Namespace) -> int:
+    from cbfswarm.coordinator import mocap
+
+    return _in_session(args, lambda session: mocap.run_mocap(args, session))
+
+
+def _security_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from cbfswarm import security
+
+    security.add_parsers(sub, _add_zenoh_options, _session)
+
+
+def _suite_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from cbfswarm.sim import suite
+
+    parser = sub.add_parser(
+        "suite",
+        help="run a seeded randomized suite of scenarios and measure how many finish "
+        "(deadlock target: >= 99 %% of 200)",
+    )
+    suite.add_arguments(parser)
+    parser.set_defaults(handler=suite.run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser (exposed for documentation and tests)."""
     parser = argparse.ArgumentParser(
@@ -586,7 +843,10 @@ def build_parser() -> argparse.ArgumentParser:
     _simulator_parser(sub)
     _coordinator_parser(sub)
     _goto_parser(sub)
+    _mocap_parser(sub)
     _compare_parser(sub)
+    _suite_parser(sub)
+    _security_parser(sub)
     return parser
 
 

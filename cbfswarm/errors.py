@@ -11,9 +11,12 @@ __all__ = [
     "CbfSwarmError",
     "ConfigError",
     "DecodeError",
+    "DriverError",
     "InvalidParameterError",
     "InvalidStateError",
+    "MissingExtraError",
     "ProtocolError",
+    "RobotUnreachableError",
     "SolverError",
 ]
 
@@ -88,4 +91,40 @@ class DecodeError(ProtocolError, ValueError):
     def __init__(self, kind: str, reason: str) -> None:
         super().__init__(f"cannot decode {kind} message: {reason}")
         self.kind = kind
+        self.reason = reason
+
+
+class DriverError(CbfSwarmError, RuntimeError):
+    """Root of wheel-driver errors (the robot's wheels cannot be commanded)."""
+
+
+class MissingExtraError(DriverError, ImportError):
+    """An optional dependency of a driver is not installed.
+
+    Attributes:
+        extra: The ``pip install 'cbfswarm[<extra>]'`` extra that provides it.
+    """
+
+    def __init__(self, extra: str, message: str) -> None:
+        super().__init__(message)
+        self.extra = extra
+
+
+class RobotUnreachableError(DriverError):
+    """A robot did not answer on its command endpoint.
+
+    Attributes:
+        host: Host name or address that was tried.
+        port: TCP port that was tried.
+        attempts: How many times it was tried.
+        reason: The last failure.
+    """
+
+    def __init__(self, host: str, port: int, attempts: int, reason: str) -> None:
+        super().__init__(
+            f"robot at {host}:{port} unreachable after {attempts} attempt(s): {reason}"
+        )
+        self.host = host
+        self.port = port
+        self.attempts = attempts
         self.reason = reason

@@ -31,6 +31,7 @@ from cbfswarm.transport import free_tcp_port, open_session
 __all__ = ["ChildProcess", "LaunchError", "launch"]
 
 STOP_GRACE_S = 5.0  # SIGTERM first (agents brake), SIGKILL after this
+MAX_RESTARTS = 3  # per agent with --restart-agents: more means a crash loop, give up
 
 
 class LaunchError(CbfSwarmError, RuntimeError):
@@ -46,15 +47,20 @@ class ChildProcess:
     log_path: Path
     process: subprocess.Popen[bytes] | None = None
     max_rss_kib: int = 0
+    pids: list[int] = field(default_factory=list)
+    """Every PID this child had (a restarted agent gets a new one)."""
+    restarts: int = 0
 
     def start(self) -> None:
-        log = self.log_path.open("wb")
+        # Append: a restarted child keeps the log of its previous life.
+        log = self.log_path.open("ab")
         try:
             self.process = subprocess.Popen(
                 self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
             )
         finally:
             log.close()
+        self.pids.append(self.process.pid)
 
     @property
     def pid(self) -> int:
@@ -103,8 +109,21 @@ class _Telemetry:
                 self.solve_times_s.append(status.solve_time_s)
 
 
-def launch(args: argparse.Namespace, scenario: Any, config: Any, passthrough: list[str]) -> int:
-    """Run the multi-process swarm described by ``args``; returns the exit status."""
+def launch(
+    args: argparse.Namespace,
+    scenario: Any,
+    config: Any,
+    passthrough: list[str],
+    fault_flags: list[str] | None = None,
+    agent_flags: list[str] | None = None,
+) -> int:
+    """Run the multi-process swarm described by ``args``; returns the exit status.
+
+    ``passthrough`` goes to every child, ``fault_flags`` (fault injection) to the
+    simulator and the agents, ``agent_flags`` to the agents only."""
+    faults = list(fault_flags or [])
+    pose_source = getattr(args, "pose_source", "frames")
+    cell_flags = ["--cell-frames"] if pose_source == "cells" else []
     from cbfswarm.cli import print_summary, write_run_outputs
     from cbfswarm.sim.runner import metrics_from_trajectory
     from cbfswarm.sim.trajectory import Trajectory
@@ -119,7 +138,16 @@ def launch(args: argparse.Namespace, scenario: Any, config: Any, passthrough: li
     children = [
         ChildProcess(
             "simulator",
-            [*python, "simulator", *common, "--out", str(out), *passthrough],
+            [
+                *python,
+                "simulator",
+                *common,
+                "--out",
+                str(out),
+                *cell_flags,
+                *passthrough,
+                *faults,
+            ],
             logs / "simulator.log",
         ),
         ChildProcess(
@@ -133,13 +161,24 @@ def launch(args: argparse.Namespace, scenario: Any, config: Any, passthrough: li
             f"agent-{robot}",
             # The simulator publishes frames (every pose in one tick message): one
             # delivery per agent per tick instead of one per robot.
-            [*python, "agent", "--id", robot, "--pose-source", "frames", *common, *passthrough],
+            [
+                *python,
+                "agent",
+                "--id",
+                robot,
+                "--pose-source",
+                pose_source,
+                *common,
+                *passthrough,
+                *faults,
+                *(agent_flags or []),
+            ],
             logs / f"agent-{robot}.log",
         )
         for robot in scenario.robot_ids
     ]
     telemetry = _Telemetry()
-    session = open_session(listen=[endpoint])
+    session = open_session(listen=[endpoint], lease_ms=getattr(args, "lease_ms", None))
     subscriber = session.declare_subscriber(protocol.status_key(swarm, "*"), telemetry.on_status)
     print(
         f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock {args.clock}; "
@@ -147,24 +186,27 @@ def launch(args: argparse.Namespace, scenario: Any, config: Any, passthrough: li
         flush=True,
     )
     interrupted = False
+    terminated: list[bool] = []
+    previous_sigterm = _sigterm_interrupts(terminated)
     failure: str | None = None
     started = time.monotonic()
     try:
         for child in children:
             child.start()
-        (out / "processes.json").write_text(
-            json.dumps({c.name: c.pid for c in children}, indent=2) + "\n", encoding="utf-8"
-        )
-        failure = _supervise(children, telemetry, scenario, config, args)
+        _write_pids(out, children)
+        failure = _supervise(children, telemetry, scenario, config, args, out)
     except KeyboardInterrupt:
         interrupted = True
     finally:
         _stop_all(children)
         subscriber.undeclare()
         session.close()
+        if previous_sigterm is not None:
+            signal.signal(signal.SIGTERM, previous_sigterm)
     if interrupted:
-        print("cbfswarm launch: interrupted; every process stopped", file=sys.stderr)
-        return 130
+        what = "terminated" if terminated else "interrupted"
+        print(f"cbfswarm launch: {what}; every process stopped", file=sys.stderr)
+        return 128 + signal.SIGTERM if terminated else 130
     if failure is not None:
         print(f"cbfswarm launch: {failure}; every process stopped", file=sys.stderr)
         return 1
@@ -197,6 +239,7 @@ def launch(args: argparse.Namespace, scenario: Any, config: Any, passthrough: li
         )
         / 1024,
         "telemetry_decode_errors": telemetry.decode_errors,
+        "agent_restarts": {c.name: c.restarts for c in children if c.restarts},
     }
     write_run_outputs(
         trajectory, result, out, plots=not args.no_plots, gif=not args.no_gif, quiet=args.quiet
@@ -217,14 +260,32 @@ def launch(args: argparse.Namespace, scenario: Any, config: Any, passthrough: li
     return 0
 
 
+def _write_pids(out: Path, children: list[ChildProcess]) -> None:
+    """``processes.json``: name -> current PID, and every PID ever started (restarts)."""
+    (out / "processes.json").write_text(
+        json.dumps(
+            {
+                "current": {c.name: c.pid for c in children},
+                "all": [pid for c in children for pid in c.pids],
+            },
+            indent=2,
+        )
+        + "\n",
+        encoding="utf-8",
+    )
+
+
 def _supervise(
     children: list[ChildProcess],
     telemetry: _Telemetry,
     scenario: Any,
     config: Any,
     args: argparse.Namespace,
+    out: Path,
 ) -> str | None:
-    """Wait for the simulator to finish; return a failure message if a child dies first."""
+    """Wait for the simulator to finish; return a failure message if a child dies first
+    (with ``--restart-agents``, a dead agent is started again instead, up to
+    ``MAX_RESTARTS`` times)."""
     from cbfswarm.cli import progress_bar
 
     simulator = children[0]
@@ -242,7 +303,24 @@ def _supervise(
                 )
             for child in children[1:]:
                 code = child.poll()
-                if code is not None and (code != 0 or child.name.startswith("agent-")):
+                is_agent = child.name.startswith("agent-")
+                if (
+                    code is not None
+                    and is_agent
+                    and getattr(args, "restart_agents", False)
+                    and child.restarts < MAX_RESTARTS
+                ):
+                    child.restarts += 1
+                    print(
+                        f"cbfswarm launch: {child.name} (pid {child.pid}) exited with status "
+                        f"{code}; restarting it ({child.restarts}/{MAX_RESTARTS})",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+                    child.start()
+                    _write_pids(out, children)
+                    continue
+                if code is not None and (code != 0 or is_agent):
                     return (
                         f"{child.name} (pid {child.pid}) exited with status {code}:\n"
                         f"{child.log_tail()}"
@@ -271,6 +349,22 @@ def _robots_at_goal(telemetry: _Telemetry, tolerance_m: float) -> int:
             continue
         count += int(np.hypot(s.x_m - s.goal_x_m, s.y_m - s.goal_y_m) <= tolerance_m)
     return count
+
+
+def _sigterm_interrupts(terminated: list[bool]) -> Any:
+    """Make SIGTERM unwind like Ctrl-C, so the launcher stops every child instead of
+    dying and orphaning them; ``terminated`` records that it came. Only the first
+    SIGTERM interrupts (a second one must not cut the stopping short). Returns the
+    previous handler, or None off the main thread (handlers cannot be set there)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def on_sigterm(signum: int, frame: Any) -> None:
+        if not terminated:
+            terminated.append(True)
+            raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, on_sigterm)
 
 
 def _stop_all(children: list[ChildProcess]) -> None:

@@ -26,7 +26,9 @@ version, :data:`PROTOCOL_VERSION`) and ``"t"`` (the type tag, e.g. ``"pose"``). 
 field listed in a schema must be present (optional values are sent as nil); unknown
 fields are rejected. Floats must be finite; msgpack integers are accepted for float
 fields (some encoders write ``1.0`` as ``1``) but booleans are never accepted as
-numbers, and floats never as integers.
+numbers, and floats never as integers. Positions are bounded by
+:data:`MAX_ABS_POSITION_M`, and a payload may hold at most :data:`MAX_CONTAINERS` maps
+and arrays (one more per pose in a :class:`SimTick`).
 
 Decoding is strict: any malformed payload raises :class:`~cbfswarm.errors.DecodeError`
 and nothing else, so a Zenoh callback only has to catch that one exception.
@@ -48,11 +50,15 @@ from cbfswarm.errors import DecodeError, InvalidParameterError
 
 __all__ = [
     "ALIVE_TOPIC",
+    "DEFAULT_ARENA_HALF_SIZE_M",
     "DESIRED_TOPIC",
     "GOAL_ACK_TOPIC",
     "GOAL_TOPIC",
     "ID_PATTERN",
     "KEY_PREFIX",
+    "MAX_ABS_POSITION_M",
+    "MAX_CONTAINERS",
+    "MAX_FUTURE_STAMP_S",
     "MAX_ID_LEN",
     "MAX_INT",
     "MAX_PAYLOAD_BYTES",
@@ -76,6 +82,7 @@ __all__ = [
     "DesiredVelocity",
     "Goal",
     "GoalAck",
+    "GoalReply",
     "Message",
     "Pose",
     "RobotKey",
@@ -92,6 +99,7 @@ __all__ = [
     "pose_key",
     "robot_key",
     "safe_velocity_key",
+    "sim_cell_key",
     "sim_tick_key",
     "status_key",
     "swarm_key",
@@ -122,6 +130,26 @@ MAX_TEXT_LEN = 1024
 
 MAX_INT = (1 << 63) - 1
 """Largest integer field value (fits a signed 64-bit integer in every language)."""
+
+MAX_ABS_POSITION_M = 1e6
+"""Largest accepted ``|x|`` / ``|y|`` of a position (:class:`Pose`, :class:`Goal`), metres.
+
+1000 km is far beyond any arena; larger values are absurd and overflow squared
+distances (``(1e200) ** 2`` is ``inf``), so decoders reject them."""
+
+MAX_CONTAINERS = 8
+"""Most msgpack maps + arrays accepted in one payload (every message but :class:`SimTick`,
+which may hold one more per pose). Bounds the memory and time a hostile payload costs:
+1 MiB of empty maps would otherwise become a million Python dicts."""
+
+MAX_FUTURE_STAMP_S = 2.0
+"""Receiver rule: an agent drops a message stamped more than this many seconds ahead
+of its own wall clock (clocks of one swarm must agree to better than that, e.g. NTP).
+A pose from the future would otherwise shadow every genuine later pose of its robot
+(receivers keep the newest stamp). Sim-time stamps are always in the past."""
+
+DEFAULT_ARENA_HALF_SIZE_M = 100.0
+"""Default arena of an agent: it rejects goals with ``|x|`` or ``|y|`` beyond this (m)."""
 
 ID_PATTERN = r"[A-Za-z0-9_-]{1,64}"
 """Regular expression a swarm, robot or issuer id must match in full."""
@@ -284,6 +312,25 @@ def sim_tick_key(swarm: str) -> str:
     """Key of the simulator's :class:`SimTick`: ``cbfswarm/<swarm>/sim/tick``."""
     swarm = validate_id("swarm", swarm, allow_wildcard=True)
     return f"{KEY_PREFIX}/{swarm}/{SIM_NAMESPACE}/{SIM_TICK_TOPIC}"
+
+
+SIM_CELL_TOPIC = "cell"
+
+MAX_CELL_INDEX = 1_000_000
+"""Largest grid cell index magnitude in a cell key."""
+
+
+def sim_cell_key(swarm: str, cell_x: int, cell_y: int) -> str:
+    """Key of the simulator's frame for one grid cell (a :class:`SimTick` holding the
+    poses of every robot within one cell size of that cell's square):
+    ``cbfswarm/<swarm>/sim/cell/<cell_x>/<cell_y>``. Cell (i, j) is the square
+    ``[i L, (i + 1) L) x [j L, (j + 1) L)`` of the world frame, L the cell size (m), see
+    :mod:`cbfswarm.cells`."""
+    swarm = validate_id("swarm", swarm, allow_wildcard=True)
+    for name, value in (("cell_x", cell_x), ("cell_y", cell_y)):
+        if type(value) is not int or abs(value) > MAX_CELL_INDEX:
+            raise _invalid_parameter(name, value, f"must be an int within +/-{MAX_CELL_INDEX}")
+    return f"{KEY_PREFIX}/{swarm}/{SIM_NAMESPACE}/{SIM_CELL_TOPIC}/{cell_x}/{cell_y}"
 
 
 def swarm_key(swarm: str) -> str:
@@ -459,6 +506,7 @@ _ISSUER = _identifier(robot=False)
 _FINITE = _float()
 _NON_NEGATIVE = _float(0.0)
 _DUTY = _float(-1.0, 1.0)
+_POSITION = _float(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
 
 
 def _identity(value: object) -> object:
@@ -485,8 +533,19 @@ def _nbytes(payload: bytes | bytearray | memoryview) -> int:
     return payload.nbytes if isinstance(payload, memoryview) else len(payload)
 
 
-def _unpack(kind: str, payload: object, limit: int) -> dict[Any, Any]:
-    """Bytes -> top-level msgpack map, or DecodeError."""
+class _TooManyContainersError(Exception):
+    pass
+
+
+def _unpack(
+    kind: str, payload: object, limit: int, max_containers: int = MAX_CONTAINERS
+) -> dict[Any, Any]:
+    """Bytes -> top-level msgpack map, or DecodeError.
+
+    At most ``max_containers`` maps + arrays are built: the hooks run as each one is
+    completed, so a payload packed with empty maps fails after that many, not after a
+    million allocations.
+    """
     if not isinstance(payload, bytes | bytearray | memoryview):
         hint = " (use sample.payload.to_bytes())" if _type_name(payload) == "ZBytes" else ""
         raise DecodeError(kind, f"payload must be bytes, got {_type_name(payload)}{hint}")
@@ -495,8 +554,26 @@ def _unpack(kind: str, payload: object, limit: int) -> dict[Any, Any]:
         raise DecodeError(kind, "empty payload")
     if size > limit:
         raise DecodeError(kind, f"payload is {size} bytes, limit is {limit}")
+    budget = max_containers
+
+    def count(container: Any) -> Any:
+        nonlocal budget
+        budget -= 1
+        if budget < 0:
+            raise _TooManyContainersError
+        return container
+
     try:
-        data = msgpack.unpackb(payload, raw=False, strict_map_key=True, timestamp=0)
+        data = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            timestamp=0,
+            object_hook=count,
+            list_hook=count,
+        )
+    except _TooManyContainersError:
+        raise DecodeError(kind, f"more than {max_containers} maps / arrays") from None
     except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ...)
         detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
         raise DecodeError(kind, f"not valid msgpack ({detail})"[:300]) from None
@@ -538,6 +615,8 @@ class _MessageBase:
     """Value of the ``"t"`` field."""
     MAX_PAYLOAD_BYTES: ClassVar[int] = MAX_PAYLOAD_BYTES
     """Largest payload :meth:`decode` accepts."""
+    MAX_CONTAINERS: ClassVar[int] = MAX_CONTAINERS
+    """Most msgpack maps + arrays :meth:`decode` accepts in one payload."""
     _FIELDS: ClassVar[tuple[_Field, ...]]
     _WIRE_KEYS: ClassVar[frozenset[str]]
 
@@ -602,7 +681,7 @@ class _MessageBase:
             DecodeError: anything wrong with the payload (and no other exception).
         """
         kind = cls.TYPE_TAG
-        data = _unpack(kind, payload, cls.MAX_PAYLOAD_BYTES)
+        data = _unpack(kind, payload, cls.MAX_PAYLOAD_BYTES, cls.MAX_CONTAINERS)
         tag = _check_version(kind, data)
         if tag != kind:
             raise DecodeError(kind, f"type tag mismatch: expected {kind!r}, got {tag[:80]!r}")
@@ -624,8 +703,8 @@ class Pose(_MessageBase):
         robot: Robot id.
         stamp_s: Time the pose was measured, seconds (>= 0; wall clock or sim time).
         frame: Reference frame name (``[A-Za-z0-9_./-]{1,64}``, e.g. ``"world"``).
-        x_m: Position x in ``frame``, metres.
-        y_m: Position y in ``frame``, metres.
+        x_m: Position x in ``frame``, metres (``|x_m| <= MAX_ABS_POSITION_M``).
+        y_m: Position y in ``frame``, metres (same bound).
         theta_rad: Heading, radians, counter-clockwise from the x axis (any finite value).
         source: Who measured it: ``"sim"``, ``"mocap"`` or ``"odometry"``.
         tick: Simulation tick index in lockstep mode, else ``None``.
@@ -636,8 +715,8 @@ class Pose(_MessageBase):
         _Field("robot", "r", _ROBOT),
         _Field("stamp_s", "s", _NON_NEGATIVE),
         _Field("frame", "f", _token),
-        _Field("x_m", "x", _FINITE),
-        _Field("y_m", "y", _FINITE),
+        _Field("x_m", "x", _POSITION),
+        _Field("y_m", "y", _POSITION),
         _Field("theta_rad", "th", _FINITE),
         _Field("source", "src", _choice(POSE_SOURCES)),
         _Field("tick", "k", _optional(_int)),
@@ -707,8 +786,9 @@ class Goal(_MessageBase):
 
     Attributes:
         robot: Robot id the goal is for.
-        x_m: Goal x in the pose frame, metres.
-        y_m: Goal y in the pose frame, metres.
+        x_m: Goal x in the pose frame, metres (``|x_m| <= MAX_ABS_POSITION_M``; the
+            agent's arena is usually much smaller).
+        y_m: Goal y in the pose frame, metres (same bound).
         heading_rad: Final heading, radians, or ``None`` for "any heading".
         stamp_s: Time the goal was issued, seconds (>= 0); echoed in :class:`GoalAck`.
         issuer: Id of whoever sent it (``[A-Za-z0-9_-]{1,64}``), echoed in the ack.
@@ -717,8 +797,8 @@ class Goal(_MessageBase):
     TYPE_TAG: ClassVar[str] = "goal"
     _FIELDS: ClassVar[tuple[_Field, ...]] = (
         _Field("robot", "r", _ROBOT),
-        _Field("x_m", "x", _FINITE),
-        _Field("y_m", "y", _FINITE),
+        _Field("x_m", "x", _POSITION),
+        _Field("y_m", "y", _POSITION),
         _Field("heading_rad", "h", _optional(_FINITE)),
         _Field("stamp_s", "s", _NON_NEGATIVE),
         _Field("issuer", "i", _ISSUER),
@@ -730,6 +810,55 @@ class Goal(_MessageBase):
     heading_rad: float | None
     stamp_s: float
     issuer: str
+
+    @classmethod
+    def decode_for_reply(cls, payload: bytes) -> GoalReply:
+        """Decode a goal payload, or at least enough of it to answer it.
+
+        A goal that fails strict validation (NaN coordinate, wrong type, unknown field,
+        wrong version, ...) still deserves a rejection its issuer can see: if the payload
+        is a readable msgpack map whose ``"i"`` is a valid id, the returned
+        :class:`GoalReply` has ``goal=None``, that issuer, the ``"s"`` stamp if it is a
+        valid stamp (else ``None``) and the decoder's reason.
+
+        Raises:
+            DecodeError: the payload cannot even be addressed (not a map, no valid
+                issuer); the error of strict decoding.
+        """
+        try:
+            goal = cls.decode(payload)
+        except DecodeError as error:
+            try:
+                data = _unpack(cls.TYPE_TAG, payload, cls.MAX_PAYLOAD_BYTES, cls.MAX_CONTAINERS)
+            except DecodeError:
+                raise error from None
+            issuer = data.get("i")
+            if not is_valid_id(issuer):
+                raise error from None
+            try:
+                stamp_s: float | None = _NON_NEGATIVE(data.get("s"))
+            except _FieldError:
+                stamp_s = None
+            return GoalReply(None, str(issuer), stamp_s, str(error)[:MAX_TEXT_LEN])
+        return GoalReply(goal, goal.issuer, goal.stamp_s, "")
+
+
+class GoalReply(NamedTuple):
+    """What :meth:`Goal.decode_for_reply` found in a goal payload.
+
+    Attributes:
+        goal: The goal, or ``None`` if the payload failed strict validation.
+        issuer: Id of the issuer, to put in the :class:`GoalAck`.
+        goal_stamp_s: Stamp of the goal, for :attr:`GoalAck.goal_stamp_s` (``None`` if
+            the payload had no valid one).
+        reason: Why strict validation failed (at most :data:`MAX_TEXT_LEN` characters);
+            empty when ``goal`` is set.
+    """
+
+    goal: Goal | None
+    issuer: str
+    goal_stamp_s: float | None
+    reason: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -788,7 +917,8 @@ class AgentStatus(_MessageBase):
         wheel_right: Last right duty cycle sent, in [-1, 1].
         infeasible_count: Number of infeasible filter steps since start.
         dropped_messages: Number of messages dropped (stale, out of order, queue full).
-        decode_errors: Number of payloads rejected by the decoder.
+        decode_errors: Number of messages dropped as bad input (rejected by the decoder
+            or by the receiver's checks, e.g. a pose on another robot's key).
         pose_age_s: Age of the robot's own pose, seconds (>= 0), or ``None``.
         x_m: Own position x, metres, or ``None``.
         y_m: Own position y, metres, or ``None``.
@@ -995,6 +1125,7 @@ class SimTick(_MessageBase):
 
     TYPE_TAG: ClassVar[str] = "sim_tick"
     MAX_PAYLOAD_BYTES: ClassVar[int] = MAX_SIM_TICK_PAYLOAD_BYTES
+    MAX_CONTAINERS: ClassVar[int] = MAX_CONTAINERS + MAX_SIM_TICK_POSES
     _FIELDS: ClassVar[tuple[_Field, ...]] = (
         _Field("tick", "k", _int),
         _Field("sim_time_s", "st", _NON_NEGATIVE),
@@ -1033,6 +1164,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
 _ANY_KIND = "cbfswarm"  # DecodeError.kind of decode_any before the type tag is known
 
 _MAX_ANY_PAYLOAD_BYTES = max(cls.MAX_PAYLOAD_BYTES for cls in MESSAGE_TYPES.values())
+_MAX_ANY_CONTAINERS = max(cls.MAX_CONTAINERS for cls in MESSAGE_TYPES.values())
 
 
 def decode_any(payload: bytes) -> Message:
@@ -1042,7 +1174,7 @@ def decode_any(payload: bytes) -> Message:
         DecodeError: anything wrong with the payload (and no other exception); ``kind``
             is the type tag once it is known, ``"cbfswarm"`` before.
     """
-    data = _unpack(_ANY_KIND, payload, _MAX_ANY_PAYLOAD_BYTES)
+    data = _unpack(_ANY_KIND, payload, _MAX_ANY_PAYLOAD_BYTES, _MAX_ANY_CONTAINERS)
     tag = _check_version(_ANY_KIND, data)
     cls = MESSAGE_TYPES.get(tag)
     if cls is None:

@@ -46,8 +46,9 @@ def alive(pid: int) -> bool:
 
 
 def assert_all_stopped(out: Path) -> None:
-    pids = json.loads((out / "processes.json").read_text())
-    still = {name: pid for name, pid in pids.items() if alive(pid)}
+    """Every process the launcher ever started (restarted agents included) is gone."""
+    pids = json.loads((out / "processes.json").read_text())["all"]
+    still = [pid for pid in pids if alive(pid)]
     assert not still, f"processes outlived the launcher: {still}"
 
 
@@ -128,7 +129,7 @@ def running_swarm(out: Path, agents: int) -> Iterator[tuple[subprocess.Popen[str
         while not processes.exists() and time.monotonic() < deadline:
             time.sleep(0.1)
         time.sleep(2.0)  # let the swarm start moving
-        yield launcher, json.loads(processes.read_text())
+        yield launcher, json.loads(processes.read_text())["current"]
     finally:
         if launcher.poll() is None:
             launcher.kill()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 from typing import Any
 
 import msgpack
@@ -44,6 +45,7 @@ robot_ids = ids.filter(lambda s: s != "sim")
 tokens = st.from_regex(r"[A-Za-z0-9_./-]{1,64}", fullmatch=True)
 texts = st.text(max_size=MAX_TEXT_LEN)
 finite = st.floats(allow_nan=False, allow_infinity=False)
+positions = st.floats(min_value=-proto.MAX_ABS_POSITION_M, max_value=proto.MAX_ABS_POSITION_M)
 non_negative = st.floats(min_value=0.0, allow_nan=False, allow_infinity=False)
 duty = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False)
 counts = st.integers(min_value=0, max_value=proto.MAX_INT)
@@ -54,8 +56,8 @@ poses = st.builds(
     robot=robot_ids,
     stamp_s=non_negative,
     frame=tokens,
-    x_m=finite,
-    y_m=finite,
+    x_m=positions,
+    y_m=positions,
     theta_rad=finite,
     source=st.sampled_from(sorted(proto.POSE_SOURCES)),
     tick=ticks,
@@ -73,8 +75,8 @@ wheel_commands = st.builds(
 goals = st.builds(
     Goal,
     robot=robot_ids,
-    x_m=finite,
-    y_m=finite,
+    x_m=positions,
+    y_m=positions,
     heading_rad=st.none() | finite,
     stamp_s=non_negative,
     issuer=ids,
@@ -305,8 +307,9 @@ def test_large_sim_tick_round_trips() -> None:
 
 def test_worst_case_sim_tick_fits_in_its_limit() -> None:
     long_frame = "f" * proto.MAX_TOKEN_LEN
+    far = proto.MAX_ABS_POSITION_M
     pose_list = tuple(
-        Pose("r" * 59 + f"{i:05d}", 1e300, long_frame, -1e300, 1e300, 1e300, "odometry", 2**62)
+        Pose("r" * 59 + f"{i:05d}", 1e300, long_frame, -far, far, 1e300, "odometry", 2**62)
         for i in range(MAX_SIM_TICK_POSES)
     )
     payload = SimTick(2**62, 1e300, 1e300, pose_list).encode()
@@ -756,3 +759,153 @@ def test_each_decoder_rejects_other_types(message: Message, other: str) -> None:
         return
     error = _decode_error(MESSAGE_TYPES[other].decode, message.encode())
     assert "type tag mismatch" in error.reason
+
+
+# --------------------------------------------------------------------------------------
+# Absurd magnitudes and payload bombs
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("value", [proto.MAX_ABS_POSITION_M * 1.0001, -1e300, 1e200])
+@pytest.mark.parametrize("wire_key", ["x", "y"])
+def test_absurd_positions_are_rejected(value: float, wire_key: str) -> None:
+    limit = f"must be in [-{proto.MAX_ABS_POSITION_M}, {proto.MAX_ABS_POSITION_M}]"
+    assert limit in _decode_error(Pose.decode, _pose_wire(**{wire_key: value})).reason
+    goal = _wire_of(Goal("db01", 0.0, 0.0, None, 0.0, "op"), **{wire_key: value})
+    assert limit in _decode_error(Goal.decode, goal).reason
+    nested = {k: v for k, v in _wire(_valid_pose()).items() if k not in "vt"}
+    tick = _wire_of(SimTick(0, 0.0, 0.0), p=[{**nested, wire_key: value}])
+    assert limit in _decode_error(SimTick.decode, tick).reason
+    with pytest.raises(InvalidParameterError):
+        Pose("db01", 0.0, "world", value, 0.0, 0.0, "sim")
+    # The bound itself is a valid position.
+    edge = proto.MAX_ABS_POSITION_M
+    assert Pose.decode(_pose_wire(**{wire_key: -edge})).x_m in (1.0, -edge)
+
+
+def _empty_maps(count: int) -> bytes:
+    return b"\xdd" + count.to_bytes(4, "big") + b"\x80" * count
+
+
+@pytest.mark.parametrize(
+    ("decode", "count"),
+    [
+        (Pose.decode, MAX_PAYLOAD_BYTES - 5),
+        (SimTick.decode, proto.MAX_SIM_TICK_PAYLOAD_BYTES - 5),
+        (decode_any, proto.MAX_SIM_TICK_PAYLOAD_BYTES - 5),
+    ],
+)
+def test_payload_of_empty_maps_fails_fast(decode: Any, count: int) -> None:
+    # 4 MiB of empty maps would otherwise be 4 million dicts (~0.7 s, ~300 MB).
+    payload = _empty_maps(count)
+    start = time.perf_counter()
+    error = _decode_error(decode, payload)
+    assert "maps / arrays" in error.reason or "limit is" in error.reason
+    assert time.perf_counter() - start < 0.1
+
+
+def test_container_budget_allows_a_full_sim_tick_but_no_nesting_elsewhere() -> None:
+    assert Pose.decode(_valid_pose().encode()) == _valid_pose()
+    nested_lists = _pose_wire(x=[[[[[[[[[1]]]]]]]]])
+    assert "more than 8 maps / arrays" in _decode_error(Pose.decode, nested_lists).reason
+    assert "must be a number, got list" in _decode_error(Pose.decode, _pose_wire(x=[1])).reason
+
+
+# --------------------------------------------------------------------------------------
+# Goal.decode_for_reply: answering goals that fail validation
+# --------------------------------------------------------------------------------------
+
+
+def _goal_wire(**changes: object) -> bytes:
+    wire = _wire(Goal("db01", 1.0, 2.0, None, 3.0, "operator"))
+    for key, value in changes.items():
+        if value is _DELETE:
+            del wire[key]
+        else:
+            wire[key] = value
+    return _pack(wire)
+
+
+def test_decode_for_reply_of_a_valid_goal() -> None:
+    goal = Goal("db01", 1.0, 2.0, None, 3.0, "operator")
+    assert Goal.decode_for_reply(goal.encode()) == proto.GoalReply(goal, "operator", 3.0, "")
+
+
+@pytest.mark.parametrize(
+    ("payload", "stamp", "reason_part"),
+    [
+        (_goal_wire(x=math.nan), 3.0, "field 'x' (x_m): must be finite, got nan"),
+        (_goal_wire(y=-math.inf), 3.0, "field 'y' (y_m): must be finite"),
+        (_goal_wire(x=1e300), 3.0, "field 'x' (x_m): must be in"),
+        (_goal_wire(h=math.nan), 3.0, "field 'h' (heading_rad): must be finite"),
+        (_goal_wire(x="1"), 3.0, "must be a number, got str"),
+        (_goal_wire(s=math.nan), None, "field 's' (stamp_s)"),
+        (_goal_wire(s=-1.0), None, "field 's' (stamp_s)"),
+        (_goal_wire(s=True), None, "field 's' (stamp_s)"),
+        (_goal_wire(v=2), 3.0, "unsupported protocol version 2"),
+        (_goal_wire(t="pose"), 3.0, "type tag mismatch"),
+        (_goal_wire(r="sim"), 3.0, "'sim' is reserved"),
+        (_goal_wire(extra=1), 3.0, "unknown field(s) 'extra'"),
+        (_goal_wire(h=_DELETE), 3.0, "missing field(s) ['h']"),
+    ],
+)
+def test_decode_for_reply_of_an_invalid_goal(
+    payload: bytes, stamp: float | None, reason_part: str
+) -> None:
+    reply = Goal.decode_for_reply(payload)
+    assert reply.goal is None and reply.issuer == "operator"
+    assert reply.goal_stamp_s == stamp
+    assert reason_part in reply.reason and reply.reason.startswith("cannot decode goal")
+    # What the agent builds from it is a valid ack.
+    ack = GoalAck("db01", False, reply.reason, 4.0, reply.issuer, reply.goal_stamp_s)
+    assert GoalAck.decode(ack.encode()) == ack
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [
+        b"\xc1garbage",
+        _pack([1, 2]),
+        _goal_wire(i=_DELETE, x=math.nan),
+        _goal_wire(i="op/x", x=math.nan),
+        _goal_wire(i=7),
+        b"\x00" * (MAX_PAYLOAD_BYTES + 1),
+    ],
+)
+def test_decode_for_reply_raises_when_it_cannot_be_answered(payload: bytes) -> None:
+    with pytest.raises(DecodeError) as info:
+        Goal.decode_for_reply(payload)
+    assert info.value.kind == "goal"
+
+
+def test_decode_for_reply_bounds_the_reason() -> None:
+    reply = Goal.decode_for_reply(_goal_wire(**{f"k{i:04d}": 0 for i in range(400)}))
+    assert reply.goal is None and 0 < len(reply.reason) <= MAX_TEXT_LEN
+
+
+@SETTINGS
+@given(data=st.data(), goal=goals, value=msgpack_values)
+def test_decode_for_reply_fuzz(data: st.DataObject, goal: Goal, value: object) -> None:
+    wire = _wire(goal)
+    key = data.draw(st.sampled_from(sorted(wire)))
+    wire[key] = value
+    try:
+        reply = Goal.decode_for_reply(_pack(wire))
+    except DecodeError as error:
+        # Unanswerable: no valid issuer, or a payload bomb (too many nested containers).
+        assert (key == "i" and not proto.is_valid_id(value)) or "maps / arrays" in error.reason
+        return
+    assert proto.is_valid_id(reply.issuer) and len(reply.reason) <= MAX_TEXT_LEN
+    if reply.goal is None:
+        assert reply.reason
+        with pytest.raises(DecodeError):
+            Goal.decode(_pack(wire))
+    else:
+        assert reply.reason == "" and reply.goal == Goal.decode(_pack(wire))
+
+
+@SETTINGS
+@given(payload=st.binary(max_size=256))
+def test_decode_for_reply_of_random_bytes_raises_only_decode_error(payload: bytes) -> None:
+    with contextlib.suppress(DecodeError):
+        Goal.decode_for_reply(payload)

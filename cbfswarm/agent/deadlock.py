@@ -7,16 +7,36 @@ seed's section 5.1). A robot is *blocked* when, for ``window_s``, it has not com
 than ``far_m`` from the goal, and its filter has binding rows. A blocked robot rotates
 its desired velocity by ``angle_rad`` for ``hold_s``, clockwise: it "keeps right", like
 traffic. All robots turning the same way breaks every symmetric standoff
-deterministically and makes a crowd circulate like a roundabout. A robot that is found
-blocked again without having made progress since its last rotation tries the other
-side (a robot wedged against a right-hand neighbour gets out by the left) and turns
-further (up to ``max_widening`` times the angle, so a robot pressed into a jam backs
-out), and goes back to keeping right once it has progressed. Hold times differ slightly
-from robot to robot (a stable hash of the id), so robots in a symmetric ring do not
-act in lockstep.
+deterministically and makes a crowd circulate like a roundabout.
+
+When a robot is found blocked again without having come closer to its goal since its
+last rotation, what happens next depends on whether it *moved* in the meantime:
+
+- it moved at least ``wedged_m``: it is going round an obstacle (a wall of robots
+  parked at their goals, a slow crowd) and keeps its side, like a wall follower that
+  does not turn back halfway round; switching sides there would make it oscillate
+  about the point farthest from its goal;
+- it barely moved: it is *wedged* (against a neighbour on that side, or face to face
+  in a one-robot-wide gap). It tries the other side, and after ``widen_after`` wedged
+  rotations in a row it turns further (up to ``max_widening`` times the angle, so it
+  backs out of the gap). Because a robot that backed out has moved, its next rotation
+  is a plain one again: backing out cannot run away from the goal.
+
+A robot goes back to keeping right once it has progressed. Hold times differ slightly
+from robot to robot (a stable hash of the id), so robots in a symmetric ring do not act
+in lockstep.
+
+Resolution is measured per *episode*: an episode opens when a robot that was not
+blocked is found blocked, and it is *resolved* once the robot is ``resolved_m`` closer
+to its goal than when the episode opened (or within ``far_m`` of it). Detections of a
+robot whose episode is open (the rule trying again) belong to the same episode.
 
 Safety is untouched: the perturbed velocity is only a new *desired* velocity, and it
 still goes through the CBF filter.
+
+Every operation is element-wise over robots, so a resolver for N robots (the
+in-process simulator) and N resolvers for one robot each (the agent processes) make
+bit-identical decisions.
 """
 
 from __future__ import annotations
@@ -47,11 +67,15 @@ class DeadlockConfig:
         far_m: Robots closer than this to their goal are never considered blocked (m).
         angle_rad: Clockwise rotation of the desired velocity while resolving (rad).
         hold_s: How long the rotation is applied once triggered (s).
-        max_widening: A robot blocked again without progress rotates by up to this many
-            times ``angle_rad`` (1 disables widening).
-        widen_after: Rotations in a row without progress before the angle widens.
+        max_widening: A wedged robot rotates by up to this many times ``angle_rad``
+            (1 disables widening).
+        widen_after: Wedged rotations in a row before the angle widens.
         hold_spread: Hold times are spread over ``[1, 1 + hold_spread) * hold_s`` by robot
             index, so that robots trapped in a symmetric ring stop acting in lockstep.
+        wedged_m: A robot blocked again that moved less than this since its last
+            rotation (and got no closer) is wedged: it switches sides (m).
+        resolved_m: An episode is resolved once the robot is this much closer to its
+            goal than when the episode opened (m).
     """
 
     window_s: float = 0.2
@@ -62,6 +86,8 @@ class DeadlockConfig:
     max_widening: int = 3
     widen_after: int = 5
     hold_spread: float = 0.5
+    wedged_m: float = 0.05
+    resolved_m: float = 0.17
 
     def __post_init__(self) -> None:
         _validation.positive("window_s", self.window_s)
@@ -70,10 +96,12 @@ class DeadlockConfig:
         _validation.positive("angle_rad", self.angle_rad)
         _validation.positive("hold_s", self.hold_s)
         _validation.non_negative("hold_spread", self.hold_spread)
-        if not isinstance(self.max_widening, int) or self.max_widening < 1:
-            raise InvalidParameterError(
-                "max_widening", self.max_widening, "must be an integer >= 1"
-            )
+        _validation.positive("wedged_m", self.wedged_m)
+        _validation.positive("resolved_m", self.resolved_m)
+        for name in ("max_widening", "widen_after"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise InvalidParameterError(name, value, "must be an integer >= 1")
 
 
 class DeadlockResolver:
@@ -81,6 +109,14 @@ class DeadlockResolver:
 
     Call :meth:`adjust` with the desired velocities before filtering, then
     :meth:`observe` with the number of binding rows each robot's filter reported.
+
+    Counters (arrays of N, since construction):
+
+    - ``events``: detections (times a robot was found blocked and a rotation started);
+    - ``episodes``: episodes opened; ``resolved``: episodes resolved;
+    - ``blocked_s``: time spent in an open episode (s);
+    - ``perturbed_steps``: steps with a rotated desired velocity;
+    - ``episode_open``: whether the robot's episode is open now (unresolved).
     """
 
     def __init__(
@@ -90,8 +126,13 @@ class DeadlockResolver:
         config: DeadlockConfig | None = None,
         robot_ids: Sequence[str] | None = None,
     ) -> None:
+        if not isinstance(count, int | np.integer) or isinstance(count, bool) or count < 1:
+            raise InvalidParameterError("count", count, "must be an integer >= 1")
         self.config = config or DeadlockConfig()
         self.dt_s = _validation.positive("dt_s", dt_s)
+        ids = [f"r{i}" for i in range(count)] if robot_ids is None else list(robot_ids)
+        if len(ids) != count:
+            raise InvalidParameterError("robot_ids", ids, f"must name {count} robots")
         self.best_distance_m = np.full(count, np.inf)
         self.stalled_s = np.zeros(count)
         self.hold_left_s = np.zeros(count)
@@ -102,23 +143,35 @@ class DeadlockResolver:
         """Steps during which each robot's desired velocity was rotated."""
         self.progressed_since_event = np.zeros(count, dtype=bool)
         self.turn = np.ones(count)
+        """+1 keeps right (clockwise rotation), -1 keeps left, per robot."""
         self.failures = np.zeros(count, dtype=np.int64)
-        """Consecutive rotations that did not help; each widens the next one."""
-        ids = [f"r{i}" for i in range(count)] if robot_ids is None else list(robot_ids)
+        """Consecutive wedged rotations; past ``widen_after`` each widens the next one."""
+        self.event_position_m = np.full((count, 2), np.nan)
+        """Where each robot was when last found blocked (m)."""
+        self.episode_open = np.zeros(count, dtype=bool)
+        self.episode_distance_m = np.full(count, np.nan)
+        """Goal distance when the open episode began (m)."""
+        self.episodes = np.zeros(count, dtype=np.int64)
+        self.resolved = np.zeros(count, dtype=np.int64)
+        self.blocked_s = np.zeros(count)
         # A stable per-robot fraction in [0, 1): the same in every process and run.
         spread = np.array([zlib.crc32(robot.encode()) / 2**32 for robot in ids])
         self._hold_scale = 1.0 + self.config.hold_spread * spread
 
-        """+1 keeps right (clockwise rotation), -1 keeps left, per robot."""
-
     def reset(self, index: int | slice | None = None) -> None:
-        """Forget progress history (call when a robot gets a new goal)."""
+        """Forget progress history (call when a robot gets a new goal).
+
+        An open episode is closed without counting as resolved.
+        """
         where = slice(None) if index is None else index
         self.best_distance_m[where] = np.inf
         self.stalled_s[where] = 0.0
         self.hold_left_s[where] = 0.0
         self.turn[where] = 1.0
         self.failures[where] = 0
+        self.event_position_m[where] = np.nan
+        self.episode_open[where] = False
+        self.episode_distance_m[where] = np.nan
 
     def adjust(
         self, positions: FloatArray, goals: FloatArray, desired: FloatArray
@@ -136,6 +189,12 @@ class DeadlockResolver:
         cfg = self.config
         gap = goals - positions
         distance = np.sqrt(gap[:, 0] ** 2 + gap[:, 1] ** 2)
+        # Episodes end once the robot got resolved_m closer (or nearly arrived).
+        done = self.episode_open & (
+            (distance <= self.episode_distance_m - cfg.resolved_m) | (distance <= cfg.far_m)
+        )
+        self.resolved += done
+        self.episode_open &= ~done
         progressed = distance < self.best_distance_m - cfg.progress_m
         self.progressed_since_event |= progressed
         self.best_distance_m = np.where(progressed, distance, self.best_distance_m)
@@ -148,15 +207,26 @@ class DeadlockResolver:
             & (self.active_rows > 0)
         )
         if np.any(blocked):
-            # Keep right after progress; switch sides after a rotation that did not help.
-            failed = blocked & (self.events > 0) & ~self.progressed_since_event
-            self.failures = np.where(blocked, np.where(failed, self.failures + 1, 0), self.failures)
-            self.turn = np.where(failed, -self.turn, np.where(blocked, 1.0, self.turn))
+            # Keep right after progress. A robot that moved since its last rotation but
+            # got no closer keeps its side (it is going round an obstacle, like a wall
+            # follower); only a wedged one (it barely moved) switches sides and widens.
+            shift = positions - self.event_position_m
+            moved = np.sqrt(shift[:, 0] ** 2 + shift[:, 1] ** 2)
+            again = blocked & (self.events > 0) & ~self.progressed_since_event
+            wedged = again & ~(moved >= cfg.wedged_m)
+            self.failures = np.where(blocked, np.where(wedged, self.failures + 1, 0), self.failures)
+            self.turn = np.where(wedged, -self.turn, np.where(blocked & ~again, 1.0, self.turn))
+            self.event_position_m = np.where(blocked[:, None], positions, self.event_position_m)
+            opens = blocked & ~self.episode_open
+            self.episodes += opens
+            self.episode_distance_m = np.where(opens, distance, self.episode_distance_m)
+            self.episode_open |= blocked
             self.events += blocked
             self.progressed_since_event &= ~blocked
             self.hold_left_s = np.where(blocked, cfg.hold_s * self._hold_scale, self.hold_left_s)
             self.stalled_s = np.where(blocked, 0.0, self.stalled_s)
             self.best_distance_m = np.where(blocked, distance, self.best_distance_m)
+        self.blocked_s += np.where(self.episode_open, self.dt_s, 0.0)
         perturbed = self.hold_left_s > 0.0
         self.hold_left_s = np.maximum(self.hold_left_s - self.dt_s, 0.0)
         self.perturbed_steps += perturbed

@@ -13,6 +13,7 @@ import time
 import zenoh
 
 from cbfswarm import protocol
+from cbfswarm.faults import FaultInjector
 
 __all__ = ["SimWheelDriver", "WheelDriver"]
 
@@ -47,19 +48,43 @@ class WheelDriver(abc.ABC):
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release resources (the default driver holds none)."""
 
+    @property
+    def last_error(self) -> str | None:
+        """The driver's latest problem reaching the wheels (e.g. robot unreachable), or
+        ``None``; reported in the agent's status."""
+        return None
+
 
 class SimWheelDriver(WheelDriver):
     """Publishes wheel commands on ``cbfswarm/<swarm>/<robot>/wheels`` for the simulator."""
 
-    def __init__(self, session: zenoh.Session, swarm: str, robot: str) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        swarm: str,
+        robot: str,
+        faults: FaultInjector | None = None,
+    ) -> None:
+        """
+        Args:
+            session: Open Zenoh session (the caller owns it).
+            swarm: Swarm id.
+            robot: This robot's id.
+            faults: Optional fault injector the commands go through (testing).
+        """
         super().__init__(robot)
+        self._faults = faults
         # Block rather than drop under load: a lost command stalls a lockstep tick.
         self._publisher = session.declare_publisher(
             protocol.wheels_key(swarm, robot), congestion_control=zenoh.CongestionControl.BLOCK
         )
 
     def send(self, command: protocol.WheelCommand) -> None:
-        self._publisher.put(command.encode())
+        payload = command.encode()
+        if self._faults is None:
+            self._publisher.put(payload)
+        else:
+            self._faults.put(lambda: self._publisher.put(payload))
         self.sent += 1
 
     def close(self) -> None:

@@ -22,6 +22,7 @@ data that has just been shown to be inconsistent with the safety assumptions.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 from typing import Literal
@@ -30,8 +31,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfswarm import _validation
+from cbfswarm.agent import _kernels
 from cbfswarm.agent.qp2d import project_onto_polygons
-from cbfswarm.cbf import ClassK, FilterParams, FilterStatus
+from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m
 from cbfswarm.errors import InvalidParameterError, InvalidStateError, SolverError
 
 __all__ = ["BatchLocalResult", "LocalFilter", "LocalFilterResult"]
@@ -40,6 +42,9 @@ FloatArray = NDArray[np.float64]
 Solver = Literal["exact", "proxsuite"]
 
 DEFAULT_RESPONSIBILITY = 0.5
+ESCAPE_FRACTION = 0.5
+"""Inside an inflated (stale) disc, the row asks for at least this fraction of the
+largest retreat rate the box allows."""
 CHANGED_TOLERANCE_MPS = 1e-9  # below this ||u - û|| the command counts as unchanged
 
 
@@ -127,18 +132,34 @@ class LocalFilter:
         position: FloatArray,
         neighbor_positions: FloatArray,
         responsibility: FloatArray,
+        safety_distance_m: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
         """Half rows ``A u <= b`` of one robot that can bind, with their neighbour indices.
+
+        Args:
+            position: (2,) the robot's position (m).
+            neighbor_positions: (k, 2) neighbour positions (m).
+            responsibility: (k,) share of each pair's row this robot takes.
+            safety_distance_m: (k,) distance to keep from each neighbour (m), each >= Ds;
+                default Ds for all. A row whose distance is inflated above Ds (a stale
+                neighbour) gets an escape floor: its bound is never below
+                ``-ESCAPE_FRACTION * alpha * ||normal||_1``, so a robot found inside an
+                inflated disc is asked to move away at a fraction of its top speed
+                rather than facing an infeasible QP and freezing next to the neighbour.
 
         Returns:
             (A, b, index): A (k, 2), b (k,), and for each row the index of its neighbour.
         """
         offsets = position[None, :] - neighbor_positions
-        normal, rhs = self.params.pair_terms(offsets)
+        normal, rhs = self.params.pair_terms(offsets, safety_distance_m)
         bound = responsibility * rhs
         distance = np.sqrt(np.einsum("jk,jk->j", offsets, offsets))
         # The largest value -normalᵀu takes over the box is alpha * ||normal||_1.
-        can_bind = bound < self.params.max_speed_mps * np.abs(normal).sum(axis=1)
+        reach = self.params.max_speed_mps * np.abs(normal).sum(axis=1)
+        if safety_distance_m is not None:
+            inflated = safety_distance_m > self.params.safety_distance_m
+            bound = np.where(inflated, np.maximum(bound, -ESCAPE_FRACTION * reach), bound)
+        can_bind = bound < reach
         keep = np.flatnonzero((distance <= self.sensing_radius_m) & can_bind)
         return -normal[keep], bound[keep], keep
 
@@ -148,6 +169,7 @@ class LocalFilter:
         desired: ArrayLike,
         neighbor_positions: ArrayLike,
         responsibility: ArrayLike | float | None = None,
+        safety_distance_m: ArrayLike | None = None,
     ) -> LocalFilterResult:
         """Closest safe velocity to ``desired`` for the robot at ``position``.
 
@@ -158,10 +180,13 @@ class LocalFilter:
                 beyond the sensing radius are ignored.
             responsibility: Share of each pair's constraint this robot takes, scalar or
                 (k,), each in (0, 1]; default 1/2.
+            safety_distance_m: (k,) distance to keep from each neighbour (m), each at
+                least Ds; default Ds. See :meth:`rows` for inflated distances.
 
         Raises:
             InvalidStateError: shapes are wrong or values non-finite.
-            InvalidParameterError: a responsibility is outside (0, 1].
+            InvalidParameterError: a responsibility is outside (0, 1], or a safety
+                distance is below Ds.
         """
         started = time.perf_counter()
         position_a = _validation.finite_array("position", position, (2,))
@@ -174,15 +199,20 @@ class LocalFilter:
             (None, 2),
         )
         share = _responsibility(responsibility, len(neighbors))
-        A_rows, b_rows, index = self.rows(position_a, neighbors, share)
+        distances = self._safety_distances(safety_distance_m, len(neighbors))
+        A_rows, b_rows, index = self.rows(position_a, neighbors, share, distances)
         box = self.params.max_speed_mps
         if self.solver == "exact":
             A = np.concatenate([A_rows, _BOX_NORMALS])
             b = np.concatenate([b_rows, np.full(4, box)])
-            projection = project_onto_polygons(desired_a[None], A[None], b[None])
-            feasible = bool(projection.feasible[0])
-            velocity = projection.solution[0]
-            active_mask = projection.active[0, : len(b_rows)]
+            if _kernels.AVAILABLE:
+                velocity, feasible, active_all = _kernels.project_single(desired_a, A, b)
+                active_mask = active_all[: len(b_rows)]
+            else:
+                projection = project_onto_polygons(desired_a[None], A[None], b[None])
+                feasible = bool(projection.feasible[0])
+                velocity = projection.solution[0]
+                active_mask = projection.active[0, : len(b_rows)]
         else:
             feasible, velocity, active_mask = _solve_proxsuite(desired_a, A_rows, b_rows, box)
         if not feasible:
@@ -197,6 +227,16 @@ class LocalFilter:
             rows=len(b_rows),
             modified=modified,
         )
+
+    def _safety_distances(self, value: ArrayLike | None, count: int) -> FloatArray | None:
+        if value is None:
+            return None
+        distances = _validation.finite_array("safety_distance_m", value, (count,))
+        if np.any(distances < self.params.safety_distance_m):
+            raise InvalidParameterError(
+                "safety_distance_m", value, f"each must be >= Ds = {self.params.safety_distance_m}"
+            )
+        return distances
 
     def filter_batch(
         self,
@@ -227,48 +267,67 @@ class LocalFilter:
                 raise InvalidStateError("cooperative", "expected shape (N,)", tuple(coop.shape))
             share_of = np.where(coop, DEFAULT_RESPONSIBILITY, 1.0)
 
-        A_rows, b_rows, used, neighbor = self._batch_rows(positions_a, share_of)
         box = self.params.max_speed_mps
-        rows_per_robot = used.sum(axis=1)
-        if self.solver == "exact":
-            A = np.concatenate([A_rows, np.broadcast_to(_BOX_NORMALS, (count, 4, 2))], axis=1)
-            b = np.concatenate([b_rows, np.full((count, 4), box)], axis=1)
-            mask = np.concatenate([used, np.ones((count, 4), dtype=bool)], axis=1)
-            projection = project_onto_polygons(desired_a, A, b, mask)
-            feasible = projection.feasible
-            velocities = projection.solution
-            active = projection.active[:, : A_rows.shape[1]]
+        radius = _search_radius(self.params, self.sensing_radius_m)
+        if self.solver == "exact" and _kernels.AVAILABLE:
+            # Neighbour search (grid), rows, pruning and projection in one compiled call.
+            velocities, feasible, rows_per_robot, active_count = _kernels.local_step(
+                positions_a,
+                desired_a,
+                share_of,
+                self.params.safety_distance_m,
+                self.params.gamma_per_s,
+                box,
+                self.params.class_k is ClassK.CUBIC,
+                radius,
+            )
         else:
-            feasible = np.zeros(count, dtype=bool)
-            velocities = np.zeros((count, 2))
-            active = np.zeros(used.shape, dtype=bool)
-            for i in range(count):
-                rows_i = used[i]
-                ok, vel, act = _solve_proxsuite(
-                    desired_a[i], A_rows[i, rows_i], b_rows[i, rows_i], box
-                )
-                feasible[i], velocities[i] = ok, vel
-                active[i, np.flatnonzero(rows_i)] = act
-        velocities[~feasible] = 0.0
-        active &= feasible[:, None]
+            A_rows, b_rows, used, _ = self._batch_rows(positions_a, share_of, radius)
+            rows_per_robot = used.sum(axis=1)
+            if self.solver == "exact":
+                A = np.concatenate([A_rows, np.broadcast_to(_BOX_NORMALS, (count, 4, 2))], axis=1)
+                b = np.concatenate([b_rows, np.full((count, 4), box)], axis=1)
+                mask = np.concatenate([used, np.ones((count, 4), dtype=bool)], axis=1)
+                projection = project_onto_polygons(desired_a, A, b, mask, compiled=False)
+                feasible = projection.feasible
+                velocities = projection.solution
+                active = projection.active[:, : A_rows.shape[1]]
+            else:
+                feasible = np.zeros(count, dtype=bool)
+                velocities = np.zeros((count, 2))
+                active = np.zeros(used.shape, dtype=bool)
+                for i in range(count):
+                    rows_i = used[i]
+                    ok, vel, act = _solve_proxsuite(
+                        desired_a[i], A_rows[i, rows_i], b_rows[i, rows_i], box
+                    )
+                    feasible[i], velocities[i] = ok, vel
+                    active[i, np.flatnonzero(rows_i)] = act
+            velocities[~feasible] = 0.0
+            active &= feasible[:, None]
+            active_count = active.sum(axis=1)
         status = np.where(feasible, FilterStatus.OPTIMAL.value, FilterStatus.INFEASIBLE.value)
         modified = np.linalg.norm(velocities - desired_a, axis=1) > CHANGED_TOLERANCE_MPS
-        del neighbor
         return BatchLocalResult(
             velocities=velocities,
             status=status,
-            active_rows=active.sum(axis=1).astype(np.int64),
-            rows=rows_per_robot.astype(np.int64),
+            active_rows=np.asarray(active_count, dtype=np.int64),
+            rows=np.asarray(rows_per_robot, dtype=np.int64),
             modified=modified,
             solve_time_s=time.perf_counter() - started,
         )
 
     def _batch_rows(
-        self, positions: FloatArray, share_of: FloatArray
+        self, positions: FloatArray, share_of: FloatArray, radius: float | None = None
     ) -> tuple[FloatArray, FloatArray, NDArray[np.bool_], NDArray[np.int64]]:
-        """Padded rows of every robot: A (N, K, 2), b (N, K), used (N, K), neighbour (N, K)."""
+        """Padded rows of every robot: A (N, K, 2), b (N, K), used (N, K), neighbour (N, K).
+
+        ``radius`` is the neighbour search radius (default: :func:`_search_radius`).
+        """
         count = len(positions)
-        first, second = _candidate_pairs(positions, self.sensing_radius_m)
+        if radius is None:
+            radius = _search_radius(self.params, self.sensing_radius_m)
+        first, second = _candidate_pairs(positions, radius)
         offsets = positions[first] - positions[second]
         normal, rhs = self.params.pair_terms(offsets)
         limit = self.params.max_speed_mps * np.abs(normal).sum(axis=1)
@@ -310,10 +369,78 @@ class LocalFilter:
 _BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
 
+GRID_MIN_COUNT = 64
+"""From this many robots on, candidate pairs come from a uniform grid, not all pairs."""
+NO_BIND_MARGIN = 1e-9
+"""Relative margin on the no-bind radius, so rounding at its boundary drops no row."""
+
+
+@functools.lru_cache(maxsize=64)
+def _search_radius(params: FilterParams, sensing_radius_m: float) -> float:
+    """Neighbour search radius: the sensing radius, capped by the no-bind radius.
+
+    Beyond :func:`cbfswarm.cbf.no_bind_radius_m` (share 1/2, the smallest share a row
+    takes) no half row can bind, so searching no farther leaves every robot's QP, and
+    its solution, unchanged, and keeps the search local when sensing is unlimited.
+    """
+    return min(sensing_radius_m, no_bind_radius_m(params) * (1.0 + NO_BIND_MARGIN))
+
+
 def _candidate_pairs(
     positions: FloatArray, radius: float
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Index pairs (i < j) of robots within ``radius`` of each other."""
+    """Index pairs (i < j) of robots within ``radius`` of each other, sorted by (i, j).
+
+    All pairs for an infinite radius or few robots; otherwise a uniform grid with cells
+    at least ``radius`` wide (neighbours lie in the 3 x 3 block around a robot's cell),
+    O(N) for bounded density, with the same result as checking every pair.
+    """
+    count = len(positions)
+    if not np.isfinite(radius) or count < GRID_MIN_COUNT:
+        return _all_pairs_within(positions, radius)
+    low = positions.min(axis=0)
+    extent = positions.max(axis=0) - low
+    # At most about 4 cells per robot, so a sparse swarm does not allocate a huge grid.
+    cell = max(
+        radius,
+        float(np.sqrt(extent[0] * extent[1] / (4.0 * count))),
+        float(extent.max() / (4.0 * count + 1.0)),
+    )
+    shape = (extent // cell).astype(np.int64) + 1
+    grid = np.minimum(((positions - low) // cell).astype(np.int64), shape - 1)
+    key = grid[:, 0] * shape[1] + grid[:, 1]
+    order = np.argsort(key, kind="stable")
+    cells = np.arange(shape[0] * shape[1] + 1)
+    bounds = np.searchsorted(key[order], cells)
+    firsts, seconds = [], []
+    for gx, gy in ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1)):
+        other = grid + np.array([gx, gy])
+        inside = np.all((other >= 0) & (other < shape), axis=1)
+        robots = np.flatnonzero(inside)
+        other_key = other[robots, 0] * shape[1] + other[robots, 1]
+        begin, end = bounds[other_key], bounds[other_key + 1]
+        length = end - begin
+        owner = np.repeat(robots, length)
+        within = np.arange(int(length.sum())) - np.repeat(np.cumsum(length) - length, length)
+        mate = order[np.repeat(begin, length) + within]
+        if (gx, gy) == (0, 0):
+            keep = owner < mate  # each pair of a cell once
+            owner, mate = owner[keep], mate[keep]
+        firsts.append(np.minimum(owner, mate))
+        seconds.append(np.maximum(owner, mate))
+    first = np.concatenate(firsts)
+    second = np.concatenate(seconds)
+    offsets = positions[first] - positions[second]
+    close = np.einsum("pk,pk->p", offsets, offsets) <= radius * radius
+    first, second = first[close], second[close]
+    ranked = np.lexsort((second, first))
+    return first[ranked].astype(np.int64), second[ranked].astype(np.int64)
+
+
+def _all_pairs_within(
+    positions: FloatArray, radius: float
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Brute force: every pair (i < j), kept if within ``radius`` (when finite)."""
     count = len(positions)
     first, second = np.triu_indices(count, k=1)
     if np.isfinite(radius):

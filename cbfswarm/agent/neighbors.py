@@ -19,6 +19,7 @@ from cbfswarm.protocol import Pose
 __all__ = ["NeighborPose", "NeighborTable", "NeighborView"]
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 
 
 @dataclass(frozen=True)
@@ -41,9 +42,15 @@ class NeighborPose:
     received_s: float
     tick: int | None
 
-    def age_s(self, now_s: float) -> float:
-        """Time since reception (s), on the same clock as ``received_s``."""
-        return max(0.0, now_s - self.received_s)
+    def age_s(self, now_s: float, now_wall_s: float | None = None) -> float:
+        """Age of the pose (s): time since reception (``now_s`` on the clock of
+        ``received_s``), or, given the wall clock ``now_wall_s``, time since the pose was
+        measured if that is longer (it includes the network delay; it needs the
+        publisher's clock to be synchronized with this one)."""
+        age = max(0.0, now_s - self.received_s)
+        if now_wall_s is not None:
+            age = max(age, now_wall_s - self.stamp_s)
+        return age
 
 
 @dataclass(frozen=True)
@@ -53,7 +60,7 @@ class NeighborView:
     Attributes:
         robots: Their ids.
         positions: (k, 2) positions (m).
-        ages_s: (k,) ages since reception (s).
+        ages_s: (k,) ages of the poses (s, see :meth:`NeighborPose.age_s`).
     """
 
     robots: tuple[str, ...]
@@ -67,8 +74,48 @@ class NeighborTable:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._poses: dict[str, NeighborPose] = {}
+        self._first_seen_s: dict[str, float] = {}
+        self._alive: set[str] = set()
+        self._lost_s: dict[str, float] = {}
         self.out_of_order = 0
         """Poses dropped because a newer one was already stored."""
+
+    # ------------------------------------------------------------- liveliness
+    def set_alive(self, robot: str, alive: bool, now_s: float) -> None:
+        """Record that ``robot``'s agent declared (``True``) or withdrew (``False``) its
+        liveliness token (a withdrawal is what Zenoh reports on a crash or lease expiry)."""
+        with self._lock:
+            if alive:
+                self._alive.add(robot)
+                self._lost_s.pop(robot, None)
+            elif robot in self._alive:
+                self._alive.discard(robot)
+                self._lost_s[robot] = now_s
+
+    def lost_since(self, robot: str) -> float | None:
+        """When ``robot``'s token was withdrawn (``time.monotonic()``), or ``None``."""
+        with self._lock:
+            return self._lost_s.get(robot)
+
+    def cooperative(self, robots: tuple[str, ...], now_s: float, grace_s: float) -> BoolArray:
+        """Whether each robot's agent is alive and so takes its half of each pair row.
+
+        A robot is cooperative while its liveliness token is declared. One whose token
+        was withdrawn is not. One never seen with a token is given ``grace_s`` after its
+        first pose (tokens and poses travel separately), then counts as not cooperative
+        (a robot without an agent, e.g. a manually driven one)."""
+        with self._lock:
+            return np.array(
+                [
+                    r in self._alive
+                    or (
+                        r not in self._lost_s
+                        and now_s - self._first_seen_s.get(r, now_s) <= grace_s
+                    )
+                    for r in robots
+                ],
+                dtype=bool,
+            )
 
     def update(self, pose: Pose, received_s: float) -> bool:
         """Store ``pose`` unless a newer pose of that robot is already known."""
@@ -86,6 +133,7 @@ class NeighborTable:
                 self.out_of_order += 1
                 return False
             self._poses[pose.robot] = entry
+            self._first_seen_s.setdefault(pose.robot, received_s)
             return True
 
     def get(self, robot: str) -> NeighborPose | None:
@@ -109,8 +157,10 @@ class NeighborTable:
         radius_m: float,
         now_s: float,
         exclude: str | None = None,
+        now_wall_s: float | None = None,
     ) -> NeighborView:
-        """Robots within ``radius_m`` of ``position_in_world``, sorted by id."""
+        """Robots within ``radius_m`` of ``position_in_world``, sorted by id (ages as in
+        :meth:`NeighborPose.age_s`)."""
         with self._lock:
             entries = sorted(
                 (p for r, p in self._poses.items() if r != exclude), key=lambda p: p.robot
@@ -128,7 +178,7 @@ class NeighborTable:
         return NeighborView(
             tuple(p.robot for p in chosen),
             positions[near],
-            np.array([p.age_s(now_s) for p in chosen]),
+            np.array([p.age_s(now_s, now_wall_s) for p in chosen]),
         )
 
     def older_than(self, now_s: float, age_s: float) -> tuple[str, ...]:

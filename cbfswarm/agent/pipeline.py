@@ -162,10 +162,15 @@ class RobotController:
         goal_in_world: FloatArray,
         neighbor_positions: FloatArray,
         responsibility: FloatArray | None = None,
+        safety_distance_m: FloatArray | None = None,
     ) -> StepCommand:
-        """A whole step with the local filter, from the robot's pose, goal and neighbours."""
+        """A whole step with the local filter, from the robot's pose, goal and neighbours
+        (optionally each neighbour's share and distance to keep, see
+        :class:`cbfswarm.agent.staleness.StalenessPolicy`)."""
         desired, perturbed = self.desired(position_in_world, goal_in_world)
-        result = self.filter.filter(position_in_world, desired, neighbor_positions, responsibility)
+        result = self.filter.filter(
+            position_in_world, desired, neighbor_positions, responsibility, safety_distance_m
+        )
         return self.finish(
             desired,
             result.velocity,

@@ -9,8 +9,12 @@ In 2-D the optimum has at most two linearly independent active rows, so it is on
 û itself (if feasible), the projection of û onto the line of a row that û violates, or a
 vertex where two row lines cross. The solver enumerates all of them and keeps the
 closest feasible one, which is the optimum exactly (no iterations, no tolerance on
-optimality, only on feasibility). Enumeration is O(m^3) per robot for m rows, vectorized
-over robots with numpy; m stays small because rows that cannot bind are pruned first.
+optimality, only on feasibility). Enumeration is O(m^3) per robot for m rows; m stays
+small because rows that cannot bind are pruned first.
+
+Two implementations give the same results: a compiled scalar loop per robot
+(:mod:`cbfswarm.agent._kernels`, used when numba is installed) and the numpy one below,
+vectorized over robots (the fallback, and the reference the tests compare it with).
 """
 
 from __future__ import annotations
@@ -19,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from cbfswarm.agent import _kernels
 
 __all__ = ["Projection2D", "project_onto_polygons"]
 
@@ -47,7 +53,11 @@ class Projection2D:
 
 
 def project_onto_polygons(
-    target: FloatArray, A: FloatArray, b: FloatArray, used: BoolArray | None = None
+    target: FloatArray,
+    A: FloatArray,
+    b: FloatArray,
+    used: BoolArray | None = None,
+    compiled: bool | None = None,
 ) -> Projection2D:
     """Project each ``target[k]`` onto ``{u : A[k] u <= b[k]}`` exactly.
 
@@ -56,6 +66,7 @@ def project_onto_polygons(
         A: (B, m, 2) row normals.
         b: (B, m) right-hand sides.
         used: (B, m) mask of rows that take part; unused rows are ignored (padding).
+        compiled: Use the compiled kernel (``None``: whenever numba is installed).
 
     Returns:
         The projections, feasibility flags and active-row masks.
@@ -63,6 +74,14 @@ def project_onto_polygons(
     count, rows = b.shape
     if used is None:
         used = np.ones((count, rows), dtype=bool)
+    if _kernels.AVAILABLE if compiled is None else compiled:
+        solution, feasible, active = _kernels.project_batch(
+            np.ascontiguousarray(target, dtype=np.float64),
+            np.ascontiguousarray(A, dtype=np.float64),
+            np.ascontiguousarray(b, dtype=np.float64),
+            np.ascontiguousarray(used, dtype=np.bool_),
+        )
+        return Projection2D(solution, feasible, active)
     solution = np.zeros((count, 2))
     feasible = np.zeros(count, dtype=bool)
     active = np.zeros((count, rows), dtype=bool)

@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -27,11 +29,15 @@ import zenoh
 from numpy.typing import NDArray
 
 from cbfswarm import protocol
+from cbfswarm.agent import bad_input
 from cbfswarm.agent.drivers import SimWheelDriver, WheelDriver
-from cbfswarm.agent.neighbors import NeighborTable
+from cbfswarm.agent.neighbors import NeighborTable, NeighborView
 from cbfswarm.agent.pipeline import RobotController, StepCommand
+from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
 from cbfswarm.cbf import FilterStatus
-from cbfswarm.errors import DecodeError
+from cbfswarm.cells import CELL_SWITCH_MARGIN_M, cell_of, default_cell_size_m
+from cbfswarm.errors import DecodeError, InvalidParameterError
+from cbfswarm.faults import FaultConfig, FaultInjector
 from cbfswarm.sim.runner import SimConfig
 
 __all__ = ["Agent", "AgentOptions", "AgentReport"]
@@ -61,6 +67,24 @@ class AgentOptions:
             publishes them) or ``frames`` (the simulator's tick message with every
             pose at once: one message per tick instead of N, so N agents cost the
             publisher N deliveries per tick instead of N^2).
+        stale_after_s, static_after_s, motion_horizon_s: The stale-data rule's
+            thresholds (s), see :mod:`cbfswarm.agent.staleness`.
+        liveliness_grace_s: A robot seen without a liveliness token for longer than this
+            after its first pose is taken with full responsibility (s).
+        own_pose_timeout_s: Realtime: with no pose of its own for longer than this, the
+            agent brakes and reports ``stale_pose`` (s).
+        faults: Faults injected into the wheel commands this agent publishes (testing).
+            ``cells`` (realtime): its own pose key plus the simulator's frame of the
+            grid cell it is in, so the poses it receives do not grow with the swarm
+            (:mod:`cbfswarm.cells`).
+        cell_size_m: Grid cell size for ``pose_source="cells"`` (m); default the
+            sensing radius + :data:`cbfswarm.cells.CELL_SWITCH_MARGIN_M`.
+        trigger: Realtime: ``timer`` (step every period) or ``pose`` (step as soon as
+            a new pose of this robot or frame arrives: no timer phase in the latency;
+            the period then only paces the own-pose watchdog). Default: ``pose``
+            with frames or cells, ``timer`` with per-robot poses.
+        status_period_s: Realtime: publish a status at most this often (s); ``None``
+            after every step. Lockstep always reports every tick.
     """
 
     robot: str
@@ -69,7 +93,16 @@ class AgentOptions:
     rate_hz: float | None = None
     arena_half_size_m: float = 100.0
     central_timeout_s: float = 2.0
-    pose_source: Literal["poses", "frames"] = "poses"
+    pose_source: Literal["poses", "frames", "cells"] = "poses"
+    stale_after_s: float = 0.1
+    static_after_s: float = 1.0
+    motion_horizon_s: float = 1.0
+    liveliness_grace_s: float = 1.0
+    own_pose_timeout_s: float = 0.5
+    faults: FaultConfig | None = None
+    cell_size_m: float | None = None
+    trigger: Literal["timer", "pose"] | None = None
+    status_period_s: float | None = None
 
 
 @dataclass
@@ -79,12 +112,38 @@ class AgentReport:
     steps: int = 0
     infeasible: int = 0
     decode_errors: int = 0
+    """Messages dropped as bad input: rejected by the decoder or by the receiver's checks
+    (:mod:`cbfswarm.agent.bad_input`); per kind and rate-limited in the log: ``drops``."""
     goals_accepted: int = 0
     goals_rejected: int = 0
     central_timeouts: int = 0
     """Steps braked because the centralized filter's answer did not come in time."""
     last_error: str | None = None
     solve_times_s: list[float] = field(default_factory=list)
+    pose_messages: int = 0
+    """Messages received carrying poses (pose keys, frames, ticks, cell frames): the
+    fan-in this agent pays for."""
+    pose_bytes: int = 0
+    """Payload bytes of those messages."""
+    run_started_s: float | None = None
+    """``time.monotonic()`` of the first own pose with a tick (counting starts)."""
+    last_pose_message_s: float | None = None
+    """``time.monotonic()`` of the last message counted."""
+
+    def pose_message_rate_per_s(self) -> tuple[float, float]:
+        """(messages, bytes) per second over the counted window (NaN without one)."""
+        if self.run_started_s is None or self.last_pose_message_s is None:
+            return math.nan, math.nan
+        window = max(self.last_pose_message_s - self.run_started_s, 1e-9)
+        return self.pose_messages / window, self.pose_bytes / window
+    stale_pose_steps: int = 0
+    """Realtime steps braked because the robot's own pose was missing or too old."""
+    agents_lost: dict[str, float] = field(default_factory=dict)
+    """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
+    drops: bad_input.DropLog = field(
+        default_factory=lambda: bad_input.DropLog(log), repr=False, compare=False
+    )
+    """Dropped bad messages per kind (``drops.counts``), logged at most once a second."""
 
 
 class Agent:
@@ -102,8 +161,45 @@ class Agent:
         self.session = session
         self.robot = protocol.validate_id("robot", options.robot)
         self.swarm = protocol.validate_id("swarm", options.swarm)
-        self.driver = driver or SimWheelDriver(session, self.swarm, self.robot)
-        self.controller = RobotController(config, self.robot)
+        self._fault_injector = (
+            FaultInjector(options.faults) if options.faults is not None else None
+        )
+        self.driver = driver or SimWheelDriver(
+            session, self.swarm, self.robot, faults=self._fault_injector
+        )
+        self.staleness = StalenessPolicy(
+            config.safety_distance_m,
+            config.max_speed_mps,
+            options.stale_after_s,
+            options.static_after_s,
+            options.motion_horizon_s,
+        )
+        self._trust: NeighborTrust | None = None
+        self._trigger = options.trigger or ("timer" if options.pose_source == "poses" else "pose")
+        self._woken: asyncio.Event | None = None
+        sensing = config.effective_sensing_radius_m()
+        self._cell_size_m = options.cell_size_m or (
+            default_cell_size_m(sensing) if math.isfinite(sensing) else math.inf
+        )
+        if options.pose_source == "cells" and (
+            options.clock != "realtime" or sensing + CELL_SWITCH_MARGIN_M > self._cell_size_m
+        ):
+            raise InvalidParameterError(
+                "pose_source",
+                "cells",
+                f"needs the realtime clock and a finite sensing radius ({sensing} m) at most "
+                f"the cell size ({self._cell_size_m} m) - {CELL_SWITCH_MARGIN_M} m",
+            )
+        self._cell_subscribers: dict[tuple[int, int], Any] = {}
+        self._own_pose_subscriber: Any = None
+        self._cell_frames: dict[tuple[int, int], protocol.SimTick] = {}
+        self._stale_pose_logged_s = -math.inf
+        self._next_status_s = -math.inf
+        # The robot's own wheel calibration when its driver has one (status duty cycles
+        # then match what the wheels get).
+        self.controller = RobotController(
+            config, self.robot, getattr(self.driver, "calibration", None)
+        )
         self.neighbors = NeighborTable()
         self.report = AgentReport()
         self._lock = threading.Lock()
@@ -120,36 +216,56 @@ class Agent:
         self._declared: list[Any] = []
 
     # ----------------------------------------------------------------- callbacks
-    def _decode(self, kind: type[Any], sample: zenoh.Sample) -> Any | None:
+    def _decode(
+        self,
+        kind: type[Any],
+        sample: zenoh.Sample,
+        check: bad_input.Check | None = None,
+    ) -> Any | None:
+        """The decoded message, or None: a payload the decoder rejects, or whose message
+        ``check`` finds a problem with (it returns the reason), is dropped and counted
+        (``report.decode_errors``, ``report.drops``) with a rate-limited warning."""
         try:
-            return kind.decode(sample.payload.to_bytes())
+            message = kind.decode(sample.payload.to_bytes())
+            problem = None if check is None else check(message)
+            if problem is not None:
+                raise DecodeError(kind.TYPE_TAG, problem)
+            return message
         except DecodeError as error:
             with self._lock:
                 self.report.decode_errors += 1
-                self.report.last_error = str(error)
+                self.report.last_error = str(error)[: protocol.MAX_TEXT_LEN]
+            self.report.drops.drop(self.robot, error.kind, f"{error.reason} (on {sample.key_expr})")
             return None
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
-        pose = self._decode(protocol.Pose, sample)
-        if pose is None:
-            return
         try:
-            key_robot = protocol.parse_robot_key(str(sample.key_expr)).robot
+            key_robot: str | None = protocol.parse_robot_key(str(sample.key_expr)).robot
         except DecodeError:
             key_robot = None
-        if key_robot != pose.robot:
-            with self._lock:
-                self.report.decode_errors += 1
-                self.report.last_error = f"pose for {pose.robot!r} on key {sample.key_expr}"
+        pose = self._decode(
+            protocol.Pose, sample, lambda p: bad_input.pose_problem(p, key_robot, time.time())
+        )
+        if pose is None:
             return
         self.neighbors.update(pose, time.monotonic())
+        if pose.robot == self.robot and self.options.pose_source == "poses":
+            self._wake()
 
     def _on_goal(self, sample: zenoh.Sample) -> None:
-        goal = self._decode(protocol.Goal, sample)
-        if goal is None:
+        # A goal that fails strict validation is still answered (rejected, with the
+        # decoder's reason) when its issuer can be read; otherwise it is only dropped.
+        reply = self._decode(bad_input.GoalPayload, sample)
+        if reply is None:
             return
+        goal = reply.goal
         limit = self.options.arena_half_size_m
-        if goal.robot != self.robot:
+        if goal is None:
+            accepted, reason = False, f"invalid goal: {reply.reason}"
+            with self._lock:
+                self.report.decode_errors += 1
+            self.report.drops.drop(self.robot, "goal", reason)
+        elif goal.robot != self.robot:
             accepted, reason = False, f"goal is for {goal.robot!r}, this is {self.robot!r}"
         elif abs(goal.x_m) > limit or abs(goal.y_m) > limit:
             accepted, reason = (
@@ -158,8 +274,10 @@ class Agent:
             )
         else:
             accepted, reason = True, ""
+        reason = reason[: protocol.MAX_TEXT_LEN]
         with self._lock:
             if accepted:
+                assert goal is not None
                 self._goal = np.array([goal.x_m, goal.y_m])
                 self._new_goal = True
                 self.report.goals_accepted += 1
@@ -171,14 +289,20 @@ class Agent:
             accepted=accepted,
             reason=reason,
             stamp_s=time.time(),
-            issuer=goal.issuer,
-            goal_stamp_s=goal.stamp_s,
+            issuer=reply.issuer,
+            goal_stamp_s=reply.goal_stamp_s,
         )
         self.session.put(protocol.goal_ack_key(self.swarm, self.robot), ack.encode())
 
     def _on_safe(self, sample: zenoh.Sample) -> None:
-        answer = self._decode(protocol.SafeVelocity, sample)
-        if answer is None or answer.robot != self.robot or self._loop is None:
+        answer = self._decode(
+            protocol.SafeVelocity,
+            sample,
+            lambda a: bad_input.safe_velocity_problem(
+                a, self.robot, self.config.max_speed_mps, self._tick
+            ),
+        )
+        if answer is None or self._loop is None:
             return
         self._loop.call_soon_threadsafe(self._store_safe, answer)
 
@@ -190,40 +314,157 @@ class Agent:
             self._safe_arrived.set()
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        tick = self._decode(protocol.SimTick, sample)
+        tick = self._decode(
+            protocol.SimTick, sample, lambda t: bad_input.tick_problem(t, time.time())
+        )
         if tick is None or self._loop is None or self._ticks is None:
             return
         self._loop.call_soon_threadsafe(self._ticks.put_nowait, tick)
 
     def _on_frame(self, sample: zenoh.Sample) -> None:
-        frame = self._decode(protocol.SimTick, sample)
+        frame = self._decode(
+            protocol.SimTick, sample, lambda t: bad_input.tick_problem(t, time.time())
+        )
         if frame is None:
             return
         now = time.monotonic()
         for pose in frame.poses:
             self.neighbors.update(pose, now)
+        self._wake()
+
+    def _wake(self) -> None:
+        """A new pose or frame is in (Zenoh thread): wake a pose-triggered loop."""
+        if self._trigger == "pose" and self._loop is not None and self._woken is not None:
+            self._loop.call_soon_threadsafe(self._woken.set)
+
+    def _counted(self, callback: Any) -> Any:
+        """``callback`` counting every sample it gets in ``report.pose_messages`` once the
+        run is on (from the first pose carrying a simulator tick: the simulator's startup
+        chatter is not the steady state)."""
+
+        def counting(sample: zenoh.Sample) -> None:
+            report = self.report
+            if report.run_started_s is not None:
+                size = len(sample.payload)
+                with self._lock:
+                    report.pose_messages += 1
+                    report.pose_bytes += size
+                    report.last_pose_message_s = time.monotonic()
+            callback(sample)
+
+        return counting
+
+    # ---------------------------------------------------------------- grid cells
+    def _on_cell(self, cell: tuple[int, int], sample: zenoh.Sample) -> None:
+        frame = self._decode(
+            protocol.SimTick, sample, lambda t: bad_input.tick_problem(t, time.time())
+        )
+        if frame is None:
+            return
+        now = time.monotonic()
+        for pose in frame.poses:
+            self.neighbors.update(pose, now)
+        with self._lock:
+            latest = self._cell_frames.get(cell)
+            if latest is None or frame.tick > latest.tick:
+                self._cell_frames[cell] = frame
+        self._wake()
+
+    def _cell_members(self, position_in_world: FloatArray) -> frozenset[str] | None:
+        """Robots in the frame of the cell this robot is in (subscribing to it when the
+        robot has just moved in; until that frame arrives, the newest frame of the cell
+        it came from, which still covers the sensing radius, see :mod:`cbfswarm.cells`).
+        ``None`` before any frame."""
+        cell = cell_of(position_in_world, self._cell_size_m)
+        if cell not in self._cell_subscribers:
+            key = protocol.sim_cell_key(self.swarm, *cell)
+            self._cell_subscribers[cell] = self.session.declare_subscriber(
+                key, self._counted(functools.partial(self._on_cell, cell))
+            )
+        with self._lock:
+            frame = self._cell_frames.get(cell)
+            if frame is None:
+                frame = max(self._cell_frames.values(), key=lambda f: f.tick, default=None)
+                left: list[tuple[int, int]] = []
+            else:
+                left = [c for c in self._cell_subscribers if c != cell]
+                for old in left:
+                    self._cell_frames.pop(old, None)
+        for old in left:
+            with contextlib.suppress(Exception):
+                self._cell_subscribers.pop(old).undeclare()
+        if frame is None:
+            return None
+        if self._own_pose_subscriber is not None and cell in self._cell_frames:
+            with contextlib.suppress(Exception):
+                self._own_pose_subscriber.undeclare()
+            self._own_pose_subscriber = None
+        return frozenset(p.robot for p in frame.poses)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            robot = protocol.parse_robot_key(str(sample.key_expr)).robot
+        except DecodeError:
+            with self._lock:
+                self.report.decode_errors += 1
+            return
+        if robot == self.robot:
+            return
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self.neighbors.set_alive(robot, alive, time.monotonic())
+        if not alive:
+            with self._lock:
+                self.report.agents_lost[robot] = time.time()
+            log.warning(
+                "%s: agent %s is gone (liveliness token withdrawn): full responsibility at "
+                "its last pose",
+                self.robot,
+                robot,
+            )
 
     # ---------------------------------------------------------------- main loop
     async def run(self, stop: asyncio.Event) -> AgentReport:
         """Run the control loop until ``stop`` is set; brakes before returning."""
         self._loop = asyncio.get_running_loop()
         self._ticks = asyncio.Queue()
+        # One throw-away solve before anyone can rely on this agent: compiled kernels
+        # (numba, when installed) are built now, not on the first real step.
+        self.controller.filter.filter(np.zeros(2), np.zeros(2), np.array([[1.0, 0.0]]))
         swarm = self.swarm
         self._declared = [
             self.session.declare_subscriber(protocol.goal_key(swarm, self.robot), self._on_goal),
         ]
         if self.options.pose_source == "poses":
             self._declared.append(
-                self.session.declare_subscriber(protocol.pose_key(swarm, "*"), self._on_pose)
+                self.session.declare_subscriber(
+                    protocol.pose_key(swarm, "*"), self._counted(self._on_pose)
+                )
+            )
+        elif self.options.pose_source == "cells":
+            # Its own pose locates it (and its cell) at first; from then on the cell's
+            # frame carries it too, and this subscription is dropped (_cell_members).
+            self._own_pose_subscriber = self.session.declare_subscriber(
+                protocol.pose_key(swarm, self.robot), self._counted(self._on_pose)
             )
         if self.options.clock == "lockstep":
             self._declared.append(
-                self.session.declare_subscriber(protocol.sim_tick_key(swarm), self._on_tick)
+                self.session.declare_subscriber(
+                    protocol.sim_tick_key(swarm), self._counted(self._on_tick)
+                )
             )
         elif self.options.pose_source == "frames":
             self._declared.append(
-                self.session.declare_subscriber(protocol.sim_tick_key(swarm), self._on_frame)
+                self.session.declare_subscriber(
+                    protocol.sim_tick_key(swarm), self._counted(self._on_frame)
+                )
             )
+        # Who is alive: a withdrawn token (crash, lease expiry) makes that robot a
+        # static obstacle this agent avoids alone. history=True: tokens already there.
+        self._declared.append(
+            self.session.liveliness().declare_subscriber(
+                protocol.alive_key(swarm, "*"), self._on_alive, history=True
+            )
+        )
         self._safe_arrived = asyncio.Event()
         if self.config.filter == "central":
             self._declared.append(
@@ -278,54 +519,132 @@ class Agent:
         now = time.monotonic()
         own: protocol.Pose | None = None
         others = []
+        ids = []
         for pose in tick.poses:
             self.neighbors.update(pose, now)
             if pose.robot == self.robot:
                 own = pose
             else:
                 others.append((pose.x_m, pose.y_m))
+                ids.append(pose.robot)
         if own is None:
             self._note_error(f"tick {tick.tick} has no pose of {self.robot}")
             return
         neighbor_positions = np.array(others, dtype=np.float64).reshape(-1, 2)
-        await self._step(own, neighbor_positions, tick.tick)
+        # A tick's poses are all of that tick: age zero.
+        trust = self.staleness.assess(
+            np.zeros(len(ids)), 0.0, self.neighbors.cooperative(tuple(ids), now, self._grace_s)
+        )
+        await self._step(own, neighbor_positions, tick.tick, trust)
+
+    @property
+    def _grace_s(self) -> float:
+        return self.options.liveliness_grace_s
 
     async def _run_realtime(self, stop: asyncio.Event) -> None:
         period = 1.0 / (self.options.rate_hz or 1.0 / self.config.dt_s)
         start = time.monotonic()
         k = 0
-        while not stop.is_set():
-            k += 1
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(
-                    stop.wait(), timeout=max(0.0, start + k * period - time.monotonic())
-                )
-            if stop.is_set():
-                break
-            own = self.neighbors.get(self.robot)
-            if own is None:
-                self._publish_status(None)
-                continue
-            view = self.neighbors.within(
-                own.position_in_world,
-                self.controller.filter.sensing_radius_m,
-                time.monotonic(),
-                exclude=self.robot,
+        woken = self._woken = asyncio.Event()
+        stopping = asyncio.ensure_future(stop.wait())
+        try:
+            while not stop.is_set():
+                if self._trigger == "pose":
+                    # Step on the next pose; without one for a period, step anyway so
+                    # that the own-pose watchdog can brake.
+                    waiter = asyncio.ensure_future(woken.wait())
+                    await asyncio.wait(
+                        {waiter, stopping}, timeout=period, return_when=asyncio.FIRST_COMPLETED
+                    )
+                    waiter.cancel()
+                    woken.clear()
+                else:
+                    k += 1
+                    await asyncio.wait(
+                        {stopping}, timeout=max(0.0, start + k * period - time.monotonic())
+                    )
+                if stop.is_set():
+                    break
+                await self._realtime_step()
+        finally:
+            stopping.cancel()
+            for subscriber in (*self._cell_subscribers.values(), self._own_pose_subscriber):
+                if subscriber is not None:
+                    with contextlib.suppress(Exception):
+                        subscriber.undeclare()
+
+    async def _realtime_step(self) -> None:
+        """One realtime step from the latest poses (or a brake without a fresh own pose)."""
+        own = self.neighbors.get(self.robot)
+        now, now_wall = time.monotonic(), time.time()
+        if own is not None and own.tick is not None and self.report.run_started_s is None:
+            self.report.run_started_s = now
+        own_age = None if own is None else own.age_s(now, now_wall)
+        if own is None or own_age is None or own_age > self.options.own_pose_timeout_s:
+            self._brake_without_pose(own_age)
+            return
+        view = self.neighbors.within(
+            own.position_in_world,
+            self.controller.filter.sensing_radius_m,
+            now,
+            exclude=self.robot,
+            now_wall_s=now_wall,
+        )
+        if self.options.pose_source == "cells":
+            # Only robots the current cell frame has: one that left it is beyond the
+            # sensing radius, and its last pose must not linger as a ghost.
+            members = self._cell_members(own.position_in_world)
+            if members is None:
+                # No cell frame yet: its neighbours are unknown, so it must not move.
+                self.driver.stop()
+                self._publish_status(None, filter_status="awaiting_cell")
+                return
+            keep = np.array([r in members for r in view.robots], dtype=bool)
+            view = NeighborView(
+                tuple(r for r, k in zip(view.robots, keep, strict=True) if k),
+                view.positions[keep],
+                view.ages_s[keep],
             )
-            pose = protocol.Pose(
-                robot=self.robot,
-                stamp_s=own.stamp_s,
-                frame="world",
-                x_m=float(own.position_in_world[0]),
-                y_m=float(own.position_in_world[1]),
-                theta_rad=own.heading_rad,
-                source="sim",
-                tick=own.tick,
+        trust = self.staleness.assess(
+            view.ages_s, own_age, self.neighbors.cooperative(view.robots, now, self._grace_s)
+        )
+        pose = protocol.Pose(
+            robot=self.robot,
+            stamp_s=own.stamp_s,
+            frame="world",
+            x_m=float(own.position_in_world[0]),
+            y_m=float(own.position_in_world[1]),
+            theta_rad=own.heading_rad,
+            source="sim",
+            tick=own.tick,
+        )
+        await self._step(pose, view.positions, own.tick, trust)
+
+    def _brake_without_pose(self, own_age_s: float | None) -> None:
+        """Own pose missing or too old: stop the wheels and say so (rate-limited log)."""
+        self.driver.stop()
+        self._last = None
+        self._trust = None
+        if own_age_s is None:
+            # Never localized yet: idle, not a fault.
+            self._publish_status(None)
+            return
+        self.report.stale_pose_steps += 1
+        now = time.monotonic()
+        if now - self._stale_pose_logged_s >= 1.0:
+            self._stale_pose_logged_s = now
+            self._note_error(
+                f"own pose is {own_age_s:.2f} s old (limit {self.options.own_pose_timeout_s}"
+                " s): braking"
             )
-            await self._step(pose, view.positions, own.tick)
+        self._publish_status(None, filter_status="stale_pose", pose_age_s=own_age_s)
 
     async def _step(
-        self, own: protocol.Pose, neighbor_positions: FloatArray, tick: int | None
+        self,
+        own: protocol.Pose,
+        neighbor_positions: FloatArray,
+        tick: int | None,
+        trust: NeighborTrust | None = None,
     ) -> None:
         position = np.array([own.x_m, own.y_m])
         with self._lock:
@@ -335,8 +654,16 @@ class Agent:
             self.controller.new_goal()
         if goal is None:
             goal = position  # no goal yet: hold position
+        self._trust = trust
         if self.config.filter == "local":
-            command = self.controller.step(position, own.theta_rad, goal, neighbor_positions)
+            command = self.controller.step(
+                position,
+                own.theta_rad,
+                goal,
+                neighbor_positions,
+                None if trust is None else trust.responsibility,
+                None if trust is None else trust.safety_distance_m,
+            )
         else:
             command = await self._step_without_local_filter(position, own.theta_rad, goal, tick)
         self._last = command
@@ -360,7 +687,12 @@ class Agent:
             )
         )
         self._tick = tick if tick is not None else self._tick + 1
-        self._publish_status(own, neighbor_positions)
+        now = time.monotonic()
+        period = self.options.status_period_s
+        # Lockstep statuses are the simulator's record of each tick: never skipped.
+        if self.options.clock == "lockstep" or period is None or now >= self._next_status_s:
+            self._next_status_s = now + (period or 0.0)
+            self._publish_status(own, neighbor_positions)
 
     async def _step_without_local_filter(
         self, position: FloatArray, heading_rad: float, goal: FloatArray, tick: int | None
@@ -415,13 +747,19 @@ class Agent:
         return self._safe.pop(tick)
 
     def _publish_status(
-        self, own: protocol.Pose | None, neighbor_positions: FloatArray | None = None
+        self,
+        own: protocol.Pose | None,
+        neighbor_positions: FloatArray | None = None,
+        *,
+        filter_status: str | None = None,
+        pose_age_s: float | None = None,
     ) -> None:
         command = self._last
+        trust = self._trust
         with self._lock:
             goal = self._goal
             report = self.report
-            last_error = report.last_error
+            last_error = report.last_error or self.driver.last_error
             decode_errors = report.decode_errors
         min_distance = min_barrier = None
         if own is not None and neighbor_positions is not None and len(neighbor_positions):
@@ -434,7 +772,7 @@ class Agent:
             robot=self.robot,
             stamp_s=time.time(),
             tick=self._tick,
-            filter_status=command.status.value if command else "idle",
+            filter_status=filter_status or (command.status.value if command else "idle"),
             active_constraints=command.active_rows if command else 0,
             solve_time_s=command.solve_time_s if command else 0.0,
             neighbors_seen=max(0, len(self.neighbors.robots()) - (own_entry is not None)),
@@ -448,7 +786,9 @@ class Agent:
             infeasible_count=report.infeasible,
             dropped_messages=self.neighbors.out_of_order,
             decode_errors=decode_errors,
-            pose_age_s=own_entry.age_s(time.monotonic()) if own_entry else None,
+            pose_age_s=pose_age_s
+            if pose_age_s is not None
+            else (own_entry.age_s(time.monotonic(), time.time()) if own_entry else None),
             x_m=own.x_m if own else None,
             y_m=own.y_m if own else None,
             theta_rad=own.theta_rad if own else None,
@@ -458,6 +798,8 @@ class Agent:
             min_barrier=min_barrier,
             uptime_s=time.monotonic() - self._started,
             deadlock_events=self.controller.deadlock_events,
+            stale_neighbors=int(trust.stale.sum()) if trust is not None else 0,
+            uncooperative_neighbors=int(trust.uncooperative.sum()) if trust is not None else 0,
         )
         self._status_publisher.put(status.encode())
 
@@ -477,3 +819,5 @@ class Agent:
             with contextlib.suppress(Exception):
                 self._status_publisher.undeclare()
             self.driver.close()
+            if self._fault_injector is not None:
+                self._fault_injector.close()

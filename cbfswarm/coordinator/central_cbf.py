@@ -8,6 +8,15 @@ Pairs are pruned only when their row is implied by the box: the left-hand side i
 most 4 alpha ||x_i - x_j||_1 over the box, so a row with gamma * kappa(h) at least that
 large can never bind and dropping it leaves the feasible set unchanged.
 
+Solving: rows are added as they are needed (a working set, i.e. constraint generation).
+The QP is first solved with only the rows that bound the previous step's solution and
+the rows the desired velocities violate; any row the result violates is added and the
+QP solved again, until the result satisfies every row. The optimum of a relaxation
+that satisfies every row is the optimum of the full QP (strictly convex objective), so
+this is exact; it only makes the QPs the solver sees small (a few dozen rows where the
+full QP has hundreds). Each solve is polished to the exact optimum on its active set
+(:func:`cbfswarm.qp.polish`).
+
 Infeasibility: u = 0 satisfies every row while every h_ij >= 0, so an infeasible QP
 means some pair is already closer than Ds. The filter then returns status
 ``infeasible`` and brakes every robot (zero velocities), for the same reason as the
@@ -24,7 +33,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfswarm import _validation
 from cbfswarm.cbf import ClassK, FilterParams, FilterStatus
-from cbfswarm.qp import polish, solve_dense_qp
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.qp import QPSolution, polish, solve_projection
 
 __all__ = ["CentralFilter", "CentralFilterResult", "central_rows"]
 
@@ -32,6 +42,8 @@ FloatArray = NDArray[np.float64]
 
 ACTIVE_TOLERANCE = 1e-7  # relative slack under which a row counts as active
 CHANGED_TOLERANCE_MPS = 1e-9
+WORKING_SET_TOLERANCE = 1e-12  # relative violation above which a row joins the working set
+MAX_WORKING_SET_ROUNDS = 50  # then the full QP is solved at once
 
 
 @dataclass(frozen=True)
@@ -85,7 +97,7 @@ def central_rows(
 
 
 class CentralFilter:
-    """Centralized CBF filter over the whole swarm, solved with proxsuite.
+    """Centralized CBF filter over the whole swarm.
 
     Args:
         safety_distance: Ds, centre-to-centre distance to keep (m).
@@ -93,6 +105,11 @@ class CentralFilter:
         max_speed: alpha, bound on each velocity component (m/s).
         class_k: ``"linear"`` (kappa(h) = h) or ``"cubic"`` (kappa(h) = h^3).
         prune: Drop rows that provably cannot bind (exact; on by default).
+        solver: ``"daqp"`` (dual active set: exact, 3-7x faster than proxsuite here and
+            free of proxsuite's false infeasibility verdicts; see benchmarks/README.md),
+            ``"proxsuite"``, or ``"auto"`` (daqp when installed, else proxsuite).
+        working_set: Solve with a growing, warm-started working set of rows (exact;
+            default on for daqp, off for proxsuite).
     """
 
     def __init__(
@@ -102,9 +119,23 @@ class CentralFilter:
         max_speed: float,
         class_k: ClassK | str = ClassK.LINEAR,
         prune: bool = True,
+        solver: str = "auto",
+        working_set: bool | None = None,
     ) -> None:
         self.params = FilterParams(safety_distance, gamma, max_speed, class_k)  # type: ignore[arg-type]
         self.prune = bool(prune)
+        if solver == "auto":
+            solver = "daqp" if _daqp_available() else "proxsuite"
+        if solver not in ("proxsuite", "daqp"):
+            raise InvalidParameterError("solver", solver, "must be 'auto', 'proxsuite' or 'daqp'")
+        self.solver = solver
+        # Measured (benchmarks/central.py): the working set speeds daqp up and slows
+        # proxsuite down (its cost is dominated by setup, not by the row count).
+        self.working_set = (solver == "daqp") if working_set is None else bool(working_set)
+        # Pairs (as first * N + second) that bound the previous solution: the warm start.
+        self._warm_keys = np.zeros(0, dtype=np.int64)
+        self._warm_count = -1
+        self._warm_box = np.zeros(0, dtype=np.int8)  # components at +box / -box
 
     def filter(self, positions: ArrayLike, desired: ArrayLike) -> CentralFilterResult:
         """Closest safe velocities to ``desired`` for robots at ``positions``.
@@ -130,19 +161,34 @@ class CentralFilter:
             # Already safe: returned exactly, without a solver round-off.
             solution = target.copy()
         else:
-            qp = solve_dense_qp(target, C, b, box)
-            iterations = qp.iterations
-            if qp.status == "solved":
-                polished = polish(target, C, b, box, qp.x, qp.z)
-                solution = qp.x if polished is None else polished
-            elif qp.status == "infeasible":
-                status, solution = FilterStatus.INFEASIBLE, np.zeros_like(target)
+            keys = first * count + second
+            if self.working_set:
+                warm = (
+                    np.isin(keys, self._warm_keys)
+                    if self._warm_count == count
+                    else np.zeros(len(b), dtype=bool)
+                )
+                warm_box = self._warm_box if self._warm_count == count else None
+                qp, solution = _solve_working_set(target, C, b, box, self.solver, warm, warm_box)
             else:
+                qp = solve_projection(target, C, b, box, self.solver)
+                solution = qp.x
+                if qp.status == "solved":
+                    polished = polish(target, C, b, box, qp.x, qp.z)
+                    solution = qp.x if polished is None else polished
+            iterations = qp.iterations
+            if qp.status == "infeasible":
+                status, solution = FilterStatus.INFEASIBLE, np.zeros_like(target)
+            elif qp.status != "solved":
                 status, solution = FilterStatus.SOLVER_FAILED, np.zeros_like(target)
         velocities = solution.reshape(count, 2)
         active_rows = np.zeros(count, dtype=np.int64)
         if status is FilterStatus.OPTIMAL and len(b):
             binding = b - C @ solution <= ACTIVE_TOLERANCE * (1.0 + np.abs(b))
+            self._warm_keys = (first * count + second)[binding]
+            self._warm_count = count
+            at_box = np.abs(solution) >= box * (1.0 - ACTIVE_TOLERANCE)
+            self._warm_box = (np.sign(solution) * at_box).astype(np.int8)
             active_rows = np.bincount(
                 np.concatenate([first[binding], second[binding]]), minlength=count
             ).astype(np.int64)
@@ -158,3 +204,53 @@ class CentralFilter:
             iterations=iterations,
             active_rows=active_rows,
         )
+
+
+def _daqp_available() -> bool:
+    try:
+        import daqp  # noqa: F401
+    except ImportError:  # pragma: no cover - daqp is a dependency
+        return False
+    return True
+
+
+def _solve_working_set(
+    target: FloatArray,
+    C: FloatArray,
+    b: FloatArray,
+    box: float,
+    solver: str,
+    warm: NDArray[np.bool_],
+    warm_box: NDArray[np.int8] | None = None,
+) -> tuple[QPSolution, FloatArray]:
+    """Exact optimum through a growing working set of rows (see the module docstring).
+
+    If the solver gives up on a round, or the rounds run out, the full QP is solved
+    with proxsuite instead. Returns the last solve's outcome (iterations summed over
+    rounds) and the solution.
+    """
+    scale = 1.0 + np.abs(b)
+    working = warm | (C @ target - b > WORKING_SET_TOLERANCE * scale)
+    iterations = 0
+    for _ in range(MAX_WORKING_SET_ROUNDS):
+        rows = np.flatnonzero(working)
+        C_w, b_w = C[rows], b[rows]
+        qp = solve_projection(
+            target, C_w, b_w, box, solver, active_rows=warm[rows], active_box=warm_box
+        )
+        iterations += qp.iterations
+        if qp.status == "infeasible":
+            # A subset of the rows already infeasible: so is the whole QP.
+            return QPSolution(qp.x, qp.z, qp.status, iterations), qp.x
+        if qp.status != "solved":
+            break  # the solver gave up (e.g. an iteration limit): full QP, proxsuite
+        polished = polish(target, C_w, b_w, box, qp.x, qp.z)
+        solution = qp.x if polished is None else polished
+        missing = ~working & (C @ solution - b > WORKING_SET_TOLERANCE * scale)
+        if not missing.any():
+            return QPSolution(solution, qp.z, "solved", iterations), solution
+        working |= missing
+    qp = solve_projection(target, C, b, box, "proxsuite")
+    polished = polish(target, C, b, box, qp.x, qp.z) if qp.status == "solved" else None
+    solution = qp.x if polished is None else polished
+    return QPSolution(solution, qp.z, qp.status, iterations + qp.iterations), solution

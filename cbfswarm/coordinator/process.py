@@ -35,10 +35,12 @@ import zenoh
 
 from cbfswarm.errors import ConfigError, DecodeError, InvalidParameterError
 from cbfswarm.protocol import (
+    DEFAULT_ARENA_HALF_SIZE_M,
     RESERVED_ROBOT_IDS,
     Goal,
     GoalAck,
     Pose,
+    alive_key,
     goal_ack_key,
     goal_key,
     is_valid_id,
@@ -182,6 +184,7 @@ class GoalIssuer:
         *,
         retry_s: float = DEFAULT_RETRY_S,
         on_ack: Callable[[GoalAck], None] | None = None,
+        arena_half_size_m: float | None = None,
     ) -> None:
         """
         Args:
@@ -191,13 +194,19 @@ class GoalIssuer:
             retry_s: Seconds between publications of an unacknowledged goal.
             on_ack: Called (on a Zenoh thread) with the first matching ack of each goal;
                 keep it short. Exceptions it raises are logged and dropped.
+            arena_half_size_m: If given, :meth:`send` refuses goals with ``|x|`` or
+                ``|y|`` beyond it (m) instead of sending what the agents would reject.
 
         Raises:
-            InvalidParameterError: invalid swarm or issuer id, or ``retry_s`` <= 0.
+            InvalidParameterError: invalid swarm or issuer id, ``retry_s`` <= 0 or
+                ``arena_half_size_m`` <= 0.
         """
         self.swarm = validate_id("swarm", swarm)
         self.issuer = validate_id("issuer", issuer)
         self.retry_s = _positive("retry_s", retry_s)
+        self.arena_half_size_m = (
+            None if arena_half_size_m is None else _positive("arena_half_size_m", arena_half_size_m)
+        )
         self._session = session
         self._on_ack_callback = on_ack
         self._cond = threading.Condition()
@@ -221,10 +230,22 @@ class GoalIssuer:
         """Publish a new goal for ``robot`` now and keep re-publishing it until acked.
 
         Raises:
-            InvalidParameterError: invalid robot id or non-finite coordinates.
+            InvalidParameterError: invalid robot id, a coordinate or heading that is not
+                a finite number, or a goal outside the arena (``arena_half_size_m``).
+                Nothing is sent.
             RuntimeError: the issuer is closed.
         """
         key = goal_key(self.swarm, _robot_id(robot))
+        # Validate before anything is sent: Goal() checks types, finiteness and the
+        # protocol's position bound; the arena is the agents' own, tighter limit.
+        Goal(robot, x_m, y_m, heading_rad, 0.0, self.issuer)
+        limit = self.arena_half_size_m
+        if limit is not None:
+            for name, value in (("x_m", x_m), ("y_m", y_m)):
+                if abs(value) > limit:
+                    raise InvalidParameterError(
+                        name, value, f"goal is outside the arena (+/-{limit:g} m)"
+                    )
         with self._publish_lock:
             with self._cond:
                 self._check_open()
@@ -563,9 +584,18 @@ class Coordinator:
         self._finished: set[str] = set()
         self._rejected: dict[str, RejectedGoal] = {}
         self._started = False
+        self._rejoined: set[str] = set()
+        self._gone: set[str] = set()
+        self.rejoins = 0
+        """Agents that came back (a new liveliness token) and were sent their goal again."""
         self._issuer = GoalIssuer(session, swarm, issuer, retry_s=retry_s, on_ack=self._wake)
         try:
             self._subscriber = session.declare_subscriber(pose_key(swarm, "*"), self._on_pose)
+            # A restarted agent knows no goal: a token that comes back after it was
+            # withdrawn means "send it again" (first appearances get theirs from run()).
+            self._alive_subscriber = session.liveliness().declare_subscriber(
+                alive_key(swarm, "*"), self._on_alive, history=True
+            )
         except BaseException:
             self._issuer.close()
             raise
@@ -657,10 +687,11 @@ class Coordinator:
         if self._closed:
             return
         self._closed = True
-        try:
-            self._subscriber.undeclare()
-        except Exception as error:
-            log.debug("undeclaring the pose subscriber failed: %s", error)
+        for subscriber in (self._subscriber, self._alive_subscriber):
+            try:
+                subscriber.undeclare()
+            except Exception as error:
+                log.debug("undeclaring a subscriber failed: %s", error)
         self._issuer.close()
 
     def __enter__(self) -> Self:
@@ -702,6 +733,23 @@ class Coordinator:
             self._dirty = True
             self._cond.notify_all()
 
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        # Zenoh thread: never raise.
+        try:
+            robot = parse_robot_key(str(sample.key_expr)).robot
+        except DecodeError:
+            return
+        if robot not in self.plan:
+            return
+        with self._cond:
+            if sample.kind != zenoh.SampleKind.PUT:
+                self._gone.add(robot)
+            elif robot in self._gone:
+                self._gone.discard(robot)
+                self._rejoined.add(robot)
+                self._dirty = True
+                self._cond.notify_all()
+
     def _send(self, robot: str) -> None:
         x_m, y_m = self.plan[robot][self._index[robot]]
         self._issuer.send(robot, x_m, y_m)
@@ -710,7 +758,13 @@ class Coordinator:
         """Advance robots near their waypoint and record rejections; True if changed."""
         with self._cond:
             poses = dict(self._poses)
+            rejoined, self._rejoined = self._rejoined, set()
         changed = False
+        if self._started:
+            for robot in sorted(rejoined - self._rejected.keys()):
+                log.info("agent %s (re)joined: sending its current goal again", robot)
+                self.rejoins += 1
+                self._send(robot)
         for robot, waypoints in self.plan.items():
             if robot in self._finished or robot in self._rejected:
                 continue
@@ -991,7 +1045,7 @@ def run_coordinator(
 
 
 def add_goto_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``cbfswarm goto``: robot x y, --heading, --swarm, --timeout."""
+    """Arguments of ``cbfswarm goto``: robot x y, --heading, --swarm, --timeout, --arena."""
     parser.add_argument("robot", help="robot id")
     parser.add_argument("x", type=_finite_float, help="goal x in m")
     parser.add_argument("y", type=_finite_float, help="goal y in m")
@@ -1005,22 +1059,32 @@ def add_goto_arguments(parser: argparse.ArgumentParser) -> None:
         default=DEFAULT_GOTO_TIMEOUT_S,
         help=f"seconds to wait for the agent's answer [default: {DEFAULT_GOTO_TIMEOUT_S:g}]",
     )
+    parser.add_argument(
+        "--arena",
+        type=_positive_float,
+        default=DEFAULT_ARENA_HALF_SIZE_M,
+        metavar="M",
+        help="refuse goals with |x| or |y| beyond this many metres without sending them "
+        "(the agents' arena) [default: %(default)g]",
+    )
 
 
 def run_goto(args: argparse.Namespace, session: zenoh.Session) -> int:
     """Send one goal and wait for the agent's answer (issuer id ``operator``).
 
-    Prints ``r3 accepted goal (1.00, 0.50)`` on stdout, or the rejection / the missing
-    answer on stderr.
+    Prints ``r3 accepted goal (1.00, 0.50)`` on stdout, or the rejection with the agent's
+    reason / the missing answer on stderr.
 
     Returns:
         0 accepted, 1 rejected, 2 no answer within ``--timeout``.
 
     Raises:
-        InvalidParameterError: invalid robot or swarm id.
+        InvalidParameterError: invalid robot or swarm id, or a goal outside ``--arena``
+            (nothing is sent).
     """
     where = f"({args.x:.2f}, {args.y:.2f})"
-    with GoalIssuer(session, args.swarm, "operator") as issuer:
+    arena = getattr(args, "arena", DEFAULT_ARENA_HALF_SIZE_M)
+    with GoalIssuer(session, args.swarm, "operator", arena_half_size_m=arena) as issuer:
         issuer.send(args.robot, args.x, args.y, args.heading)
         ack = issuer.wait(args.robot, args.timeout)
     if ack is None:

@@ -41,7 +41,9 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
+from cbfswarm.cells import cells_covering, default_cell_size_m
 from cbfswarm.errors import DecodeError, InvalidParameterError
+from cbfswarm.faults import FaultConfig, FaultInjector, faults_from_args
 from cbfswarm.protocol import (
     ALIVE_TOPIC,
     AgentStatus,
@@ -51,6 +53,7 @@ from cbfswarm.protocol import (
     alive_key,
     parse_robot_key,
     pose_key,
+    sim_cell_key,
     sim_tick_key,
     status_key,
     validate_id,
@@ -98,6 +101,14 @@ class SimulatorOptions:
         start_timeout_s: How long to wait for all agents before tick 0 (s).
         out_dir: Where ``trajectory.npz`` and ``sim_report.json`` go; ``None`` writes
             nothing.
+        wheel_timeout_s: Realtime: a robot whose latest wheel command arrived longer ago
+            than this stops, like a Duckiebot's own safety stop about 1 s after its last
+            command (s).
+        faults: Faults injected into what the simulator publishes (poses, frames,
+            ticks), for testing; ``None`` for none.
+        cell_size_m: Also publish one frame per grid cell of this size at every tick
+            (agents with ``--pose-source cells`` hear only their own cell's, see
+            :mod:`cbfswarm.cells`); ``None`` for none (m).
     """
 
     swarm: str = "lab"
@@ -105,6 +116,9 @@ class SimulatorOptions:
     tick_timeout_s: float = 2.0
     start_timeout_s: float = 60.0
     out_dir: Path | None = None
+    wheel_timeout_s: float = 1.0
+    faults: FaultConfig | None = None
+    cell_size_m: float | None = None
 
     def __post_init__(self) -> None:
         validate_id("swarm", self.swarm)
@@ -112,7 +126,7 @@ class SimulatorOptions:
             raise InvalidParameterError(
                 "clock", self.clock, "must be one of ('lockstep', 'realtime')"
             )
-        for name in ("tick_timeout_s", "start_timeout_s"):
+        for name in ("tick_timeout_s", "start_timeout_s", "wheel_timeout_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise InvalidParameterError(name, value, "must be a number")
@@ -144,6 +158,10 @@ class SimulatorReport:
         started: Whether every agent showed up and tick 0 ran.
         end_reason: ``reached``, ``max_steps``, ``stopped`` (stop event), ``agents_lost``
             (every liveliness token disappeared) or ``start_timeout``.
+        watchdog_stops: Realtime: robot-ticks braked because the robot's latest command
+            was older than ``wheel_timeout_s`` (the driver-side watchdog).
+        faults: Fault-injection counters (offered, dropped, delayed, reordered, failed)
+            when faults were injected, else ``None``.
     """
 
     ticks: int
@@ -159,6 +177,8 @@ class SimulatorReport:
     decode_errors: int
     started: bool
     end_reason: str
+    watchdog_stops: int = 0
+    faults: dict[str, int] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (non-finite floats become None)."""
@@ -185,6 +205,7 @@ class _Inbox:
         self.current_tick = -1  # last tick published (lockstep collects its commands)
         self.tick_commands: dict[int, WheelCommand] = {}
         self.latest_command: dict[int, WheelCommand] = {}
+        self.latest_received_s: dict[int, float] = {}  # time.monotonic() of arrival
         self.latest_status: dict[int, AgentStatus] = {}
         self.statuses: dict[tuple[int, int], tuple[float, float, float, float]] = {}
         self.latencies: list[float] = []
@@ -219,6 +240,7 @@ class _Inbox:
             if self.running and command.pose_stamp_s is not None:
                 self.latencies.append(received_s - command.pose_stamp_s)
             self.latest_command[index] = command
+            self.latest_received_s[index] = time.monotonic()
             if command.tick is not None and command.tick == self.current_tick:
                 self.tick_commands[index] = command
                 self.cond.notify_all()
@@ -304,6 +326,26 @@ class SimulatorProcess:
         for robot in scenario.robot_ids:
             wheels_key(swarm, robot)
         self._tick_key = sim_tick_key(swarm)
+        self._faults = FaultInjector(options.faults) if options.faults is not None else None
+        self._watchdog_stops = 0
+
+    def _put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
+        """Publish, through the fault injector when there is one."""
+        if self._faults is None:
+            publisher.put(payload)
+        else:
+            self._faults.put(lambda: publisher.put(payload))
+
+    def _put_key(self, key: str, payload: bytes) -> None:
+        """Put on a key without a declared publisher (cells come and go)."""
+
+        def send() -> None:
+            self.session.put(key, payload, express=True)
+
+        if self._faults is None:
+            send()
+        else:
+            self._faults.put(send)
 
     # ----------------------------------------------------------------------------------
 
@@ -344,6 +386,8 @@ class SimulatorProcess:
             )
             return self._run(inbox, publishers[0], publishers[1:], stop, started_at)
         finally:
+            if self._faults is not None:
+                self._faults.close()
             for entity in (*subscribers, *publishers):
                 try:
                     entity.undeclare()
@@ -426,7 +470,7 @@ class SimulatorProcess:
         for publisher, pose in zip(
             self._pose_publishers, self._poses(positions, headings, tick, stamp_s), strict=True
         ):
-            publisher.put(pose.encode())
+            self._put(publisher, pose.encode())
 
     def _publish_tick(
         self, inbox: _Inbox, tick: int, positions: FloatArray, headings: FloatArray
@@ -439,10 +483,26 @@ class SimulatorProcess:
         stamp_s = time.time()
         poses = self._poses(positions, headings, tick, stamp_s)
         message = SimTick(tick, tick * self.config.dt_s, stamp_s, tuple(poses))
-        self._tick_publisher.put(message.encode())
+        self._put(self._tick_publisher, message.encode())
+        if self.options.cell_size_m is not None:
+            self._publish_cells(tick, poses, positions, stamp_s)
         for publisher, pose in zip(self._pose_publishers, poses, strict=True):
-            publisher.put(pose.encode())
+            self._put(publisher, pose.encode())
         return stamp_s
+
+    def _publish_cells(
+        self, tick: int, poses: list[Pose], positions: FloatArray, stamp_s: float
+    ) -> None:
+        assert self.options.cell_size_m is not None
+        sim_time_s = tick * self.config.dt_s
+        for (cell_x, cell_y), members in cells_covering(
+            positions, self.options.cell_size_m
+        ).items():
+            frame = SimTick(tick, sim_time_s, stamp_s, tuple(poses[i] for i in members))
+            key = sim_cell_key(self.options.swarm, cell_x, cell_y)
+            payload = frame.encode()
+            # A cell nobody is in has no subscriber: Zenoh sends nothing for it.
+            self._put_key(key, payload)
 
     def _integrate(
         self,
@@ -619,10 +679,19 @@ class SimulatorProcess:
                 if not inbox.alive:
                     end = "agents_lost"
                     break
-                # A robot whose agent went away brakes.
+                # A robot whose agent went away brakes; so does one whose latest
+                # command is too old (the driver-side watchdog).
+                fresh_after = now - self.options.wheel_timeout_s
                 commands = [
                     inbox.latest_command.get(i) if i in inbox.alive else None for i in range(count)
                 ]
+                for i in range(count):
+                    if (
+                        commands[i] is not None
+                        and inbox.latest_received_s.get(i, -math.inf) < fresh_after
+                    ):
+                        commands[i] = None
+                        self._watchdog_stops += 1
                 statuses = [inbox.latest_status.get(i) for i in range(count)]
             for command in commands:
                 if (
@@ -727,6 +796,8 @@ class SimulatorProcess:
             decode_errors=decode_errors,
             started=started,
             end_reason=end,
+            watchdog_stops=self._watchdog_stops,
+            faults=None if self._faults is None else asdict(self._faults.stats),
         )
 
     def _write(self, trajectory: Trajectory | None, report: SimulatorReport) -> None:
@@ -768,6 +839,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "command is late brakes for that tick [default: 2.0]",
     )
     group.add_argument(
+        "--cell-frames",
+        action="store_true",
+        help="also publish one frame per grid cell each tick, for agents with "
+        "--pose-source cells (see --cell-size)",
+    )
+    group.add_argument(
+        "--cell-size",
+        type=float,
+        default=None,
+        metavar="M",
+        help="grid cell size in m [default: the agents' sensing radius + 0.2, "
+        "computed from the same flags]",
+    )
+    group.add_argument(
+        "--wheel-timeout",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="realtime: a robot whose latest wheel command is older than this stops, "
+        "like a Duckiebot's own safety stop [default: 1.0]",
+    )
+    group.add_argument(
         "--start-timeout",
         type=float,
         default=60.0,
@@ -790,6 +883,13 @@ def run_from_args(
         tick_timeout_s=args.tick_timeout,
         start_timeout_s=args.start_timeout,
         out_dir=args.out,
+        wheel_timeout_s=args.wheel_timeout,
+        faults=faults_from_args(args),
+        cell_size_m=(
+            (args.cell_size or default_cell_size_m(config.effective_sensing_radius_m()))
+            if args.cell_frames
+            else None
+        ),
     )
     simulator = SimulatorProcess(scenario, config, options, session)
     stop = threading.Event()

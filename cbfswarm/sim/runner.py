@@ -16,7 +16,6 @@ from cbfswarm.agent.deadlock import DeadlockResolver
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.agent.mapper import MapperConfig, algorithm1_batch, near_identity_batch
 from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m, safe_sensing_radius_m
-from cbfswarm.coordinator.central_cbf import CentralFilter
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
@@ -152,6 +151,13 @@ class RunMetrics:
         safe_sensing_radius_m, sensing_radius_m: Local filter's radii (None otherwise).
         deadlock_events: Times a robot was found blocked (right-hand rule triggered).
         perturbed_fraction: Share of robot-steps with a rotated desired velocity.
+        deadlock_episodes: Times a robot that was not blocked became blocked (an
+            episode; repeated detections while it stays blocked belong to it).
+        deadlock_resolved: Episodes resolved: the robot then got ``resolved_m`` closer to
+            its goal than when the episode opened (see :mod:`cbfswarm.agent.deadlock`).
+        deadlock_unresolved: Episodes still open at the end of the run.
+        deadlock_blocked_s: Robot-seconds spent in open episodes (s).
+        deadlock_robots: Robots that were found blocked at least once.
     """
 
     agents: int
@@ -175,6 +181,11 @@ class RunMetrics:
     sensing_radius_m: float | None
     deadlock_events: int
     perturbed_fraction: float
+    deadlock_episodes: int = 0
+    deadlock_resolved: int = 0
+    deadlock_unresolved: int = 0
+    deadlock_blocked_s: float = 0.0
+    deadlock_robots: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (infinities become None)."""
@@ -312,6 +323,11 @@ def simulate(
             metrics,
             deadlock_events=int(resolver.events.sum()),
             perturbed_fraction=float(resolver.perturbed_steps.sum()) / max(1, steps * count),
+            deadlock_episodes=int(resolver.episodes.sum()),
+            deadlock_resolved=int(resolver.resolved.sum()),
+            deadlock_unresolved=int(resolver.episode_open.sum()),
+            deadlock_blocked_s=float(resolver.blocked_s.sum()),
+            deadlock_robots=int(np.count_nonzero(resolver.events)),
         )
     return SimResult(trajectory, metrics, config)
 
@@ -332,6 +348,10 @@ def make_step_filter(config: SimConfig) -> Callable[[FloatArray, FloatArray], _S
             desired, 0.0, 0, 0, 0, np.zeros(len(desired), np.int64)
         )
     if config.filter == "central":
+        # Imported here: an agent process (which only needs SimConfig) does not load the
+        # centralized QP solver.
+        from cbfswarm.coordinator.central_cbf import CentralFilter
+
         central = CentralFilter(
             config.safety_distance_m, config.gamma_per_s, config.max_speed_mps, config.class_k
         )

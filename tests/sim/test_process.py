@@ -506,3 +506,32 @@ def test_stop_event_ends_the_wait_for_agents(
 def test_options_are_validated(overrides: dict[str, Any]) -> None:
     with pytest.raises(InvalidParameterError):
         SimulatorOptions(**{"swarm": SWARM, **overrides})
+
+
+@pytest.mark.parametrize("wheel_timeout_s", [0.2, 100.0])
+def test_realtime_driver_watchdog_stops_a_robot_whose_commands_stop(
+    sessions: tuple[zenoh.Session, zenoh.Session], tmp_path: Path, wheel_timeout_s: float
+) -> None:
+    """r1's agent stays alive but goes silent after tick 5: its last command would hold
+    forever without the watchdog; with it, r1 stops ``wheel_timeout_s`` later."""
+    sim_session, agent_session = sessions
+    scenario = line_scenario(2)
+    velocity = {"r0": (0.1, 0.0), "r1": (0.1, 0.0)}
+    responder = constant(scenario, velocity, {"r1": 5})
+    agents = FakeAgents(agent_session, scenario, responder, realtime=True)
+    config = SimConfig(dt_s=0.05, max_steps=30)
+    try:
+        opts = options(tmp_path, clock="realtime", wheel_timeout_s=wheel_timeout_s)
+        report, _ = run_in_thread(SimulatorProcess(scenario, config, opts, sim_session))
+    finally:
+        agents.close()
+    assert not agents.errors
+    trajectory = Trajectory.load(tmp_path / "trajectory.npz")
+    moved = np.linalg.norm(np.diff(trajectory.positions, axis=0), axis=2) > 0
+    if wheel_timeout_s < 1.0:
+        assert report.watchdog_stops > 0
+        assert not moved[-10:, 1].any()  # r1 stopped well before the end
+        assert moved[-10:, 0].all()  # r0, still commanding, did not
+    else:
+        assert report.watchdog_stops == 0
+        assert moved[-10:, 1].all()  # the stale command kept r1 going

@@ -1,0 +1,358 @@
+"""Compiled (numba) kernels of the decentralized filter, with the same results as numpy.
+
+Two entry points, both single-threaded (the machines this runs on are shared):
+
+* :func:`project_batch` / :func:`project_single`: the exact 2-D projection of
+  :mod:`cbfswarm.agent.qp2d`, one scalar loop per robot instead of padded numpy
+  temporaries. Same candidates, same order, same tolerances, so the same optimum.
+* :func:`local_step`: a whole in-process step of the decentralized filter for N robots:
+  neighbour search on a uniform grid (cell list, O(N) for bounded density), half rows,
+  exact pruning of rows that cannot bind, and the projection, in one call.
+
+numba is optional: :data:`AVAILABLE` says whether the kernels are compiled. Without it
+the callers keep their numpy paths (and these functions still run, as slow Python).
+Compiled code is cached on disk (``cache=True``), so only the first run compiles.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+try:  # pragma: no cover - depends on the environment
+    import numba
+
+    AVAILABLE = True
+except ImportError:  # pragma: no cover
+    numba = None  # type: ignore[assignment]
+    AVAILABLE = False
+
+__all__ = ["AVAILABLE", "local_step", "project_batch", "project_single"]
+
+FloatArray = NDArray[np.float64]
+
+FEASIBILITY_TOLERANCE = 1e-12  # must equal cbfswarm.agent.qp2d.FEASIBILITY_TOLERANCE
+PARALLEL_TOLERANCE = 1e-12  # |det| below this (relative) means parallel lines
+PARALLEL_TOLERANCE_SQ = PARALLEL_TOLERANCE * PARALLEL_TOLERANCE
+BARRIER_ROUNDING_M2 = 1e-8  # must equal cbfswarm.cbf.BARRIER_ROUNDING_M2
+
+
+def _jit(function: Callable[..., Any]) -> Callable[..., Any]:
+    if not AVAILABLE:
+        return function
+    return numba.njit(cache=True, nogil=True)(function)
+
+
+@_jit
+def _satisfies(px, py, A, b, tol, order, m):
+    """Whether (px, py) meets every row to its tolerance (rows checked in ``order``)."""
+    for s in range(m):
+        r = order[s]
+        if A[r, 0] * px + A[r, 1] * py - b[r] > tol[r]:
+            return False
+    return True
+
+
+@_jit
+def _project_rows(tx, ty, A, b, m, nsq, tol, res0, active, order):
+    """Project (tx, ty) onto {u : A[r] u <= b[r], r < m}; writes ``active[:m]``.
+
+    Mirrors ``qp2d._solve_chunk``: edge candidates (projection onto each violated row's
+    line, in row order), then vertices (violated row x every row), closest feasible
+    wins (first one on ties). Two shortcuts leave the result unchanged: a candidate no
+    closer than the best so far is not checked, and rows violated at the target are
+    checked first (a candidate usually fails on one of them). ``nsq``, ``tol``,
+    ``res0``, ``order`` are scratch of length >= m. Returns (ux, uy, feasible).
+    """
+    tnorm = math.sqrt(tx * tx + ty * ty)
+    violated = 0
+    for r in range(m):
+        a0 = A[r, 0]
+        a1 = A[r, 1]
+        n2 = a0 * a0 + a1 * a1
+        nsq[r] = n2
+        tol[r] = FEASIBILITY_TOLERANCE * (1.0 + abs(b[r]) + math.sqrt(n2) * tnorm)
+        res0[r] = a0 * tx + a1 * ty - b[r]
+        if n2 > 0.0 and res0[r] > tol[r]:
+            order[violated] = r
+            violated += 1
+    ux = tx
+    uy = ty
+    feasible = True
+    if violated:
+        rest = violated
+        for r in range(m):
+            if not (nsq[r] > 0.0 and res0[r] > tol[r]):
+                order[rest] = r
+                rest += 1
+        best = math.inf
+        for s in range(violated):
+            i = order[s]
+            step = res0[i] / nsq[i]
+            px = tx - step * A[i, 0]
+            py = ty - step * A[i, 1]
+            gx = px - tx
+            gy = py - ty
+            d = gx * gx + gy * gy
+            if d < best and _satisfies(px, py, A, b, tol, order, m):
+                best = d
+                ux = px
+                uy = py
+        if best == math.inf:
+            for s in range(violated):
+                i = order[s]
+                a1x = A[i, 0]
+                a1y = A[i, 1]
+                b1 = b[i]
+                for j in range(m):
+                    if not nsq[j] > 0.0:
+                        continue
+                    a2x = A[j, 0]
+                    a2y = A[j, 1]
+                    det = a1x * a2y - a1y * a2x
+                    # |det| > tol * sqrt(n_i n_j), squared (no square root per pair).
+                    if not det * det > PARALLEL_TOLERANCE_SQ * (nsq[i] * nsq[j]):
+                        continue
+                    b2 = b[j]
+                    px = (b1 * a2y - b2 * a1y) / det
+                    py = (a1x * b2 - a2x * b1) / det
+                    gx = px - tx
+                    gy = py - ty
+                    d = gx * gx + gy * gy
+                    if d < best and _satisfies(px, py, A, b, tol, order, m):
+                        best = d
+                        ux = px
+                        uy = py
+        if best == math.inf:
+            feasible = False
+            ux = 0.0
+            uy = 0.0
+    for r in range(m):
+        active[r] = feasible and nsq[r] > 0.0 and abs(A[r, 0] * ux + A[r, 1] * uy - b[r]) <= tol[r]
+    return ux, uy, feasible
+
+
+@_jit
+def project_batch(target, A, b, used):
+    """Batched exact projection: same contract as ``qp2d.project_onto_polygons``."""
+    count = A.shape[0]
+    rows = A.shape[1]
+    solution = np.zeros((count, 2))
+    feasible = np.zeros(count, dtype=np.bool_)
+    active = np.zeros((count, rows), dtype=np.bool_)
+    rows_A = np.empty((rows, 2))
+    rows_b = np.empty(rows)
+    index = np.empty(rows, dtype=np.int64)
+    nsq = np.empty(rows)
+    tol = np.empty(rows)
+    res0 = np.empty(rows)
+    act = np.empty(rows, dtype=np.bool_)
+    order = np.empty(rows, dtype=np.int64)
+    for k in range(count):
+        m = 0
+        for r in range(rows):
+            if used[k, r]:
+                rows_A[m, 0] = A[k, r, 0]
+                rows_A[m, 1] = A[k, r, 1]
+                rows_b[m] = b[k, r]
+                index[m] = r
+                m += 1
+        ux, uy, ok = _project_rows(
+            target[k, 0], target[k, 1], rows_A, rows_b, m, nsq, tol, res0, act, order
+        )
+        solution[k, 0] = ux
+        solution[k, 1] = uy
+        feasible[k] = ok
+        for r in range(m):
+            active[k, index[r]] = act[r]
+    return solution, feasible, active
+
+
+@_jit
+def project_single(target, A, b):
+    """One robot's projection: target (2,), A (m, 2), b (m,) -> (solution, feasible, active)."""
+    m = len(b)
+    nsq = np.empty(m)
+    tol = np.empty(m)
+    res0 = np.empty(m)
+    active = np.zeros(m, dtype=np.bool_)
+    order = np.empty(m, dtype=np.int64)
+    ux, uy, ok = _project_rows(target[0], target[1], A, b, m, nsq, tol, res0, active, order)
+    solution = np.empty(2)
+    solution[0] = ux
+    solution[1] = uy
+    return solution, ok, active
+
+
+@_jit
+def local_step(positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius):
+    """One decentralized step for N robots (``LocalFilter.filter_batch``'s exact path).
+
+    Robot i keeps, for every j with ||x_i - x_j||^2 <= radius^2, the half row
+    ``-2 (x_i - x_j)ᵀ u_i <= share_of[j] * gamma * kappa(h_ij)`` unless it cannot bind
+    under the box (``bound >= alpha * ||2 d||_1``), plus the 4 box rows, and projects
+    ``desired[i]`` onto them. Rows are taken in the order ``filter_batch``'s numpy
+    path builds them (j > i ascending, then j < i ascending).
+
+    Args:
+        radius: Search radius (m), finite; the caller passes the sensing radius or, if
+            that is infinite, a radius beyond which no row can bind.
+
+    Returns:
+        (velocities (N, 2), feasible (N,), rows (N,), active_rows (N,)); velocities
+        are zero where infeasible.
+    """
+    count = positions.shape[0]
+    velocities = np.zeros((count, 2))
+    feasible = np.ones(count, dtype=np.bool_)
+    rows_out = np.zeros(count, dtype=np.int64)
+    active_out = np.zeros(count, dtype=np.int64)
+    if count == 0:
+        return velocities, feasible, rows_out, active_out
+    radius_sq = radius * radius
+    ds_sq = safety_distance * safety_distance
+
+    # Uniform grid with cells at least `radius` wide: neighbours lie in the 3 x 3 block.
+    xmin = positions[0, 0]
+    xmax = xmin
+    ymin = positions[0, 1]
+    ymax = ymin
+    for i in range(count):
+        xmin = min(xmin, positions[i, 0])
+        xmax = max(xmax, positions[i, 0])
+        ymin = min(ymin, positions[i, 1])
+        ymax = max(ymax, positions[i, 1])
+    cell = radius
+    # Cap the grid at about 4 cells per robot (sparse swarms): larger cells stay exact.
+    cell = max(cell, math.sqrt((xmax - xmin) * (ymax - ymin) / (4.0 * count)))
+    cell = max(cell, (xmax - xmin) / (4.0 * count + 1.0), (ymax - ymin) / (4.0 * count + 1.0))
+    if cell <= 0.0:
+        cell = 1.0
+    nx = int((xmax - xmin) / cell) + 1
+    ny = int((ymax - ymin) / cell) + 1
+    cell_of = np.empty(count, dtype=np.int64)
+    cx = np.empty(count, dtype=np.int64)
+    cy = np.empty(count, dtype=np.int64)
+    for i in range(count):
+        ix = min(int((positions[i, 0] - xmin) / cell), nx - 1)
+        iy = min(int((positions[i, 1] - ymin) / cell), ny - 1)
+        cx[i] = ix
+        cy[i] = iy
+        cell_of[i] = ix * ny + iy
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(count):
+        start[cell_of[i] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    members = np.empty(count, dtype=np.int64)
+    for i in range(count):  # robots in index order within each cell
+        members[fill[cell_of[i]]] = i
+        fill[cell_of[i]] += 1
+    sorted_x = np.empty(count)  # positions in cell order, read contiguously below
+    sorted_y = np.empty(count)
+    for s in range(count):
+        sorted_x[s] = positions[members[s], 0]
+        sorted_y[s] = positions[members[s], 1]
+
+    capacity = 64
+    cand = np.empty(capacity, dtype=np.int64)
+    key = np.empty(capacity, dtype=np.int64)
+    A = np.empty((capacity + 4, 2))
+    b = np.empty(capacity + 4)
+    nsq = np.empty(capacity + 4)
+    tol = np.empty(capacity + 4)
+    res0 = np.empty(capacity + 4)
+    act = np.empty(capacity + 4, dtype=np.bool_)
+    order = np.empty(capacity + 4, dtype=np.int64)
+    for i in range(count):
+        xi = positions[i, 0]
+        yi = positions[i, 1]
+        found = 0
+        for gx in range(max(cx[i] - 1, 0), min(cx[i] + 2, nx)):
+            for gy in range(max(cy[i] - 1, 0), min(cy[i] + 2, ny)):
+                c = gx * ny + gy
+                for s in range(start[c], start[c + 1]):
+                    # d = x_i - x_j; its negation (the pair list's sign for i > j) is
+                    # exact in floating point, so the rows below are bit-for-bit
+                    # those of the numpy path.
+                    dx = xi - sorted_x[s]
+                    dy = yi - sorted_y[s]
+                    if dx * dx + dy * dy > radius_sq:
+                        continue
+                    j = members[s]
+                    if j == i:
+                        continue
+                    if found == capacity:
+                        capacity *= 2
+                        grown = np.empty(capacity, dtype=np.int64)
+                        grown[:found] = cand[:found]
+                        cand = grown
+                        key = np.empty(capacity, dtype=np.int64)
+                        A = np.empty((capacity + 4, 2))
+                        b = np.empty(capacity + 4)
+                        nsq = np.empty(capacity + 4)
+                        tol = np.empty(capacity + 4)
+                        res0 = np.empty(capacity + 4)
+                        act = np.empty(capacity + 4, dtype=np.bool_)
+                        order = np.empty(capacity + 4, dtype=np.int64)
+                    cand[found] = j
+                    found += 1
+        # Order: j > i ascending, then j < i ascending (insertion sort, k is small).
+        for s in range(found):
+            key[s] = cand[s] if cand[s] > i else cand[s] + count
+        for s in range(1, found):
+            kv = key[s]
+            cv = cand[s]
+            t = s - 1
+            while t >= 0 and key[t] > kv:
+                key[t + 1] = key[t]
+                cand[t + 1] = cand[t]
+                t -= 1
+            key[t + 1] = kv
+            cand[t + 1] = cv
+        m = 0
+        for s in range(found):
+            j = cand[s]
+            dx = xi - positions[j, 0]
+            dy = yi - positions[j, 1]
+            h = dx * dx + dy * dy - ds_sq
+            if h < 0.0 and h > -BARRIER_ROUNDING_M2:
+                h = 0.0
+            kappa = h * h * h if cubic else h
+            bound = share_of[j] * (gamma * kappa)
+            nx2 = 2.0 * dx
+            ny2 = 2.0 * dy
+            if not bound < max_speed * (abs(nx2) + abs(ny2)):
+                continue
+            A[m, 0] = -nx2  # row normal -2 (x_i - x_j)
+            A[m, 1] = -ny2
+            b[m] = bound
+            m += 1
+        rows_out[i] = m
+        A[m, 0] = 1.0
+        A[m, 1] = 0.0
+        A[m + 1, 0] = -1.0
+        A[m + 1, 1] = 0.0
+        A[m + 2, 0] = 0.0
+        A[m + 2, 1] = 1.0
+        A[m + 3, 0] = 0.0
+        A[m + 3, 1] = -1.0
+        for r in range(4):
+            b[m + r] = max_speed
+        ux, uy, ok = _project_rows(
+            desired[i, 0], desired[i, 1], A, b, m + 4, nsq, tol, res0, act, order
+        )
+        velocities[i, 0] = ux
+        velocities[i, 1] = uy
+        feasible[i] = ok
+        n_active = 0
+        for r in range(m):
+            if act[r]:
+                n_active += 1
+        active_out[i] = n_active
+    return velocities, feasible, rows_out, active_out

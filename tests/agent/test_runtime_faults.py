@@ -1,0 +1,171 @@
+"""The agent under faults, over real Zenoh sessions: lost agents, old poses, no pose."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import AsyncIterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from cbfswarm import protocol
+from cbfswarm.agent.pipeline import RobotController
+from cbfswarm.agent.runtime import Agent, AgentOptions
+from cbfswarm.sim.runner import SimConfig
+from tests.agent.test_runtime import _put_until_acked, pose, until
+from tests.zenoh_helpers import Inbox, session_pair
+
+SWARM = "t"
+# No deadlock rule: each step's command depends on that step's poses only.
+CONFIG = SimConfig(filter="local", gamma_per_s=1.0, deadlock="none")
+GOAL = protocol.Goal(robot="r0", x_m=1.0, y_m=0.0, heading_rad=None, stamp_s=1.0, issuer="test")
+NEIGHBOUR = (0.3, 0.02)  # close enough ahead that r0's row toward it binds
+
+
+@contextlib.asynccontextmanager
+async def running_agent(
+    options: AgentOptions,
+) -> AsyncIterator[tuple[Agent, zenoh.Session, Inbox, Inbox]]:
+    """An agent with its goal acknowledged, and the other session with inboxes for its
+    wheel commands and statuses."""
+    with session_pair() as (agent_session, tool, _):
+        wheels = Inbox(protocol.WheelCommand.decode)
+        statuses = Inbox(protocol.AgentStatus.decode)
+        acks = Inbox(protocol.GoalAck.decode)
+        subs = [
+            tool.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
+            tool.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
+            tool.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
+        ]
+        agent = Agent(options, CONFIG, agent_session)
+        stop = asyncio.Event()
+        task = asyncio.create_task(agent.run(stop))
+        try:
+            await until(lambda: _put_until_acked(tool, GOAL, acks))
+            yield agent, tool, wheels, statuses
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+            for sub in subs:
+                sub.undeclare()
+
+
+def expected_command(share: float) -> np.ndarray:
+    return (
+        RobotController(CONFIG)
+        .step(np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([NEIGHBOUR]), np.array([share]))
+        .safe
+    )
+
+
+async def tick(tool: zenoh.Session, wheels: Inbox, k: int) -> protocol.WheelCommand:
+    poses = (pose("r0", 0.0, 0.0, tick=k), pose("r1", *NEIGHBOUR, tick=k))
+    message = protocol.SimTick(tick=k, sim_time_s=k * 0.033, stamp_s=time.time(), poses=poses)
+    tool.put(protocol.sim_tick_key(SWARM), message.encode())
+    return await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == k)
+
+
+@pytest.mark.asyncio
+async def test_a_neighbour_whose_agent_dies_is_avoided_with_full_responsibility() -> None:
+    half, whole = expected_command(0.5), expected_command(1.0)
+    assert not np.allclose(half, whole)  # the scene is one where the share matters
+    async with running_agent(AgentOptions("r0", SWARM, clock="lockstep")) as (
+        agent,
+        tool,
+        wheels,
+        statuses,
+    ):
+        token = tool.liveliness().declare_token(protocol.alive_key(SWARM, "r1"))
+        await until(lambda: bool(agent.neighbors.cooperative(("r1",), time.monotonic(), 0.0)[0]))
+        command = await tick(tool, wheels, 0)
+        assert (command.vx_mps, command.vy_mps) == (half[0], half[1])
+        lost_at = time.time()
+        token.undeclare()  # what Zenoh reports when r1's process dies or its lease expires
+        await until(lambda: "r1" in agent.report.agents_lost)
+        detection_s = agent.report.agents_lost["r1"] - lost_at
+        assert 0.0 <= detection_s < 5.0
+        command = await tick(tool, wheels, 1)
+        assert (command.vx_mps, command.vy_mps) == (whole[0], whole[1])
+        status = await asyncio.to_thread(statuses.wait_for, lambda s: s.tick == 1)
+        assert status.uncooperative_neighbors == 1 and status.stale_neighbors == 0
+        # It comes back: cooperative again.
+        token = tool.liveliness().declare_token(protocol.alive_key(SWARM, "r1"))
+        await until(lambda: bool(agent.neighbors.cooperative(("r1",), time.monotonic(), 0.0)[0]))
+        command = await tick(tool, wheels, 2)
+        assert (command.vx_mps, command.vy_mps) == (half[0], half[1])
+        token.undeclare()
+
+
+@pytest.mark.asyncio
+async def test_a_robot_without_an_agent_counts_as_uncooperative_after_the_grace() -> None:
+    options = AgentOptions("r0", SWARM, clock="lockstep", liveliness_grace_s=0.3)
+    half, whole = expected_command(0.5), expected_command(1.0)
+    async with running_agent(options) as (_, tool, wheels, _statuses):
+        command = await tick(tool, wheels, 0)  # first pose of r1: within the grace
+        assert (command.vx_mps, command.vy_mps) == (half[0], half[1])
+        await asyncio.sleep(0.5)
+        command = await tick(tool, wheels, 1)
+        assert (command.vx_mps, command.vy_mps) == (whole[0], whole[1])
+
+
+async def publish_poses(tool: zenoh.Session, ages: dict[str, float], stop: asyncio.Event) -> None:
+    """Publish r0 at the origin and r1 ahead, each with a stamp ``ages[robot]`` s old."""
+    while not stop.is_set():
+        for robot, (x, y) in (("r0", (0.0, 0.0)), ("r1", NEIGHBOUR)):
+            if robot in ages:
+                message = pose(robot, x, y, stamp=time.time() - ages[robot])
+                tool.put(protocol.pose_key(SWARM, robot), message.encode())
+        await asyncio.sleep(0.02)
+
+
+@pytest.mark.asyncio
+async def test_old_neighbour_poses_inflate_then_become_static_obstacles() -> None:
+    options = AgentOptions("r0", SWARM, clock="realtime", pose_source="poses")
+    async with running_agent(options) as (_, tool, _wheels, statuses):
+        token = tool.liveliness().declare_token(protocol.alive_key(SWARM, "r1"))
+        ages = {"r0": 0.0, "r1": 0.0}
+        stop = asyncio.Event()
+        feeder = asyncio.create_task(publish_poses(tool, ages, stop))
+        try:
+            fresh = await asyncio.to_thread(
+                statuses.wait_for, lambda s: s.filter_status == "optimal"
+            )
+            assert fresh.stale_neighbors == 0 and fresh.uncooperative_neighbors == 0
+            ages["r1"] = 0.5
+            stale = await asyncio.to_thread(statuses.wait_for, lambda s: s.stale_neighbors == 1)
+            assert stale.uncooperative_neighbors == 0
+            ages["r1"] = 3.0
+            old = await asyncio.to_thread(
+                statuses.wait_for, lambda s: s.uncooperative_neighbors == 1
+            )
+            assert old.stale_neighbors == 1
+        finally:
+            stop.set()
+            await feeder
+            token.undeclare()
+
+
+@pytest.mark.asyncio
+async def test_an_agent_that_loses_its_own_pose_brakes_and_says_so() -> None:
+    options = AgentOptions("r0", SWARM, clock="realtime", own_pose_timeout_s=0.3)
+    async with running_agent(options) as (agent, tool, wheels, statuses):
+        ages = {"r0": 0.0}
+        stop = asyncio.Event()
+        feeder = asyncio.create_task(publish_poses(tool, ages, stop))
+        moving = await asyncio.to_thread(wheels.wait_for, lambda c: (c.vx_mps or 0.0) > 0.0)
+        assert moving.vx_mps is not None and moving.vx_mps > 0.0
+        stop.set()
+        await feeder
+        status = await asyncio.to_thread(
+            statuses.wait_for, lambda s: s.filter_status == "stale_pose"
+        )
+        assert status.pose_age_s is not None and status.pose_age_s > 0.3
+        assert status.last_error is not None and "braking" in status.last_error
+        count = len(wheels.items)
+        await until(lambda: len(wheels.items) > count)
+        latest = wheels.items[-1]
+        assert (latest.vx_mps, latest.vy_mps, latest.left, latest.right) == (0.0, 0.0, 0.0, 0.0)
+        assert agent.report.stale_pose_steps > 0

@@ -1,0 +1,147 @@
+"""The stale-data rule: inflated distances, full responsibility, and safety under delay."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cbfswarm.agent.local_cbf import LocalFilter
+from cbfswarm.agent.staleness import StalenessPolicy
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.sim.scenarios import circle_swap
+
+DS = 0.17
+ALPHA = 0.2
+DT = 0.033
+POLICY = StalenessPolicy(DS, ALPHA, stale_after_s=0.1, static_after_s=1.0, motion_horizon_s=1.0)
+
+
+def test_fresh_neighbours_get_the_plain_half_row() -> None:
+    trust = POLICY.assess([0.0, 0.05], own_age_s=0.04)
+    np.testing.assert_array_equal(trust.safety_distance_m, [DS, DS])
+    np.testing.assert_array_equal(trust.responsibility, [0.5, 0.5])
+    assert not trust.stale.any() and not trust.uncooperative.any()
+
+
+def test_stale_neighbours_inflate_by_the_distance_both_robots_may_have_moved() -> None:
+    trust = POLICY.assess([0.3], own_age_s=0.1)
+    assert trust.stale[0] and not trust.uncooperative[0]
+    assert trust.safety_distance_m[0] == pytest.approx(DS + math.sqrt(2) * ALPHA * 0.4)
+    assert trust.responsibility[0] == 0.5
+
+
+def test_old_or_lost_neighbours_are_static_obstacles_taken_alone() -> None:
+    trust = POLICY.assess([5.0, 0.0], cooperative=[True, False])
+    np.testing.assert_array_equal(trust.uncooperative, [True, True])
+    np.testing.assert_array_equal(trust.responsibility, [1.0, 1.0])
+    # The very old one is inflated up to the cap, never forgotten; the lost one with a
+    # fresh pose keeps Ds.
+    assert trust.safety_distance_m[0] == pytest.approx(DS + POLICY.max_inflation_m)
+    assert trust.safety_distance_m[1] == DS
+
+
+def test_bad_thresholds_are_rejected() -> None:
+    with pytest.raises(InvalidParameterError):
+        StalenessPolicy(DS, ALPHA, stale_after_s=1.0, static_after_s=0.5)
+    with pytest.raises(InvalidParameterError):
+        StalenessPolicy(DS, ALPHA, stale_after_s=-1.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    gap=st.floats(0.0, 2.0),
+    angle=st.floats(0.0, 2 * math.pi),
+    age_i=st.floats(0.0, 1.5),
+    age_j=st.floats(0.0, 1.5),
+    move_i=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+    move_j=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
+)
+def test_keeping_the_inflated_distance_keeps_the_true_robots_ds_apart(
+    gap: float,
+    angle: float,
+    age_i: float,
+    age_j: float,
+    move_i: tuple[float, float],
+    move_j: tuple[float, float],
+) -> None:
+    """Whatever each robot did since its pose was taken (at most top speed x age), the
+    measured poses being D_ij apart puts the true ones at least Ds apart."""
+    trust = POLICY.assess([age_j], own_age_s=age_i)
+    measured = trust.safety_distance_m[0] + gap
+    seen_i = np.zeros(2)
+    seen_j = measured * np.array([math.cos(angle), math.sin(angle)])
+
+    def displaced(seen: np.ndarray, move: tuple[float, float], age: float) -> np.ndarray:
+        step = np.array(move)
+        norm = float(np.linalg.norm(step))
+        if norm > 1.0:
+            step = step / norm
+        return seen + POLICY.top_speed_mps * age * step
+
+    if age_i + age_j > POLICY.stale_after_s:  # below it, latency is the sensing margin's
+        true_gap = np.linalg.norm(
+            displaced(seen_i, move_i, age_i) - displaced(seen_j, move_j, age_j)
+        )
+        assert true_gap >= DS - 1e-12
+
+
+def run_with_delayed_poses(
+    count: int, gamma: float, max_delay_steps: int, policy: StalenessPolicy | None, seed: int
+) -> float:
+    """Circle swap where every robot, every step, sees a snapshot of the world taken a
+    random 0..max_delay_steps steps ago (its own pose included); returns the smallest
+    true pair distance (m)."""
+    scenario = circle_swap(count, 0.5)
+    positions = scenario.start_positions.astype(np.float64).copy()
+    goals = scenario.goals.astype(np.float64)
+    local = LocalFilter(DS, gamma, ALPHA)
+    rng = np.random.default_rng(seed)
+    history = [positions.copy()]
+    smallest = math.inf
+    first, second = np.triu_indices(count, 1)
+    for _ in range(250):
+        moved = positions.copy()
+        for i in range(count):
+            delay = int(rng.integers(0, max_delay_steps + 1))
+            snapshot = history[max(0, len(history) - 1 - delay)]
+            own = snapshot[i]
+            others = np.delete(snapshot, i, axis=0)
+            desired = np.clip(goals[i] - own, -ALPHA, ALPHA)
+            if policy is None:
+                result = local.filter(own, desired, others)
+            else:
+                trust = policy.assess(np.full(count - 1, delay * DT), delay * DT)
+                result = local.filter(
+                    own, desired, others, trust.responsibility, trust.safety_distance_m
+                )
+            moved[i] = positions[i] + DT * result.velocity
+        positions = moved
+        history.append(positions.copy())
+        smallest = min(
+            smallest, float(np.linalg.norm(positions[first] - positions[second], axis=1).min())
+        )
+    return smallest
+
+
+def test_delayed_poses_break_the_plain_filter() -> None:
+    """The fault the rule exists for: with 0.5 s old poses and gamma 10, the plain
+    half-shared filter lets pairs come well inside Ds."""
+    assert run_with_delayed_poses(6, 10.0, 15, None, seed=0) < DS - 0.02
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    count=st.integers(2, 6),
+    gamma=st.floats(1.0, 10.0),
+    max_delay_steps=st.integers(1, 15),
+    seed=st.integers(0, 2**16),
+)
+def test_the_rule_keeps_robots_apart_under_random_delays(
+    count: int, gamma: float, max_delay_steps: int, seed: int
+) -> None:
+    policy = StalenessPolicy(DS, ALPHA, stale_after_s=1e-3)
+    assert run_with_delayed_poses(count, gamma, max_delay_steps, policy, seed) >= DS - 1e-9
