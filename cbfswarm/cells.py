@@ -24,7 +24,13 @@ from numpy.typing import NDArray
 
 from cbfswarm import _validation
 
-__all__ = ["CELL_SWITCH_MARGIN_M", "cell_of", "cells_covering", "default_cell_size_m"]
+__all__ = [
+    "CELL_SWITCH_MARGIN_M",
+    "cell_distance_m",
+    "cell_of",
+    "cells_covering",
+    "default_cell_size_m",
+]
 
 CELL_SWITCH_MARGIN_M = 0.2
 """How far past its old cell a robot may get before its new cell's frames arrive (m)."""
@@ -44,6 +50,17 @@ def cell_of(position_in_world: NDArray[np.float64], cell_size_m: float) -> Cell:
         math.floor(float(position_in_world[0]) / cell_size_m),
         math.floor(float(position_in_world[1]) / cell_size_m),
     )
+
+
+def cell_distance_m(
+    position_in_world: NDArray[np.float64], cell: Cell, cell_size_m: float
+) -> float:
+    """Distance from a (2,) position to a cell's square (m; 0 inside)."""
+    low = np.array(cell, dtype=np.float64) * cell_size_m
+    gap = np.maximum(
+        np.maximum(low - position_in_world, position_in_world - (low + cell_size_m)), 0.0
+    )
+    return float(math.hypot(gap[0], gap[1]))
 
 
 def cells_covering(positions: NDArray[np.float64], cell_size_m: float) -> dict[Cell, list[int]]:

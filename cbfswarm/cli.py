@@ -367,6 +367,13 @@ def _agent_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         help="realtime: publish status at most this often [default: after every step]",
     )
     parser.add_argument(
+        "--known-robots",
+        default=None,
+        metavar="ID,ID,...",
+        help="the swarm's roster: poses of any other robot id are dropped and counted "
+        "as bad input [default: accept every valid id]",
+    )
+    parser.add_argument(
         "--trigger",
         choices=("timer", "pose"),
         default=None,
@@ -493,6 +500,7 @@ def _run_agent(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
+    from cbfswarm import protocol
     from cbfswarm.agent.runtime import Agent, AgentOptions
 
     _, config = build_scenario_and_config(args)
@@ -509,6 +517,13 @@ def _run_agent(args: argparse.Namespace) -> int:
         cell_size_m=args.cell_size,
         trigger=args.trigger,
         status_period_s=None if not args.status_rate else 1.0 / args.status_rate,
+        known_robots=(
+            None
+            if args.known_robots is None
+            else frozenset(
+                protocol.validate_id("robot", r.strip()) for r in args.known_robots.split(",")
+            )
+        ),
     )
 
     driver = _agent_driver(args, config)  # connects (with retries) before the loop starts

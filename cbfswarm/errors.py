@@ -98,8 +98,9 @@ class DriverError(CbfSwarmError, RuntimeError):
     """Root of wheel-driver errors (the robot's wheels cannot be commanded)."""
 
 
-class MissingExtraError(DriverError, ImportError):
-    """An optional dependency of a driver is not installed.
+class MissingExtraError(CbfSwarmError, ImportError):
+    """An optional dependency is not installed (a driver's, the mocap relay's, the
+    secured profile's).
 
     Attributes:
         extra: The ``pip install 'cbfswarm[<extra>]'`` extra that provides it.

@@ -172,6 +172,8 @@ def launch(
                 *passthrough,
                 *faults,
                 *(agent_flags or []),
+                "--known-robots",
+                ",".join(scenario.robot_ids),
             ],
             logs / f"agent-{robot}.log",
         )

@@ -320,17 +320,24 @@ MAX_CELL_INDEX = 1_000_000
 """Largest grid cell index magnitude in a cell key."""
 
 
-def sim_cell_key(swarm: str, cell_x: int, cell_y: int) -> str:
+def sim_cell_key(swarm: str, cell_size_m: float, cell_x: int, cell_y: int) -> str:
     """Key of the simulator's frame for one grid cell (a :class:`SimTick` holding the
     poses of every robot within one cell size of that cell's square):
-    ``cbfswarm/<swarm>/sim/cell/<cell_x>/<cell_y>``. Cell (i, j) is the square
+    ``cbfswarm/<swarm>/sim/cell/<L in mm>/<cell_x>/<cell_y>``. Cell (i, j) is the square
     ``[i L, (i + 1) L) x [j L, (j + 1) L)`` of the world frame, L the cell size (m), see
-    :mod:`cbfswarm.cells`."""
+    :mod:`cbfswarm.cells`. L is part of the key so that an agent and a simulator that
+    disagree on it never hear each other (the agent then brakes: no frame)."""
     swarm = validate_id("swarm", swarm, allow_wildcard=True)
+    size_mm = round(1000.0 * cell_size_m) if math.isfinite(cell_size_m) else 0
+    if not 0 < size_mm <= MAX_CELL_SIZE_MM:
+        raise _invalid_parameter("cell_size_m", cell_size_m, "must be in (0, 1000] m")
     for name, value in (("cell_x", cell_x), ("cell_y", cell_y)):
         if type(value) is not int or abs(value) > MAX_CELL_INDEX:
             raise _invalid_parameter(name, value, f"must be an int within +/-{MAX_CELL_INDEX}")
-    return f"{KEY_PREFIX}/{swarm}/{SIM_NAMESPACE}/{SIM_CELL_TOPIC}/{cell_x}/{cell_y}"
+    return f"{KEY_PREFIX}/{swarm}/{SIM_NAMESPACE}/{SIM_CELL_TOPIC}/{size_mm}/{cell_x}/{cell_y}"
+
+
+MAX_CELL_SIZE_MM = 1_000_000
 
 
 def swarm_key(swarm: str) -> str:

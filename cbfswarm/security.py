@@ -26,7 +26,7 @@ Rules (default deny, swarm ``S``):
 who                 may put (router ingress)
 ==================  =========================================================
 coordinator         ``cbfswarm/S/*/goal``, ``cbfswarm/S/*/safe_velocity``
-simulator           ``cbfswarm/S/*/pose``, ``cbfswarm/S/sim/tick``
+simulator           ``cbfswarm/S/*/pose``, ``cbfswarm/S/sim/tick``, ``cbfswarm/S/sim/cell/**``
 agent of robot R    ``cbfswarm/S/R/{wheels,goal_ack,status,desired}`` and the
                     liveliness token ``cbfswarm/S/R/alive``
 every role          subscribe (and liveliness-subscribe/query) to ``cbfswarm/S/**``
@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any
 
 from cbfswarm import protocol
-from cbfswarm.errors import ConfigError, InvalidParameterError
+from cbfswarm.errors import ConfigError, InvalidParameterError, MissingExtraError
 
 __all__ = [
     "COORDINATOR",
@@ -239,7 +239,12 @@ def access_control(swarm: str, robots: Sequence[str]) -> dict[str, Any]:
             "messages": ["put"],
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [protocol.pose_key(swarm, "*"), protocol.sim_tick_key(swarm)],
+            "key_exprs": [
+                protocol.pose_key(swarm, "*"),
+                protocol.sim_tick_key(swarm),
+                # Grid-cell frames (--cell-frames): cbfswarm/S/sim/cell/<L_mm>/<i>/<j>.
+                f"{protocol.KEY_PREFIX}/{swarm}/{protocol.SIM_NAMESPACE}/cell/**",
+            ],
         },
     ]
     policies: list[dict[str, Any]] = [
@@ -301,8 +306,9 @@ def _crypto() -> Any:
     try:
         from cryptography import x509
     except ModuleNotFoundError:
-        raise ConfigError(
-            "the secured profile needs the 'cryptography' package: pip install 'cbfswarm[secure]'"
+        raise MissingExtraError(
+            "secure",
+            "the secured profile needs the 'cryptography' package: pip install 'cbfswarm[secure]'",
         ) from None
     return x509
 

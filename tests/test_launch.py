@@ -45,6 +45,21 @@ def alive(pid: int) -> bool:
         return False
 
 
+def kill_everything(out: Path) -> None:
+    """Last resort after a failed test: SIGKILL every process the launcher started
+    (a SIGKILLed launcher cannot stop its children; a stopped one needs SIGCONT first)."""
+    try:
+        pids = json.loads((out / "processes.json").read_text())["all"]
+    except (OSError, ValueError, KeyError):
+        return
+    for pid in pids:
+        for signum in (signal.SIGCONT, signal.SIGKILL):
+            try:
+                os.kill(pid, signum)
+            except ProcessLookupError:
+                break
+
+
 def assert_all_stopped(out: Path) -> None:
     """Every process the launcher ever started (restarted agents included) is gone."""
     pids = json.loads((out / "processes.json").read_text())["all"]
@@ -134,6 +149,7 @@ def running_swarm(out: Path, agents: int) -> Iterator[tuple[subprocess.Popen[str
         if launcher.poll() is None:
             launcher.kill()
             launcher.wait()
+            kill_everything(out)
 
 
 def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from cbfswarm import protocol
 from cbfswarm.transport import open_session
-from tests.test_launch import DS, assert_all_stopped, launch, launch_argv
+from tests.test_launch import DS, assert_all_stopped, kill_everything, launch, launch_argv
 
 
 def test_a_lossy_late_link_keeps_the_swarm_safe_and_it_still_finishes(tmp_path: Path) -> None:
@@ -126,6 +126,7 @@ def test_dead_and_frozen_agents_are_detected_avoided_and_rejoin(tmp_path: Path) 
         if launcher.poll() is None:
             launcher.kill()
             launcher.wait()
+            kill_everything(out)
     print(f"detection: kill -9 {kill_detection_s:.3f} s, SIGSTOP {freeze_detection_s:.3f} s")
     assert launcher.returncode == 0, stderr
     assert "restarting it" in stderr

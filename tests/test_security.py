@@ -259,7 +259,7 @@ def test_access_rules_give_each_role_only_its_keys() -> None:
                     allowed.setdefault(subject, set()).update(rule["key_exprs"])
     assert allowed == {
         "coordinator": {f"{PREFIX}/*/goal", f"{PREFIX}/*/safe_velocity"},
-        "simulator": {f"{PREFIX}/*/pose", f"{PREFIX}/sim/tick"},
+        "simulator": {f"{PREFIX}/*/pose", f"{PREFIX}/sim/tick", f"{PREFIX}/sim/cell/**"},
         "agent-r0": {f"{PREFIX}/r0/{t}" for t in ("wheels", "goal_ack", "status", "desired")},
         "agent-r1": {f"{PREFIX}/r1/{t}" for t in ("wheels", "goal_ack", "status", "desired")},
     }

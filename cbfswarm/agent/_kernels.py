@@ -9,13 +9,16 @@ Two entry points, both single-threaded (the machines this runs on are shared):
   neighbour search on a uniform grid (cell list, O(N) for bounded density), half rows,
   exact pruning of rows that cannot bind, and the projection, in one call.
 
-numba is optional: :data:`AVAILABLE` says whether the kernels are compiled. Without it
-the callers keep their numpy paths (and these functions still run, as slow Python).
-Compiled code is cached on disk (``cache=True``), so only the first run compiles.
+numba is optional: :data:`AVAILABLE` says whether it is installed. Without it the
+callers keep their numpy paths (and these functions still run, as slow Python). numba
+is imported and the kernels compiled on the first call; compiled code is cached on
+disk (``cache=True``), so only the first run on a machine compiles (about 1-4 s), and a
+later process's first call costs about 0.4 s (numba's import and the cache load).
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from collections.abc import Callable
 from typing import Any
@@ -23,13 +26,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-try:  # pragma: no cover - depends on the environment
-    import numba
-
-    AVAILABLE = True
-except ImportError:  # pragma: no cover
-    numba = None  # type: ignore[assignment]
-    AVAILABLE = False
+# numba is imported (and the kernels compiled, or loaded from the on-disk cache) on the
+# first call, not at import: a process that never filters in batch, or an agent before
+# its first tick, does not pay numba's ~0.3 s import.
+AVAILABLE = importlib.util.find_spec("numba") is not None
 
 __all__ = ["AVAILABLE", "local_step", "project_batch", "project_single"]
 
@@ -41,10 +41,26 @@ PARALLEL_TOLERANCE_SQ = PARALLEL_TOLERANCE * PARALLEL_TOLERANCE
 BARRIER_ROUNDING_M2 = 1e-8  # must equal cbfswarm.cbf.BARRIER_ROUNDING_M2
 
 
+_KERNELS: list[str] = []  # compiled on first use, callees before callers
+_compiled = False
+
+
 def _jit(function: Callable[..., Any]) -> Callable[..., Any]:
-    if not AVAILABLE:
-        return function
-    return numba.njit(cache=True, nogil=True)(function)
+    """Register ``function`` for compilation; it stays plain Python until then."""
+    _KERNELS.append(function.__name__)
+    return function
+
+
+def _compile() -> None:
+    global _compiled
+    if _compiled:
+        return
+    import numba
+
+    namespace = globals()
+    for name in _KERNELS:  # a caller is compiled after the kernels it calls
+        namespace[name] = numba.njit(cache=True, nogil=True)(namespace[name])
+    _compiled = True
 
 
 @_jit
@@ -103,6 +119,55 @@ def _project_rows(tx, ty, A, b, m, nsq, tol, res0, active, order):
                 ux = px
                 uy = py
         if best == math.inf:
+            # The optimum is a vertex on a violated row's line (see qp2d), at an end of
+            # that line's feasible segment: the end nearest the edge point. So per
+            # violated line only the row bounding that end is a candidate partner; the
+            # vertex is then computed as qp2d computes it. If no such vertex passes
+            # (rounding at a tolerance), every pair is tried as qp2d does.
+            for s in range(violated):
+                i = order[s]
+                a1x = A[i, 0]
+                a1y = A[i, 1]
+                step = res0[i] / nsq[i]
+                ex = tx - step * a1x
+                ey = ty - step * a1y
+                lo = -math.inf
+                hi = math.inf
+                below = -1
+                above = -1
+                for j in range(m):
+                    if not nsq[j] > 0.0:
+                        continue
+                    det = a1x * A[j, 1] - a1y * A[j, 0]
+                    if not det * det > PARALLEL_TOLERANCE_SQ * (nsq[i] * nsq[j]):
+                        continue
+                    along = (b[j] - (A[j, 0] * ex + A[j, 1] * ey)) / det
+                    if det > 0.0:
+                        if along < hi:
+                            hi = along
+                            above = j
+                    elif along > lo:
+                        lo = along
+                        below = j
+                if lo > 0.0:
+                    j = below
+                elif hi < 0.0:
+                    j = above
+                else:
+                    continue
+                a2x = A[j, 0]
+                a2y = A[j, 1]
+                det = a1x * a2y - a1y * a2x
+                px = (b[i] * a2y - b[j] * a1y) / det
+                py = (a1x * b[j] - a2x * b[i]) / det
+                gx = px - tx
+                gy = py - ty
+                d = gx * gx + gy * gy
+                if d < best and _satisfies(px, py, A, b, tol, order, m):
+                    best = d
+                    ux = px
+                    uy = py
+        if best == math.inf:
             for s in range(violated):
                 i = order[s]
                 a1x = A[i, 0]
@@ -137,7 +202,7 @@ def _project_rows(tx, ty, A, b, m, nsq, tol, res0, active, order):
 
 
 @_jit
-def project_batch(target, A, b, used):
+def _project_batch(target, A, b, used):
     """Batched exact projection: same contract as ``qp2d.project_onto_polygons``."""
     count = A.shape[0]
     rows = A.shape[1]
@@ -173,7 +238,7 @@ def project_batch(target, A, b, used):
 
 
 @_jit
-def project_single(target, A, b):
+def _project_single(target, A, b):
     """One robot's projection: target (2,), A (m, 2), b (m,) -> (solution, feasible, active)."""
     m = len(b)
     nsq = np.empty(m)
@@ -189,7 +254,7 @@ def project_single(target, A, b):
 
 
 @_jit
-def local_step(positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius):
+def _local_step(positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius):
     """One decentralized step for N robots (``LocalFilter.filter_batch``'s exact path).
 
     Robot i keeps, for every j with ||x_i - x_j||^2 <= radius^2, the half row
@@ -356,3 +421,36 @@ def local_step(positions, desired, share_of, safety_distance, gamma, max_speed, 
                 n_active += 1
         active_out[i] = n_active
     return velocities, feasible, rows_out, active_out
+
+
+def project_batch(
+    target: FloatArray, A: FloatArray, b: FloatArray, used: NDArray[np.bool_]
+) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.bool_]]:
+    """Compiled :func:`_project_batch` (same contract as ``qp2d.project_onto_polygons``)."""
+    _compile()
+    return _project_batch(target, A, b, used)
+
+
+def project_single(
+    target: FloatArray, A: FloatArray, b: FloatArray
+) -> tuple[FloatArray, bool, NDArray[np.bool_]]:
+    """Compiled :func:`_project_single`: one robot's (solution, feasible, active)."""
+    _compile()
+    return _project_single(target, A, b)
+
+
+def local_step(
+    positions: FloatArray,
+    desired: FloatArray,
+    share_of: FloatArray,
+    safety_distance: float,
+    gamma: float,
+    max_speed: float,
+    cubic: bool,
+    radius: float,
+) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.int64], NDArray[np.int64]]:
+    """Compiled :func:`_local_step`: a whole decentralized step for N robots."""
+    _compile()
+    return _local_step(
+        positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius
+    )

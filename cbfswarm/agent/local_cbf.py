@@ -133,6 +133,7 @@ class LocalFilter:
         neighbor_positions: FloatArray,
         responsibility: FloatArray,
         safety_distance_m: FloatArray | None = None,
+        neighbor_speed_mps: FloatArray | None = None,
     ) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
         """Half rows ``A u <= b`` of one robot that can bind, with their neighbour indices.
 
@@ -146,6 +147,10 @@ class LocalFilter:
                 ``-ESCAPE_FRACTION * alpha * ||normal||_1``, so a robot found inside an
                 inflated disc is asked to move away at a fraction of its top speed
                 rather than facing an infeasible QP and freezing next to the neighbour.
+            neighbor_speed_mps: (k,) bound on the speed of a neighbour that does not
+                cooperate but may be moving (m/s), default 0. Its row is the robust one,
+                ``-2 dᵀu_i <= rho gamma kappa(h) - 2 ||d|| s_j`` (the worst the neighbour
+                can do is drive straight at this robot), with the same escape floor.
 
         Returns:
             (A, b, index): A (k, 2), b (k,), and for each row the index of its neighbour.
@@ -156,9 +161,14 @@ class LocalFilter:
         distance = np.sqrt(np.einsum("jk,jk->j", offsets, offsets))
         # The largest value -normalᵀu takes over the box is alpha * ||normal||_1.
         reach = self.params.max_speed_mps * np.abs(normal).sum(axis=1)
+        robust = np.zeros(len(bound), dtype=bool)
+        if neighbor_speed_mps is not None:
+            bound = bound - neighbor_speed_mps * 2.0 * distance
+            robust = neighbor_speed_mps > 0.0
         if safety_distance_m is not None:
-            inflated = safety_distance_m > self.params.safety_distance_m
-            bound = np.where(inflated, np.maximum(bound, -ESCAPE_FRACTION * reach), bound)
+            robust |= safety_distance_m > self.params.safety_distance_m
+        if robust.any():
+            bound = np.where(robust, np.maximum(bound, -ESCAPE_FRACTION * reach), bound)
         can_bind = bound < reach
         keep = np.flatnonzero((distance <= self.sensing_radius_m) & can_bind)
         return -normal[keep], bound[keep], keep
@@ -170,6 +180,7 @@ class LocalFilter:
         neighbor_positions: ArrayLike,
         responsibility: ArrayLike | float | None = None,
         safety_distance_m: ArrayLike | None = None,
+        neighbor_speed_mps: ArrayLike | None = None,
     ) -> LocalFilterResult:
         """Closest safe velocity to ``desired`` for the robot at ``position``.
 
@@ -182,6 +193,8 @@ class LocalFilter:
                 (k,), each in (0, 1]; default 1/2.
             safety_distance_m: (k,) distance to keep from each neighbour (m), each at
                 least Ds; default Ds. See :meth:`rows` for inflated distances.
+            neighbor_speed_mps: (k,) speed bound (m/s, >= 0) of each neighbour that may
+                move without cooperating; default 0. See :meth:`rows`.
 
         Raises:
             InvalidStateError: shapes are wrong or values non-finite.
@@ -200,7 +213,16 @@ class LocalFilter:
         )
         share = _responsibility(responsibility, len(neighbors))
         distances = self._safety_distances(safety_distance_m, len(neighbors))
-        A_rows, b_rows, index = self.rows(position_a, neighbors, share, distances)
+        speeds = (
+            None
+            if neighbor_speed_mps is None
+            else _validation.finite_array(
+                "neighbor_speed_mps", neighbor_speed_mps, (len(neighbors),)
+            )
+        )
+        if speeds is not None and np.any(speeds < 0.0):
+            raise InvalidParameterError("neighbor_speed_mps", neighbor_speed_mps, "must be >= 0")
+        A_rows, b_rows, index = self.rows(position_a, neighbors, share, distances, speeds)
         box = self.params.max_speed_mps
         if self.solver == "exact":
             A = np.concatenate([A_rows, _BOX_NORMALS])

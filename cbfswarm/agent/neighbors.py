@@ -97,6 +97,14 @@ class NeighborTable:
         with self._lock:
             return self._lost_s.get(robot)
 
+    def lost_for(self, robots: tuple[str, ...], now_s: float) -> FloatArray:
+        """For each robot, seconds since its token was withdrawn; NaN if it was not."""
+        with self._lock:
+            return np.array(
+                [now_s - self._lost_s[r] if r in self._lost_s else np.nan for r in robots],
+                dtype=np.float64,
+            )
+
     def cooperative(self, robots: tuple[str, ...], now_s: float, grace_s: float) -> BoolArray:
         """Whether each robot's agent is alive and so takes its half of each pair row.
 

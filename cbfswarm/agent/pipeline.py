@@ -163,13 +163,19 @@ class RobotController:
         neighbor_positions: FloatArray,
         responsibility: FloatArray | None = None,
         safety_distance_m: FloatArray | None = None,
+        neighbor_speed_mps: FloatArray | None = None,
     ) -> StepCommand:
         """A whole step with the local filter, from the robot's pose, goal and neighbours
         (optionally each neighbour's share and distance to keep, see
         :class:`cbfswarm.agent.staleness.StalenessPolicy`)."""
         desired, perturbed = self.desired(position_in_world, goal_in_world)
         result = self.filter.filter(
-            position_in_world, desired, neighbor_positions, responsibility, safety_distance_m
+            position_in_world,
+            desired,
+            neighbor_positions,
+            responsibility,
+            safety_distance_m,
+            neighbor_speed_mps,
         )
         return self.finish(
             desired,

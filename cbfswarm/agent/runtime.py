@@ -35,7 +35,7 @@ from cbfswarm.agent.neighbors import NeighborTable, NeighborView
 from cbfswarm.agent.pipeline import RobotController, StepCommand
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
 from cbfswarm.cbf import FilterStatus
-from cbfswarm.cells import CELL_SWITCH_MARGIN_M, cell_of, default_cell_size_m
+from cbfswarm.cells import CELL_SWITCH_MARGIN_M, cell_distance_m, cell_of, default_cell_size_m
 from cbfswarm.errors import DecodeError, InvalidParameterError
 from cbfswarm.faults import FaultConfig, FaultInjector
 from cbfswarm.sim.runner import SimConfig
@@ -66,7 +66,9 @@ class AgentOptions:
         pose_source: ``poses`` (one message per robot on its pose key, as a mocap relay
             publishes them) or ``frames`` (the simulator's tick message with every
             pose at once: one message per tick instead of N, so N agents cost the
-            publisher N deliveries per tick instead of N^2).
+            publisher N deliveries per tick instead of N^2), or ``cells`` (realtime):
+            the simulator's frame of the grid cell it is in, so what it receives does
+            not grow with the swarm (:mod:`cbfswarm.cells`).
         stale_after_s, static_after_s, motion_horizon_s: The stale-data rule's
             thresholds (s), see :mod:`cbfswarm.agent.staleness`.
         liveliness_grace_s: A robot seen without a liveliness token for longer than this
@@ -74,9 +76,6 @@ class AgentOptions:
         own_pose_timeout_s: Realtime: with no pose of its own for longer than this, the
             agent brakes and reports ``stale_pose`` (s).
         faults: Faults injected into the wheel commands this agent publishes (testing).
-            ``cells`` (realtime): its own pose key plus the simulator's frame of the
-            grid cell it is in, so the poses it receives do not grow with the swarm
-            (:mod:`cbfswarm.cells`).
         cell_size_m: Grid cell size for ``pose_source="cells"`` (m); default the
             sensing radius + :data:`cbfswarm.cells.CELL_SWITCH_MARGIN_M`.
         trigger: Realtime: ``timer`` (step every period) or ``pose`` (step as soon as
@@ -85,6 +84,8 @@ class AgentOptions:
             with frames or cells, ``timer`` with per-robot poses.
         status_period_s: Realtime: publish a status at most this often (s); ``None``
             after every step. Lockstep always reports every tick.
+        known_robots: The swarm's roster: a pose, frame or tick naming any other robot
+            is dropped and counted as bad input. ``None`` accepts every valid id.
     """
 
     robot: str
@@ -103,6 +104,7 @@ class AgentOptions:
     cell_size_m: float | None = None
     trigger: Literal["timer", "pose"] | None = None
     status_period_s: float | None = None
+    known_robots: frozenset[str] | None = None
 
 
 @dataclass
@@ -136,6 +138,9 @@ class AgentReport:
             return math.nan, math.nan
         window = max(self.last_pose_message_s - self.run_started_s, 1e-9)
         return self.pose_messages / window, self.pose_bytes / window
+
+    step_errors: int = 0
+    """Steps that raised unexpectedly: the robot braked, the loop went on."""
     stale_pose_steps: int = 0
     """Realtime steps braked because the robot's own pose was missing or too old."""
     agents_lost: dict[str, float] = field(default_factory=dict)
@@ -161,9 +166,7 @@ class Agent:
         self.session = session
         self.robot = protocol.validate_id("robot", options.robot)
         self.swarm = protocol.validate_id("swarm", options.swarm)
-        self._fault_injector = (
-            FaultInjector(options.faults) if options.faults is not None else None
-        )
+        self._fault_injector = FaultInjector(options.faults) if options.faults is not None else None
         self.driver = driver or SimWheelDriver(
             session, self.swarm, self.robot, faults=self._fault_injector
         )
@@ -244,7 +247,11 @@ class Agent:
         except DecodeError:
             key_robot = None
         pose = self._decode(
-            protocol.Pose, sample, lambda p: bad_input.pose_problem(p, key_robot, time.time())
+            protocol.Pose,
+            sample,
+            lambda p: (
+                bad_input.pose_problem(p, key_robot, time.time()) or self._stranger((p.robot,))
+            ),
         )
         if pose is None:
             return
@@ -314,23 +321,38 @@ class Agent:
             self._safe_arrived.set()
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        tick = self._decode(
-            protocol.SimTick, sample, lambda t: bad_input.tick_problem(t, time.time())
-        )
+        tick = self._decode(protocol.SimTick, sample, self._tick_problem)
         if tick is None or self._loop is None or self._ticks is None:
             return
         self._loop.call_soon_threadsafe(self._ticks.put_nowait, tick)
 
-    def _on_frame(self, sample: zenoh.Sample) -> None:
-        frame = self._decode(
-            protocol.SimTick, sample, lambda t: bad_input.tick_problem(t, time.time())
+    def _stranger(self, robots: Any) -> str | None:
+        """Why poses of ``robots`` are unacceptable (a robot outside the known roster),
+        or None."""
+        known = self.options.known_robots
+        if known is None:
+            return None
+        unknown = sorted(set(robots) - known)
+        return f"unknown robot id(s) {unknown[:5]}" if unknown else None
+
+    def _tick_problem(self, tick: protocol.SimTick) -> str | None:
+        return bad_input.tick_problem(tick, time.time()) or self._stranger(
+            p.robot for p in tick.poses
         )
+
+    def _take_frame(self, sample: zenoh.Sample) -> protocol.SimTick | None:
+        """Decode and check a frame (whole-swarm or one cell's) and store its poses."""
+        frame = self._decode(protocol.SimTick, sample, self._tick_problem)
         if frame is None:
-            return
+            return None
         now = time.monotonic()
         for pose in frame.poses:
             self.neighbors.update(pose, now)
-        self._wake()
+        return frame
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        if self._take_frame(sample) is not None:
+            self._wake()
 
     def _wake(self) -> None:
         """A new pose or frame is in (Zenoh thread): wake a pose-triggered loop."""
@@ -356,43 +378,54 @@ class Agent:
 
     # ---------------------------------------------------------------- grid cells
     def _on_cell(self, cell: tuple[int, int], sample: zenoh.Sample) -> None:
-        frame = self._decode(
-            protocol.SimTick, sample, lambda t: bad_input.tick_problem(t, time.time())
-        )
+        frame = self._take_frame(sample)
         if frame is None:
             return
-        now = time.monotonic()
-        for pose in frame.poses:
-            self.neighbors.update(pose, now)
         with self._lock:
+            # A late delivery for a cell already left must not come back as a member list.
+            if cell not in self._cell_subscribers:
+                return
             latest = self._cell_frames.get(cell)
             if latest is None or frame.tick > latest.tick:
                 self._cell_frames[cell] = frame
         self._wake()
 
     def _cell_members(self, position_in_world: FloatArray) -> frozenset[str] | None:
-        """Robots in the frame of the cell this robot is in (subscribing to it when the
-        robot has just moved in; until that frame arrives, the newest frame of the cell
-        it came from, which still covers the sensing radius, see :mod:`cbfswarm.cells`).
-        ``None`` before any frame."""
+        """Robots in the frame of the cell this robot is in, subscribing to it when the
+        robot has just moved in. Until that frame arrives: the newest frame of a cell it
+        came from, if it is still within :data:`~cbfswarm.cells.CELL_SWITCH_MARGIN_M` of
+        that cell (the frame then still covers the sensing radius, see
+        :mod:`cbfswarm.cells`). ``None`` when no frame covers it: the robot must not move.
+        """
         cell = cell_of(position_in_world, self._cell_size_m)
+        new_subscriber = None
         if cell not in self._cell_subscribers:
-            key = protocol.sim_cell_key(self.swarm, *cell)
-            self._cell_subscribers[cell] = self.session.declare_subscriber(
+            key = protocol.sim_cell_key(self.swarm, self._cell_size_m, *cell)
+            new_subscriber = self.session.declare_subscriber(
                 key, self._counted(functools.partial(self._on_cell, cell))
             )
         with self._lock:
+            if new_subscriber is not None:
+                self._cell_subscribers[cell] = new_subscriber
             frame = self._cell_frames.get(cell)
             if frame is None:
-                frame = max(self._cell_frames.values(), key=lambda f: f.tick, default=None)
-                left: list[tuple[int, int]] = []
+                near = [
+                    f
+                    for c, f in self._cell_frames.items()
+                    if cell_distance_m(position_in_world, c, self._cell_size_m)
+                    <= CELL_SWITCH_MARGIN_M
+                ]
+                frame = max(near, key=lambda f: f.tick, default=None)
+                left: list[Any] = []
             else:
-                left = [c for c in self._cell_subscribers if c != cell]
-                for old in left:
-                    self._cell_frames.pop(old, None)
-        for old in left:
+                left = [
+                    self._cell_subscribers.pop(c) for c in list(self._cell_subscribers) if c != cell
+                ]
+                for old in [c for c in self._cell_frames if c != cell]:
+                    del self._cell_frames[old]
+        for subscriber in left:
             with contextlib.suppress(Exception):
-                self._cell_subscribers.pop(old).undeclare()
+                subscriber.undeclare()
         if frame is None:
             return None
         if self._own_pose_subscriber is not None and cell in self._cell_frames:
@@ -511,7 +544,7 @@ class Agent:
                     self._publish_status(None)
                     continue
                 tick = getter.result()
-                await self._step_from_tick(tick)
+                await self._guarded(self._step_from_tick(tick))
         finally:
             stopping.cancel()
 
@@ -532,14 +565,19 @@ class Agent:
             return
         neighbor_positions = np.array(others, dtype=np.float64).reshape(-1, 2)
         # A tick's poses are all of that tick: age zero.
-        trust = self.staleness.assess(
-            np.zeros(len(ids)), 0.0, self.neighbors.cooperative(tuple(ids), now, self._grace_s)
-        )
+        trust = self._trust_in(tuple(ids), np.zeros(len(ids)), 0.0, now)
         await self._step(own, neighbor_positions, tick.tick, trust)
 
-    @property
-    def _grace_s(self) -> float:
-        return self.options.liveliness_grace_s
+    def _trust_in(
+        self, robots: tuple[str, ...], ages_s: FloatArray, own_age_s: float, now_s: float
+    ) -> NeighborTrust:
+        """The stale-data rule's distances, shares and speed bounds for ``robots``."""
+        return self.staleness.assess(
+            ages_s,
+            own_age_s,
+            self.neighbors.cooperative(robots, now_s, self.options.liveliness_grace_s),
+            self.neighbors.lost_for(robots, now_s),
+        )
 
     async def _run_realtime(self, stop: asyncio.Event) -> None:
         period = 1.0 / (self.options.rate_hz or 1.0 / self.config.dt_s)
@@ -565,7 +603,7 @@ class Agent:
                     )
                 if stop.is_set():
                     break
-                await self._realtime_step()
+                await self._guarded(self._realtime_step())
         finally:
             stopping.cancel()
             for subscriber in (*self._cell_subscribers.values(), self._own_pose_subscriber):
@@ -605,9 +643,7 @@ class Agent:
                 view.positions[keep],
                 view.ages_s[keep],
             )
-        trust = self.staleness.assess(
-            view.ages_s, own_age, self.neighbors.cooperative(view.robots, now, self._grace_s)
-        )
+        trust = self._trust_in(view.robots, view.ages_s, own_age, now)
         pose = protocol.Pose(
             robot=self.robot,
             stamp_s=own.stamp_s,
@@ -619,6 +655,21 @@ class Agent:
             tick=own.tick,
         )
         await self._step(pose, view.positions, own.tick, trust)
+
+    async def _guarded(self, step: Any) -> None:
+        """Run one step; an unexpected exception brakes the robot and is reported, and
+        the loop goes on: nothing escapes the control loop."""
+        try:
+            await step
+        except Exception as error:
+            self.report.step_errors += 1
+            self._last = None
+            with contextlib.suppress(Exception):
+                self.driver.stop()
+            self._note_error(f"step failed, braking: {type(error).__name__}: {error}")
+            log.exception("%s: step failed", self.robot)
+            with contextlib.suppress(Exception):
+                self._publish_status(None, filter_status="error")
 
     def _brake_without_pose(self, own_age_s: float | None) -> None:
         """Own pose missing or too old: stop the wheels and say so (rate-limited log)."""
@@ -663,6 +714,7 @@ class Agent:
                 neighbor_positions,
                 None if trust is None else trust.responsibility,
                 None if trust is None else trust.safety_distance_m,
+                None if trust is None else trust.neighbor_speed_mps,
             )
         else:
             command = await self._step_without_local_filter(position, own.theta_rad, goal, tick)

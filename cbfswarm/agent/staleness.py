@@ -1,42 +1,47 @@
 """How an agent treats neighbours it cannot trust fully: stale poses and lost agents.
 
-Each neighbour j in robot i's QP gets a distance to keep ``D_ij`` (m) and a share of
-the pair's row ``rho_ij`` (:meth:`cbfswarm.agent.local_cbf.LocalFilter.filter`). With
-``v_max = sqrt(2) * alpha`` (the fastest a robot moves under the box ``|u|_inf <=
-alpha``) and ``a = age_j + age_i`` (how old the neighbour's pose is, plus how old the
-robot's own pose is, s):
+Each neighbour j in robot i's QP gets a distance to keep ``D_ij`` (m), a share of the
+pair's row ``rho_ij`` and a speed bound ``s_j`` for a neighbour that may move without
+cooperating (:meth:`cbfswarm.agent.local_cbf.LocalFilter.filter`). With ``v_max =
+sqrt(2) * alpha`` (the fastest a robot moves under the box ``|u|_inf <= alpha``):
 
-1. **Fresh** (``a <= stale_after_s``): ``D_ij = Ds``, ``rho_ij = 1/2``; the ordinary
-   half-shared row. The small latency below the threshold is covered by the sensing
-   radius margin (:func:`cbfswarm.cbf.safe_sensing_radius_m`).
-2. **Stale** (``stale_after_s < a``): ``D_ij = Ds + v_max * min(a, horizon)`` with
-   ``horizon = static_after_s + motion_horizon_s``. Each robot of the pair may have
-   moved at most ``v_max * age`` since its pose was measured, so keeping the *measured*
-   positions ``D_ij`` apart keeps the true positions at least Ds apart.
-3. **Static obstacle** (``a > static_after_s``, or the neighbour's agent is known to be
-   gone: its liveliness token was withdrawn, or it never declared one): ``rho_ij = 1``.
-   The neighbour is not assumed to take its half any more; robot i alone keeps the
-   whole row against the neighbour's last pose (inflated as in 2 when that pose is
-   old). It is never forgotten while it may still be there.
+1. **Distance.** ``D_ij = Ds + v_max * (w_j + age_i)``, where ``age_i`` is the age of the
+   robot's own pose and ``w_j`` how long j may have been moving since its pose was
+   taken: its pose's age, except for a neighbour whose agent is gone (liveliness token
+   withdrawn ``lost_for`` ago), which stops within ``motion_horizon_s`` of its last
+   command (the driver-side watchdog; a Duckiebot stops about 1 s after its last
+   command): ``w_j = max(0, age_j - max(0, lost_for - motion_horizon_s))``. The
+   inflation is continuous in the age (in lockstep, ages are 0 and ``D_ij = Ds``); the
+   neighbour is reported *stale* once ``age_j + age_i > stale_after_s``.
+2. **Share.** ``rho_ij = 1/2`` (the half-shared row) while j's agent is alive and its
+   pose is at most ``static_after_s`` old; otherwise ``rho_ij = 1``: j is an obstacle
+   robot i avoids alone, and is never forgotten while it may still be there.
+3. **Speed.** A neighbour taken with ``rho_ij = 1`` that may still be moving (no agent
+   ever announced for it; its agent lost less than ``motion_horizon_s`` ago; or its
+   agent alive but unheard, so its disc is still growing) gets ``s_j = v_max`` and the
+   robust row ``-2 dᵀu_i <= gamma h - 2 ||d|| v_max``; one that has stopped (its agent
+   lost longer than ``motion_horizon_s`` ago) is static, ``s_j = 0``.
 
-Proof sketch (single integrator, linear class-K, gamma * dt <= 1). Let ``x̂_j`` be the
-last pose of j, taken ``age_j`` ago, and ``x̂_i`` robot i's own last pose. The true
-positions satisfy ``||x_j - x̂_j|| <= v_max * age_j`` and ``||x_i - x̂_i|| <= v_max *
-age_i``, so ``||x_i - x_j|| >= ||x̂_i - x̂_j|| - v_max * a``. Hence ``ĥ = ||x̂_i - x̂_j||^2
-- D_ij^2 >= 0`` implies the true distance is at least Ds while ``a`` stays below the
-horizon. In case 3, j either stands still (its agent is gone: the driver-side watchdog
-stops its wheels within ``motion_horizon_s`` of its last command, as a Duckiebot does
-after about 1 s) or its motion is covered by the inflation; robot i then enforces the
-full CBF row ``-2 dᵀ u_i <= gamma * ĥ`` alone, the single-robot CBF condition for a
-static obstacle, which keeps ``ĥ >= 0`` forward invariant by itself. In case 2 both
-robots are alive and each keeps its half of a row built with the same inflated
-distance against the pose it has of the other; the inflation is what absorbs the
-disagreement between their two views. This is a sketch, not a proof for the discrete,
-delayed closed loop: the multi-process fault tests measure the margin it leaves.
+Proof sketch (single integrator, linear class-K, gamma * dt <= 1). Let ``x̂_j`` be j's
+last pose and ``x̂_i`` i's own. The true positions satisfy ``||x_j - x̂_j|| <= v_max *
+w_j`` and ``||x_i - x̂_i|| <= v_max * age_i``, so ``||x_i - x_j|| >= ||x̂_i - x̂_j|| - v_max
+(w_j + age_i)``: ``ĥ = ||x̂_i - x̂_j||^2 - D_ij^2 >= 0`` implies the true distance is at
+least Ds. With ``rho_ij = 1`` and ``s_j`` bounding j's speed, ``dĥ/dt >= -2 dᵀ(u_i - u_j)
+>= -2 dᵀu_i - 2 ||d|| s_j``, so the robust row alone gives ``dĥ/dt >= -gamma ĥ`` whatever
+j does: the single-robot CBF condition, which keeps ``ĥ >= 0`` forward invariant. With
+``rho_ij = 1/2``, both agents are alive and each keeps its half of a row built from its
+own, recent, view of the other; the inflation absorbs the difference between the two
+views (each is at most ``v_max * age`` off). This is a sketch for the continuous-time,
+single-integrator case, not a proof for the discrete, delayed closed loop: the property
+tests and the multi-process fault tests measure the margin it leaves. Known gap: a
+*frozen* agent (process stopped, session up until its lease expires) still counts as
+alive until Zenoh withdraws its token; meanwhile its robot coasts on its last command
+for at most the driver watchdog's 1 s, which nothing here covers (use a lease <= 1 s
+where that matters: ``--lease-ms``).
 
-If robot i finds itself inside an inflated disc (``ĥ < 0`` because the disc grew), the
-row's bound is floored (:data:`cbfswarm.agent.local_cbf.ESCAPE_FRACTION`): the robot is
-asked to back away at part of its top speed instead of facing an infeasible QP and
+If robot i finds itself inside an inflated disc, or cannot out-run a neighbour that may
+move, the row's bound is floored (:data:`cbfswarm.agent.local_cbf.ESCAPE_FRACTION`):
+the robot backs away at part of its top speed instead of facing an infeasible QP and
 freezing next to a neighbour it cannot see.
 """
 
@@ -65,12 +70,16 @@ class NeighborTrust:
     Attributes:
         safety_distance_m: Distance to keep from each neighbour (m), >= Ds.
         responsibility: Share of each pair's row this robot takes, 1/2 or 1.
-        stale: Whether the neighbour's distance is inflated.
-        uncooperative: Whether this robot takes the whole row (static obstacle).
+        neighbor_speed_mps: Speed bound of a neighbour that may move without
+            cooperating (m/s): ``v_max`` or 0.
+        stale: Whether the neighbour's pose (plus this robot's own) is older than
+            ``stale_after_s``.
+        uncooperative: Whether this robot takes the whole row.
     """
 
     safety_distance_m: FloatArray
     responsibility: FloatArray
+    neighbor_speed_mps: FloatArray
     stale: BoolArray
     uncooperative: BoolArray
 
@@ -83,13 +92,12 @@ class StalenessPolicy:
         safety_distance_m: Ds (m).
         max_speed_mps: alpha, the box bound on each velocity component (m/s); a robot
             moves at most ``sqrt(2) * alpha``.
-        stale_after_s: Data older than this inflates the pair's distance (s).
-        static_after_s: Data older than this makes the neighbour a static obstacle
-            taken with full responsibility (s).
-        motion_horizon_s: How long a robot that is no longer heard may still be moving
-            (its driver's watchdog; a Duckiebot stops about 1 s after its last
-            command), which caps the inflation at ``v_max * (static_after_s +
-            motion_horizon_s)`` (s).
+        stale_after_s: Data older than this is reported stale (s); the inflation itself
+            grows continuously with the age.
+        static_after_s: Data older than this makes this robot take the neighbour's whole
+            row (s).
+        motion_horizon_s: How long a robot whose agent is gone may still be moving (its
+            driver's watchdog; a Duckiebot stops about 1 s after its last command) (s).
     """
 
     safety_distance_m: float
@@ -116,39 +124,47 @@ class StalenessPolicy:
         """Fastest a robot moves under the box (m/s)."""
         return math.sqrt(2.0) * self.max_speed_mps
 
-    @property
-    def max_inflation_m(self) -> float:
-        """Largest amount a neighbour's distance is inflated by (m)."""
-        return self.top_speed_mps * (self.static_after_s + self.motion_horizon_s)
-
     def assess(
         self,
         ages_s: ArrayLike,
         own_age_s: float = 0.0,
         cooperative: ArrayLike | None = None,
+        lost_for_s: ArrayLike | None = None,
     ) -> NeighborTrust:
-        """Distances and shares for neighbours whose poses are ``ages_s`` old.
+        """Distances, shares and speed bounds for neighbours whose poses are ``ages_s``
+        old.
 
         Args:
             ages_s: (k,) age of each neighbour's pose (s).
             own_age_s: Age of this robot's own pose (s).
             cooperative: (k,) whether each neighbour's agent is known to be alive and
                 taking its half; default all.
+            lost_for_s: (k,) time since each neighbour's liveliness token was withdrawn
+                (s), NaN for a neighbour whose agent was never lost (alive, or never
+                announced); default none lost.
         """
-        ages = _validation.finite_array("ages_s", ages_s, (None,))
+        ages = np.maximum(_validation.finite_array("ages_s", ages_s, (None,)), 0.0)
         count = len(ages)
         own_age = _validation.non_negative("own_age_s", own_age_s)
-        combined = np.maximum(ages, 0.0) + own_age
-        stale = combined > self.stale_after_s
-        inflation = self.top_speed_mps * np.minimum(
-            combined, self.static_after_s + self.motion_horizon_s
-        )
-        distance = np.where(stale, self.safety_distance_m + inflation, self.safety_distance_m)
         alive = (
             np.ones(count, dtype=bool)
             if cooperative is None
             else np.asarray(cooperative, dtype=bool).reshape(count)
         )
+        lost_for = (
+            np.full(count, np.nan)
+            if lost_for_s is None
+            else np.asarray(lost_for_s, dtype=np.float64).reshape(count)
+        )
+        lost = ~alive & np.isfinite(lost_for)
+        stopped_for = np.where(lost, np.maximum(lost_for - self.motion_horizon_s, 0.0), 0.0)
+        moving_s = np.maximum(ages - stopped_for, 0.0)
+        distance = self.safety_distance_m + self.top_speed_mps * (moving_s + own_age)
+        combined = ages + own_age
+        stale = combined > self.stale_after_s
         uncooperative = ~alive | (combined > self.static_after_s)
         responsibility = np.where(uncooperative, 1.0, DEFAULT_RESPONSIBILITY)
-        return NeighborTrust(distance, responsibility, stale, uncooperative)
+        # Still moving: never announced, lost within the horizon, or alive but unheard.
+        still_moving = uncooperative & ~(lost & (lost_for >= self.motion_horizon_s))
+        speed = np.where(still_moving, self.top_speed_mps, 0.0)
+        return NeighborTrust(distance, responsibility, speed, stale, uncooperative)

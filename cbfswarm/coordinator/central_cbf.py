@@ -25,6 +25,7 @@ local filter (see :mod:`cbfswarm.agent.local_cbf`).
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass
 
@@ -82,7 +83,7 @@ def central_rows(
         (C, b, first, second): C (M, 2N), b (M,), and the robot indices of each row.
     """
     count = len(positions)
-    first, second = np.triu_indices(count, k=1)
+    first, second = _pairs(count)
     offsets = positions[first] - positions[second]
     normal, rhs = params.pair_terms(offsets)
     if prune:
@@ -96,6 +97,15 @@ def central_rows(
     return C, rhs, first, second
 
 
+@functools.lru_cache(maxsize=8)
+def _pairs(count: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """All index pairs (i < j), cached per swarm size (read-only)."""
+    first, second = np.triu_indices(count, k=1)
+    first.setflags(write=False)
+    second.setflags(write=False)
+    return first, second
+
+
 class CentralFilter:
     """Centralized CBF filter over the whole swarm.
 
@@ -105,11 +115,11 @@ class CentralFilter:
         max_speed: alpha, bound on each velocity component (m/s).
         class_k: ``"linear"`` (kappa(h) = h) or ``"cubic"`` (kappa(h) = h^3).
         prune: Drop rows that provably cannot bind (exact; on by default).
-        solver: ``"daqp"`` (dual active set: exact, 3-7x faster than proxsuite here and
+        solver: ``"daqp"`` (dual active set: exact, 3-5x faster than proxsuite here and
             free of proxsuite's false infeasibility verdicts; see benchmarks/README.md),
             ``"proxsuite"``, or ``"auto"`` (daqp when installed, else proxsuite).
         working_set: Solve with a growing, warm-started working set of rows (exact;
-            default on for daqp, off for proxsuite).
+            default on; ``False`` solves every row that survives pruning at once).
     """
 
     def __init__(
@@ -129,9 +139,9 @@ class CentralFilter:
         if solver not in ("proxsuite", "daqp"):
             raise InvalidParameterError("solver", solver, "must be 'auto', 'proxsuite' or 'daqp'")
         self.solver = solver
-        # Measured (benchmarks/central.py): the working set speeds daqp up and slows
-        # proxsuite down (its cost is dominated by setup, not by the row count).
-        self.working_set = (solver == "daqp") if working_set is None else bool(working_set)
+        # Measured (benchmarks/central.py): the working set speeds both solvers up
+        # (proxsuite 1.1-4.5x, most where pruning leaves many rows).
+        self.working_set = True if working_set is None else bool(working_set)
         # Pairs (as first * N + second) that bound the previous solution: the warm start.
         self._warm_keys = np.zeros(0, dtype=np.int64)
         self._warm_count = -1
@@ -206,6 +216,14 @@ class CentralFilter:
         )
 
 
+def _meets_rows(x: FloatArray, C: FloatArray, b: FloatArray, box: float, scale: FloatArray) -> bool:
+    """Whether ``x`` meets every row to ``WORKING_SET_TOLERANCE`` (relative) and the box."""
+    return bool(
+        np.all(C @ x - b <= WORKING_SET_TOLERANCE * scale)
+        and np.all(np.abs(x) <= box * (1.0 + 1e-15))
+    )
+
+
 def _daqp_available() -> bool:
     try:
         import daqp  # noqa: F401
@@ -244,8 +262,13 @@ def _solve_working_set(
             return QPSolution(qp.x, qp.z, qp.status, iterations), qp.x
         if qp.status != "solved":
             break  # the solver gave up (e.g. an iteration limit): full QP, proxsuite
-        polished = polish(target, C_w, b_w, box, qp.x, qp.z)
-        solution = qp.x if polished is None else polished
+        if solver == "daqp" and _meets_rows(qp.x, C_w, b_w, box, scale[rows]):
+            # An active-set solution is exact on its active set already; polishing is
+            # only needed where a row is off by more than rounding (daqp's 1e-10).
+            solution = qp.x
+        else:
+            polished = polish(target, C_w, b_w, box, qp.x, qp.z)
+            solution = qp.x if polished is None else polished
         missing = ~working & (C @ solution - b > WORKING_SET_TOLERANCE * scale)
         if not missing.any():
             return QPSolution(solution, qp.z, "solved", iterations), solution

@@ -70,7 +70,7 @@ from typing import Any, Literal, Protocol
 
 import zenoh
 
-from cbfswarm.errors import CbfSwarmError, ConfigError
+from cbfswarm.errors import CbfSwarmError, ConfigError, MissingExtraError
 from cbfswarm.protocol import RESERVED_ROBOT_IDS, Pose, is_valid_id, pose_key, validate_id
 
 __all__ = [
@@ -117,7 +117,7 @@ _MOCK_BODY = re.compile(r"([^(;]{1,99})\(([^()]*)\)")
 _DEGENERATE_EPS = 1e-9
 
 
-class MocapUnavailableError(CbfSwarmError, ImportError):
+class MocapUnavailableError(MissingExtraError):
     """The ``motioncapture`` package is not installed (it is the ``mocap`` extra)."""
 
 
@@ -684,7 +684,8 @@ def connect_rig(system: str, host: str | None, options: Mapping[str, str] | None
         import motioncapture
     except ImportError as error:
         raise MocapUnavailableError(
-            f"the motion-capture relay needs the motioncapture package: {INSTALL_HINT} ({error})"
+            "mocap",
+            f"the motion-capture relay needs the motioncapture package: {INSTALL_HINT} ({error})",
         ) from None
     cfg = {str(k): str(v) for k, v in (options or {}).items()}
     if host is not None:

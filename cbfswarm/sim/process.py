@@ -499,7 +499,7 @@ class SimulatorProcess:
             positions, self.options.cell_size_m
         ).items():
             frame = SimTick(tick, sim_time_s, stamp_s, tuple(poses[i] for i in members))
-            key = sim_cell_key(self.options.swarm, cell_x, cell_y)
+            key = sim_cell_key(self.options.swarm, self.options.cell_size_m, cell_x, cell_y)
             payload = frame.encode()
             # A cell nobody is in has no subscriber: Zenoh sends nothing for it.
             self._put_key(key, payload)

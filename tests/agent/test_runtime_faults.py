@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from collections.abc import AsyncIterator
 
@@ -12,8 +13,10 @@ import pytest
 import zenoh
 
 from cbfswarm import protocol
+from cbfswarm.agent.drivers import SimWheelDriver
 from cbfswarm.agent.pipeline import RobotController
 from cbfswarm.agent.runtime import Agent, AgentOptions
+from cbfswarm.errors import DriverError
 from cbfswarm.sim.runner import SimConfig
 from tests.agent.test_runtime import _put_until_acked, pose, until
 from tests.zenoh_helpers import Inbox, session_pair
@@ -53,10 +56,22 @@ async def running_agent(
                 sub.undeclare()
 
 
-def expected_command(share: float) -> np.ndarray:
+V_MAX = math.sqrt(2) * CONFIG.max_speed_mps
+
+
+def expected_command(share: float, neighbour_speed_mps: float = 0.0) -> np.ndarray:
+    """The pipeline's command for r0 at the origin with r1 at NEIGHBOUR (age 0)."""
     return (
         RobotController(CONFIG)
-        .step(np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([NEIGHBOUR]), np.array([share]))
+        .step(
+            np.zeros(2),
+            0.0,
+            np.array([1.0, 0.0]),
+            np.array([NEIGHBOUR]),
+            np.array([share]),
+            None,
+            np.array([neighbour_speed_mps]),
+        )
         .safe
     )
 
@@ -70,8 +85,9 @@ async def tick(tool: zenoh.Session, wheels: Inbox, k: int) -> protocol.WheelComm
 
 @pytest.mark.asyncio
 async def test_a_neighbour_whose_agent_dies_is_avoided_with_full_responsibility() -> None:
-    half, whole = expected_command(0.5), expected_command(1.0)
-    assert not np.allclose(half, whole)  # the scene is one where the share matters
+    # Lost a moment ago: r0 takes the whole row, and r1 may still coast at top speed.
+    half, whole = expected_command(0.5), expected_command(1.0, V_MAX)
+    assert not np.allclose(half, whole)  # the scene is one where it matters
     async with running_agent(AgentOptions("r0", SWARM, clock="lockstep")) as (
         agent,
         tool,
@@ -102,7 +118,8 @@ async def test_a_neighbour_whose_agent_dies_is_avoided_with_full_responsibility(
 @pytest.mark.asyncio
 async def test_a_robot_without_an_agent_counts_as_uncooperative_after_the_grace() -> None:
     options = AgentOptions("r0", SWARM, clock="lockstep", liveliness_grace_s=0.3)
-    half, whole = expected_command(0.5), expected_command(1.0)
+    # A robot no agent speaks for may move any time: whole row, robust to its speed.
+    half, whole = expected_command(0.5), expected_command(1.0, V_MAX)
     async with running_agent(options) as (_, tool, wheels, _statuses):
         command = await tick(tool, wheels, 0)  # first pose of r1: within the grace
         assert (command.vx_mps, command.vy_mps) == (half[0], half[1])
@@ -134,9 +151,17 @@ async def test_old_neighbour_poses_inflate_then_become_static_obstacles() -> Non
                 statuses.wait_for, lambda s: s.filter_status == "optimal"
             )
             assert fresh.stale_neighbors == 0 and fresh.uncooperative_neighbors == 0
+            # Fresh: r0 creeps toward r1 0.3 m ahead.
+            assert fresh.safe_vx_mps > 0.0
             ages["r1"] = 0.5
-            stale = await asyncio.to_thread(statuses.wait_for, lambda s: s.stale_neighbors == 1)
+            switched = time.time()
+            # Older stamps are dropped as out of order until they pass the last fresh one.
+            stale = await asyncio.to_thread(
+                statuses.wait_for, lambda s: s.stamp_s > switched + 0.7 and s.stale_neighbors
+            )
             assert stale.uncooperative_neighbors == 0
+            # 0.5 s old: r1 may be 0.14 m nearer, inside the 0.3 m gap's margin; r0 backs off.
+            assert stale.safe_vx_mps < 0.0
             ages["r1"] = 3.0
             old = await asyncio.to_thread(
                 statuses.wait_for, lambda s: s.uncooperative_neighbors == 1
@@ -169,3 +194,99 @@ async def test_an_agent_that_loses_its_own_pose_brakes_and_says_so() -> None:
         latest = wheels.items[-1]
         assert (latest.vx_mps, latest.vy_mps, latest.left, latest.right) == (0.0, 0.0, 0.0, 0.0)
         assert agent.report.stale_pose_steps > 0
+
+
+@pytest.mark.asyncio
+async def test_an_infeasible_step_brakes_and_is_counted_in_the_status() -> None:
+    """r0 squeezed between r1 and r2, both already inside Ds on either side: each row
+    asks it to back away from one of them, toward the other, so no velocity satisfies
+    both; the agent sends zero wheels, says ``infeasible``, and answers the next tick."""
+    async with running_agent(AgentOptions("r0", SWARM, clock="lockstep")) as (
+        agent,
+        tool,
+        wheels,
+        statuses,
+    ):
+        poses = (
+            pose("r0", 0.0, 0.0, tick=0),
+            pose("r1", 0.1, 0.0, tick=0),
+            pose("r2", -0.1, 0.0, tick=0),
+        )
+        message = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+        tool.put(protocol.sim_tick_key(SWARM), message.encode())
+        command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 0)
+        assert (command.vx_mps, command.vy_mps, command.left, command.right) == (0, 0, 0, 0)
+        status = await asyncio.to_thread(statuses.wait_for, lambda s: s.tick == 0)
+        assert status.filter_status == "infeasible" and status.infeasible_count == 1
+        command = await tick(tool, wheels, 1)  # a feasible scene again
+        assert command.vx_mps is not None and command.vx_mps > 0.0
+        assert agent.report.infeasible == 1
+
+
+class FlakyDriver(SimWheelDriver):
+    """The simulator's driver whose first ``fail`` sends raise, as a hardware link can."""
+
+    def __init__(self, session: zenoh.Session, fail: int) -> None:
+        super().__init__(session, SWARM, "r0")
+        self.fail = fail
+
+    def send(self, command: protocol.WheelCommand) -> None:
+        if self.fail > 0:
+            self.fail -= 1
+            raise DriverError("wheel link broke")
+        super().send(command)
+
+
+@pytest.mark.asyncio
+async def test_an_exception_in_a_step_brakes_and_the_loop_goes_on() -> None:
+    with session_pair() as (agent_session, tool, _):
+        wheels = Inbox(protocol.WheelCommand.decode)
+        statuses = Inbox(protocol.AgentStatus.decode)
+        acks = Inbox(protocol.GoalAck.decode)
+        subs = [
+            tool.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
+            tool.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
+            tool.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
+        ]
+        agent = Agent(
+            AgentOptions("r0", SWARM, clock="lockstep"),
+            CONFIG,
+            agent_session,
+            FlakyDriver(agent_session, fail=1),
+        )
+        stop = asyncio.Event()
+        task = asyncio.create_task(agent.run(stop))
+        try:
+            await until(lambda: _put_until_acked(tool, GOAL, acks))
+            poses = (pose("r0", 0.0, 0.0, tick=0), pose("r1", *NEIGHBOUR, tick=0))
+            message = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+            tool.put(protocol.sim_tick_key(SWARM), message.encode())
+            status = await asyncio.to_thread(
+                statuses.wait_for, lambda s: s.filter_status == "error"
+            )
+            assert status.last_error is not None and "wheel link broke" in status.last_error
+            # The brake after the failure went out, and the next tick is answered.
+            await asyncio.to_thread(wheels.wait_for, lambda c: c.tick is None and c.vx_mps == 0.0)
+            command = await tick(tool, wheels, 1)
+            assert command.vx_mps is not None and command.vx_mps > 0.0
+            assert agent.report.step_errors == 1
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+            for sub in subs:
+                sub.undeclare()
+
+
+@pytest.mark.asyncio
+async def test_poses_of_robots_outside_the_roster_are_dropped_and_counted() -> None:
+    options = AgentOptions("r0", SWARM, clock="lockstep", known_robots=frozenset({"r0", "r1"}))
+    async with running_agent(options) as (agent, tool, wheels, _statuses):
+        poses = (pose("r0", 0.0, 0.0, tick=0), pose("r9", 0.3, 0.0, tick=0))
+        message = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+        tool.put(protocol.sim_tick_key(SWARM), message.encode())
+        tool.put(protocol.pose_key(SWARM, "r9"), pose("r9", 0.3, 0.0).encode())
+        await until(lambda: agent.report.decode_errors >= 2)
+        assert agent.neighbors.get("r9") is None
+        command = await tick(tool, wheels, 1)  # r0 and r1 only: answered
+        assert (command.vx_mps, command.vy_mps) == tuple(expected_command(0.5))
+        assert not [c for c in wheels.items if c.tick == 0]

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent.local_cbf import LocalFilter
@@ -20,28 +20,43 @@ DT = 0.033
 POLICY = StalenessPolicy(DS, ALPHA, stale_after_s=0.1, static_after_s=1.0, motion_horizon_s=1.0)
 
 
-def test_fresh_neighbours_get_the_plain_half_row() -> None:
+def test_fresh_neighbours_keep_the_half_row_and_the_distance_grows_with_age() -> None:
     trust = POLICY.assess([0.0, 0.05], own_age_s=0.04)
-    np.testing.assert_array_equal(trust.safety_distance_m, [DS, DS])
+    v_max = math.sqrt(2) * ALPHA
+    np.testing.assert_allclose(trust.safety_distance_m, [DS + v_max * 0.04, DS + v_max * 0.09])
     np.testing.assert_array_equal(trust.responsibility, [0.5, 0.5])
+    np.testing.assert_array_equal(trust.neighbor_speed_mps, [0.0, 0.0])
     assert not trust.stale.any() and not trust.uncooperative.any()
+    # Lockstep: everything of the same tick, age 0: exactly the plain formulation.
+    assert POLICY.assess([0.0]).safety_distance_m[0] == DS
 
 
 def test_stale_neighbours_inflate_by_the_distance_both_robots_may_have_moved() -> None:
     trust = POLICY.assess([0.3], own_age_s=0.1)
     assert trust.stale[0] and not trust.uncooperative[0]
     assert trust.safety_distance_m[0] == pytest.approx(DS + math.sqrt(2) * ALPHA * 0.4)
-    assert trust.responsibility[0] == 0.5
+    assert trust.responsibility[0] == 0.5 and trust.neighbor_speed_mps[0] == 0.0
 
 
-def test_old_or_lost_neighbours_are_static_obstacles_taken_alone() -> None:
-    trust = POLICY.assess([5.0, 0.0], cooperative=[True, False])
-    np.testing.assert_array_equal(trust.uncooperative, [True, True])
-    np.testing.assert_array_equal(trust.responsibility, [1.0, 1.0])
-    # The very old one is inflated up to the cap, never forgotten; the lost one with a
-    # fresh pose keeps Ds.
-    assert trust.safety_distance_m[0] == pytest.approx(DS + POLICY.max_inflation_m)
-    assert trust.safety_distance_m[1] == DS
+def test_lost_or_unheard_neighbours_are_taken_alone_moving_until_they_must_have_stopped() -> None:
+    v_max = math.sqrt(2) * ALPHA
+    trust = POLICY.assess(
+        [5.0, 0.0, 0.0, 3.0, 0.0],
+        cooperative=[True, False, False, False, False],
+        lost_for_s=[np.nan, 0.5, 3.0, 3.0, np.nan],
+    )
+    np.testing.assert_array_equal(trust.uncooperative, [True] * 5)
+    np.testing.assert_array_equal(trust.responsibility, [1.0] * 5)
+    # Alive but unheard for 5 s: its disc keeps growing, never forgotten.
+    assert trust.safety_distance_m[0] == pytest.approx(DS + v_max * 5.0)
+    # Lost 0.5 s ago, pose fresh: may still coast on its last command.
+    assert trust.neighbor_speed_mps[1] == pytest.approx(v_max)
+    # Lost 3 s ago (> the 1 s motion horizon), pose fresh: stopped, a static obstacle.
+    assert trust.neighbor_speed_mps[2] == 0.0 and trust.safety_distance_m[2] == DS
+    # Lost 3 s ago with a 3 s old pose: it moved for at most 1 s after that pose.
+    assert trust.safety_distance_m[3] == pytest.approx(DS + v_max * 1.0)
+    # Never announced an agent: may move any time.
+    assert trust.neighbor_speed_mps[4] == pytest.approx(v_max)
 
 
 def test_bad_thresholds_are_rejected() -> None:
@@ -60,6 +75,8 @@ def test_bad_thresholds_are_rejected() -> None:
     move_i=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
     move_j=st.tuples(st.floats(-1, 1), st.floats(-1, 1)),
 )
+# Both poses as old as the test allows, robots driving straight at each other.
+@example(gap=0.0, angle=0.0, age_i=1.5, age_j=1.5, move_i=(1.0, 0.0), move_j=(-1.0, 0.0))
 def test_keeping_the_inflated_distance_keeps_the_true_robots_ds_apart(
     gap: float,
     angle: float,
@@ -82,11 +99,8 @@ def test_keeping_the_inflated_distance_keeps_the_true_robots_ds_apart(
             step = step / norm
         return seen + POLICY.top_speed_mps * age * step
 
-    if age_i + age_j > POLICY.stale_after_s:  # below it, latency is the sensing margin's
-        true_gap = np.linalg.norm(
-            displaced(seen_i, move_i, age_i) - displaced(seen_j, move_j, age_j)
-        )
-        assert true_gap >= DS - 1e-12
+    true_gap = np.linalg.norm(displaced(seen_i, move_i, age_i) - displaced(seen_j, move_j, age_j))
+    assert true_gap >= DS - 1e-12
 
 
 def run_with_delayed_poses(
@@ -143,5 +157,4 @@ def test_delayed_poses_break_the_plain_filter() -> None:
 def test_the_rule_keeps_robots_apart_under_random_delays(
     count: int, gamma: float, max_delay_steps: int, seed: int
 ) -> None:
-    policy = StalenessPolicy(DS, ALPHA, stale_after_s=1e-3)
-    assert run_with_delayed_poses(count, gamma, max_delay_steps, policy, seed) >= DS - 1e-9
+    assert run_with_delayed_poses(count, gamma, max_delay_steps, POLICY, seed) >= DS - 1e-9
