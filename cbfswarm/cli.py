@@ -386,16 +386,17 @@ def _agent_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         type=float,
         default=0.1,
         metavar="S",
-        help="a neighbour pose older than this inflates the distance kept from it by "
-        "sqrt(2)*alpha*age [default: 0.1]",
+        help="a neighbour is reported stale (status stale_neighbors) when its pose and "
+        "this robot's are together older than this; the distance kept from it grows by "
+        "sqrt(2)*alpha*age whatever the age [default: 0.1]",
     )
     safety.add_argument(
         "--static-after",
         type=float,
         default=1.0,
         metavar="S",
-        help="a neighbour pose older than this makes it a static obstacle this robot "
-        "avoids with full responsibility [default: 1.0]",
+        help="a neighbour pose older than this makes this robot take the pair's whole "
+        "row, robust to the neighbour's motion (see docs/faults.md) [default: 1.0]",
     )
     safety.add_argument(
         "--own-pose-timeout",
@@ -743,7 +744,7 @@ def _launch_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "--restart-agents",
         action="store_true",
         help="start an agent again when it dies (up to 3 times each) instead of stopping "
-        "the swarm; the others treat it as a static obstacle meanwhile",
+        "the swarm; the others avoid it alone meanwhile",
     )
     _add_scenario_options(parser)
     _add_sim_options(parser)

@@ -46,7 +46,7 @@ from typing import Any, ClassVar, NamedTuple, Self, TypeAlias
 
 import msgpack
 
-from cbfswarm.errors import DecodeError, InvalidParameterError
+from cbfswarm.errors import ConfigError, DecodeError, InvalidParameterError
 
 __all__ = [
     "ALIVE_TOPIC",
@@ -90,6 +90,7 @@ __all__ = [
     "SimTick",
     "WheelCommand",
     "alive_key",
+    "config_robot_id",
     "decode_any",
     "desired_key",
     "goal_ack_key",
@@ -251,6 +252,17 @@ def _robot_id(value: object, *, allow_wildcard: bool) -> str:
     if robot in RESERVED_ROBOT_IDS:
         raise _invalid_parameter("robot", value, "is reserved")
     return robot
+
+
+def config_robot_id(value: object, where: str, field: str = "robot") -> str:
+    """A robot id read from a configuration file, or ConfigError naming ``where``."""
+    if not is_valid_id(value) or value in RESERVED_ROBOT_IDS:
+        raise ConfigError(
+            f"{where}: {field} must be an id of 1-64 letters, digits, '_' or '-' "
+            f"(not {sorted(RESERVED_ROBOT_IDS)}), got {value!r}"
+        )
+    assert isinstance(value, str)
+    return value
 
 
 def robot_key(swarm: str, robot: str, topic: str) -> str:

@@ -4,7 +4,9 @@ Two entry points, both single-threaded (the machines this runs on are shared):
 
 * :func:`project_batch` / :func:`project_single`: the exact 2-D projection of
   :mod:`cbfswarm.agent.qp2d`, one scalar loop per robot instead of padded numpy
-  temporaries. Same candidates, same order, same tolerances, so the same optimum.
+  temporaries. Same candidates (the vertex search first tries, per violated line, the
+  one vertex that can be optimal), same order and tolerances, so the same optimum: bit
+  for bit on 200,000 random polygons and along a 64-robot circle swap.
 * :func:`local_step`: a whole in-process step of the decentralized filter for N robots:
   neighbour search on a uniform grid (cell list, O(N) for bounded density), half rows,
   exact pruning of rows that cannot bind, and the projection, in one call.

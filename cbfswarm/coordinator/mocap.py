@@ -71,7 +71,12 @@ from typing import Any, Literal, Protocol
 import zenoh
 
 from cbfswarm.errors import CbfSwarmError, ConfigError, MissingExtraError
-from cbfswarm.protocol import RESERVED_ROBOT_IDS, Pose, is_valid_id, pose_key, validate_id
+from cbfswarm.protocol import (
+    Pose,
+    config_robot_id,
+    pose_key,
+    validate_id,
+)
 
 __all__ = [
     "DEFAULT_FRAME",
@@ -265,13 +270,7 @@ def parse_mocap_config(data: Mapping[str, Any], where: str = "mocap config") -> 
         entry = f"{where}: body {name!r}"
         if name in names:
             raise ConfigError(f"{entry}: duplicate body name")
-        robot = body.get("robot")
-        if not is_valid_id(robot) or robot in RESERVED_ROBOT_IDS:
-            raise ConfigError(
-                f"{entry}: robot must be an id of 1-64 letters, digits, '_' or '-' "
-                f"(not {sorted(RESERVED_ROBOT_IDS)}), got {robot!r}"
-            )
-        assert isinstance(robot, str)
+        robot = config_robot_id(body.get("robot"), entry)
         if robot in robots:
             raise ConfigError(f"{entry}: robot {robot!r} is already mapped to another body")
         offset = body.get("heading_offset_rad", 0.0)

@@ -41,9 +41,9 @@ from cbfswarm.protocol import (
     GoalAck,
     Pose,
     alive_key,
+    config_robot_id,
     goal_ack_key,
     goal_key,
-    is_valid_id,
     parse_robot_key,
     pose_key,
     validate_id,
@@ -877,13 +877,7 @@ def load_waypoints(path: str | Path) -> Waypoints:
         unknown = set(robot) - {"id", "waypoints"}
         if unknown:
             raise ConfigError(f"{where}: unknown keys {sorted(unknown)} (known: id, waypoints)")
-        robot_id = robot.get("id")
-        if not is_valid_id(robot_id) or robot_id in RESERVED_ROBOT_IDS:
-            raise ConfigError(
-                f"{where}: id must be a string of 1-64 letters, digits, '_' or '-' "
-                f"(not {sorted(RESERVED_ROBOT_IDS)}), got {robot_id!r}"
-            )
-        assert isinstance(robot_id, str)
+        robot_id = config_robot_id(robot.get("id"), where, "id")
         if robot_id in plan:
             raise ConfigError(f"{where}: duplicate id {robot_id!r}")
         where = f"{path}: robot {robot_id!r}"

@@ -6,14 +6,14 @@ import asyncio
 import contextlib
 import math
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 
 import numpy as np
 import pytest
 import zenoh
 
 from cbfswarm import protocol
-from cbfswarm.agent.drivers import SimWheelDriver
+from cbfswarm.agent.drivers import SimWheelDriver, WheelDriver
 from cbfswarm.agent.pipeline import RobotController
 from cbfswarm.agent.runtime import Agent, AgentOptions
 from cbfswarm.errors import DriverError
@@ -30,10 +30,10 @@ NEIGHBOUR = (0.3, 0.02)  # close enough ahead that r0's row toward it binds
 
 @contextlib.asynccontextmanager
 async def running_agent(
-    options: AgentOptions,
+    options: AgentOptions, driver: Callable[[zenoh.Session], WheelDriver] | None = None
 ) -> AsyncIterator[tuple[Agent, zenoh.Session, Inbox, Inbox]]:
     """An agent with its goal acknowledged, and the other session with inboxes for its
-    wheel commands and statuses."""
+    wheel commands and statuses (``driver`` builds its wheel driver from its session)."""
     with session_pair() as (agent_session, tool, _):
         wheels = Inbox(protocol.WheelCommand.decode)
         statuses = Inbox(protocol.AgentStatus.decode)
@@ -43,7 +43,9 @@ async def running_agent(
             tool.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
             tool.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
         ]
-        agent = Agent(options, CONFIG, agent_session)
+        agent = Agent(
+            options, CONFIG, agent_session, None if driver is None else driver(agent_session)
+        )
         stop = asyncio.Event()
         task = asyncio.create_task(agent.run(stop))
         try:
@@ -239,42 +241,23 @@ class FlakyDriver(SimWheelDriver):
 
 @pytest.mark.asyncio
 async def test_an_exception_in_a_step_brakes_and_the_loop_goes_on() -> None:
-    with session_pair() as (agent_session, tool, _):
-        wheels = Inbox(protocol.WheelCommand.decode)
-        statuses = Inbox(protocol.AgentStatus.decode)
-        acks = Inbox(protocol.GoalAck.decode)
-        subs = [
-            tool.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
-            tool.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
-            tool.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
-        ]
-        agent = Agent(
-            AgentOptions("r0", SWARM, clock="lockstep"),
-            CONFIG,
-            agent_session,
-            FlakyDriver(agent_session, fail=1),
-        )
-        stop = asyncio.Event()
-        task = asyncio.create_task(agent.run(stop))
-        try:
-            await until(lambda: _put_until_acked(tool, GOAL, acks))
-            poses = (pose("r0", 0.0, 0.0, tick=0), pose("r1", *NEIGHBOUR, tick=0))
-            message = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
-            tool.put(protocol.sim_tick_key(SWARM), message.encode())
-            status = await asyncio.to_thread(
-                statuses.wait_for, lambda s: s.filter_status == "error"
-            )
-            assert status.last_error is not None and "wheel link broke" in status.last_error
-            # The brake after the failure went out, and the next tick is answered.
-            await asyncio.to_thread(wheels.wait_for, lambda c: c.tick is None and c.vx_mps == 0.0)
-            command = await tick(tool, wheels, 1)
-            assert command.vx_mps is not None and command.vx_mps > 0.0
-            assert agent.report.step_errors == 1
-        finally:
-            stop.set()
-            await asyncio.wait_for(task, 5.0)
-            for sub in subs:
-                sub.undeclare()
+    options = AgentOptions("r0", SWARM, clock="lockstep")
+    async with running_agent(options, lambda session: FlakyDriver(session, fail=1)) as (
+        agent,
+        tool,
+        wheels,
+        statuses,
+    ):
+        poses = (pose("r0", 0.0, 0.0, tick=0), pose("r1", *NEIGHBOUR, tick=0))
+        message = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+        tool.put(protocol.sim_tick_key(SWARM), message.encode())
+        status = await asyncio.to_thread(statuses.wait_for, lambda s: s.filter_status == "error")
+        assert status.last_error is not None and "wheel link broke" in status.last_error
+        # The brake after the failure went out, and the next tick is answered.
+        await asyncio.to_thread(wheels.wait_for, lambda c: c.tick is None and c.vx_mps == 0.0)
+        command = await tick(tool, wheels, 1)
+        assert command.vx_mps is not None and command.vx_mps > 0.0
+        assert agent.report.step_errors == 1
 
 
 @pytest.mark.asyncio
