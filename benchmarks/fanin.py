@@ -106,7 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     for count in args.sizes:
         for source in args.sources:
             with tempfile.TemporaryDirectory() as tmp:
-                row = run_one(count, source, args.dt, args.steps, Path(tmp) / "run")
+                try:
+                    row = run_one(count, source, args.dt, args.steps, Path(tmp) / "run")
+                except (RuntimeError, subprocess.TimeoutExpired) as error:
+                    # An overloaded run is a result too: record it and go on.
+                    print(f"{count:>5} {source:>7} failed: {str(error)[:200]}", flush=True)
+                    rows.append({"agents": count, "source": source, "error": str(error)[-500:]})
+                    continue
             rows.append(row)
             print(
                 f"{count:>5} {source:>7} {row['tick_rate_hz']:>8.1f} "

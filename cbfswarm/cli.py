@@ -367,6 +367,12 @@ def _agent_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> N
         help="realtime: publish status at most this often [default: after every step]",
     )
     parser.add_argument(
+        "--compiled-kernels",
+        action="store_true",
+        help="solve with the numba kernels: a few us per step instead of ~100 us, but "
+        "~140 MB more memory [default: numpy]",
+    )
+    parser.add_argument(
         "--known-robots",
         default=None,
         metavar="ID,ID,...",
@@ -518,6 +524,7 @@ def _run_agent(args: argparse.Namespace) -> int:
         cell_size_m=args.cell_size,
         trigger=args.trigger,
         status_period_s=None if not args.status_rate else 1.0 / args.status_rate,
+        compiled_kernels=args.compiled_kernels,
         known_robots=(
             None
             if args.known_robots is None
@@ -544,7 +551,7 @@ def _run_agent(args: argparse.Namespace) -> int:
         try:
             report = await agent.run(stop)
         finally:
-            session.close()
+            _close_session(session)
         messages_per_s, bytes_per_s = report.pose_message_rate_per_s()
         print(
             f"agent {args.robot}: {report.steps} steps, {report.infeasible} braked "
@@ -584,7 +591,16 @@ def _in_session(args: argparse.Namespace, run: Callable[[Any], int]) -> int:
     try:
         return int(run(session))
     finally:
+        _close_session(session)
+
+
+def _close_session(session: Any) -> None:
+    """Close a session; a close that times out (an overloaded peer mesh) is reported,
+    not turned into a failure of the work already done."""
+    try:
         session.close()
+    except Exception as error:  # zenoh.ZError: "close operation timed out"
+        print(f"cbfswarm: closing the Zenoh session failed: {error}", file=sys.stderr)
 
 
 def _run_simulator(args: argparse.Namespace) -> int:

@@ -110,6 +110,11 @@ class LocalFilter:
             longer changes the solution.
         class_k: ``"linear"`` (kappa(h) = h) or ``"cubic"`` (kappa(h) = h^3).
         solver: ``"exact"`` (closed-form 2-D projection) or ``"proxsuite"``.
+        compiled: Use the numba kernels of :mod:`cbfswarm.agent._kernels` for the exact
+            solver (same results, ~20x faster per solve); ``None``: when numba is
+            installed. numba adds ~140 MB to a process, so agent processes, which solve
+            one small QP per step, run with ``False`` (see
+            :class:`cbfswarm.agent.runtime.AgentOptions`).
     """
 
     def __init__(
@@ -120,12 +125,16 @@ class LocalFilter:
         sensing_radius: float = float("inf"),
         class_k: ClassK | str = ClassK.LINEAR,
         solver: Solver = "exact",
+        compiled: bool | None = None,
     ) -> None:
         self.params = FilterParams(safety_distance, gamma, max_speed, class_k)  # type: ignore[arg-type]
         self.sensing_radius_m = _validation.positive_or_inf("sensing_radius", sensing_radius)
         if solver not in ("exact", "proxsuite"):
             raise InvalidParameterError("solver", solver, "must be 'exact' or 'proxsuite'")
         self.solver: Solver = solver
+        self.compiled = _kernels.AVAILABLE if compiled is None else bool(compiled)
+        if self.compiled and not _kernels.AVAILABLE:
+            raise InvalidParameterError("compiled", compiled, "numba is not installed")
 
     def rows(
         self,
@@ -227,11 +236,13 @@ class LocalFilter:
         if self.solver == "exact":
             A = np.concatenate([A_rows, _BOX_NORMALS])
             b = np.concatenate([b_rows, np.full(4, box)])
-            if _kernels.AVAILABLE:
+            if self.compiled:
                 velocity, feasible, active_all = _kernels.project_single(desired_a, A, b)
                 active_mask = active_all[: len(b_rows)]
             else:
-                projection = project_onto_polygons(desired_a[None], A[None], b[None])
+                projection = project_onto_polygons(
+                    desired_a[None], A[None], b[None], compiled=False
+                )
                 feasible = bool(projection.feasible[0])
                 velocity = projection.solution[0]
                 active_mask = projection.active[0, : len(b_rows)]
@@ -291,7 +302,7 @@ class LocalFilter:
 
         box = self.params.max_speed_mps
         radius = _search_radius(self.params, self.sensing_radius_m)
-        if self.solver == "exact" and _kernels.AVAILABLE:
+        if self.solver == "exact" and self.compiled:
             # Neighbour search (grid), rows, pruning and projection in one compiled call.
             velocities, feasible, rows_per_robot, active_count = _kernels.local_step(
                 positions_a,

@@ -65,7 +65,11 @@ class RobotController:
     """
 
     def __init__(
-        self, config: SimConfig, robot: str = "r0", calibration: WheelCalibration | None = None
+        self,
+        config: SimConfig,
+        robot: str = "r0",
+        calibration: WheelCalibration | None = None,
+        compiled: bool | None = None,
     ) -> None:
         self.config = config
         self.calibration = calibration or WheelCalibration()
@@ -85,6 +89,7 @@ class RobotController:
             config.max_speed_mps,
             config.effective_sensing_radius_m(),
             config.class_k,
+            compiled=compiled,
         )
         self._mapper = config.mapper_config()
 

@@ -86,6 +86,9 @@ class AgentOptions:
             after every step. Lockstep always reports every tick.
         known_robots: The swarm's roster: a pose, frame or tick naming any other robot
             is dropped and counted as bad input. ``None`` accepts every valid id.
+        compiled_kernels: Solve with the numba kernels (a few µs instead of ~100 µs per
+            step, but numba adds ~140 MB to the process); off by default: one agent per
+            robot, often on a small on-board computer.
     """
 
     robot: str
@@ -105,6 +108,7 @@ class AgentOptions:
     trigger: Literal["timer", "pose"] | None = None
     status_period_s: float | None = None
     known_robots: frozenset[str] | None = None
+    compiled_kernels: bool = False
 
 
 @dataclass
@@ -201,7 +205,10 @@ class Agent:
         # The robot's own wheel calibration when its driver has one (status duty cycles
         # then match what the wheels get).
         self.controller = RobotController(
-            config, self.robot, getattr(self.driver, "calibration", None)
+            config,
+            self.robot,
+            getattr(self.driver, "calibration", None),
+            compiled=options.compiled_kernels,
         )
         self.neighbors = NeighborTable()
         self.report = AgentReport()
