@@ -33,6 +33,7 @@ from cbfswarm.agent.runtime import Agent, AgentOptions
 from cbfswarm.coordinator.process import GoalIssuer, add_goto_arguments, run_goto
 from cbfswarm.errors import DecodeError, InvalidParameterError
 from cbfswarm.sim.runner import SimConfig
+from tests.agent.test_runtime import pose
 from tests.test_protocol import msgpack_values
 from tests.zenoh_helpers import Inbox, session_pair
 
@@ -51,19 +52,6 @@ FUZZ = settings(
 # --------------------------------------------------------------------------------------
 # Receiver checks and the drop log (no network)
 # --------------------------------------------------------------------------------------
-
-
-def pose(robot: str, x: float, y: float, tick: int | None = None, stamp: float | None = None):
-    return protocol.Pose(
-        robot=robot,
-        stamp_s=time.time() if stamp is None else stamp,
-        frame="world",
-        x_m=x,
-        y_m=y,
-        theta_rad=0.0,
-        source="sim",
-        tick=tick,
-    )
 
 
 def test_pose_problem() -> None:
