@@ -252,9 +252,14 @@ def print_summary(metrics: dict[str, Any], out: Path) -> None:
         f"p99 {1e3 * metrics['solve_time_p99_s']:.3f} ms",
         f"infeasible           {metrics['infeasible_count']}",
         f"deadlock events      {metrics['deadlock_events']}",
-        f"deadlock episodes    {metrics.get('deadlock_episodes', 0)}: "
-        f"{metrics.get('deadlock_resolved', 0)} resolved, "
-        f"{metrics.get('deadlock_unresolved', 0)} unresolved",
+    ]
+    if metrics.get("deadlock_episodes") is not None:  # not tracked across processes
+        lines.append(
+            f"deadlock episodes    {metrics['deadlock_episodes']}: "
+            f"{metrics.get('deadlock_resolved', 0)} resolved, "
+            f"{metrics.get('deadlock_unresolved', 0)} unresolved"
+        )
+    lines += [
         f"written to           {out}",
     ]
     print("\n".join(lines))

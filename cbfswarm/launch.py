@@ -242,6 +242,13 @@ def launch(
         / 1024,
         "telemetry_decode_errors": telemetry.decode_errors,
         "agent_restarts": {c.name: c.restarts for c in children if c.restarts},
+        # Each agent keeps its deadlock rule's state to itself; only detections are
+        # reported (in its status), so episode figures are unknown here.
+        "deadlock_episodes": None,
+        "deadlock_resolved": None,
+        "deadlock_unresolved": None,
+        "deadlock_blocked_s": None,
+        "deadlock_robots": None,
     }
     write_run_outputs(
         trajectory, result, out, plots=not args.no_plots, gif=not args.no_gif, quiet=args.quiet
