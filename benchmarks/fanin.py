@@ -39,7 +39,9 @@ SUMMARY = re.compile(
 SPACING_M = 0.5  # arc length between neighbours on the start circle
 
 
-def run_one(count: int, source: str, dt_s: float, steps: int, out: Path) -> dict[str, Any]:
+def run_one(
+    count: int, source: str, dt_s: float, steps: int, out: Path, topology: str = "mesh"
+) -> dict[str, Any]:
     radius = max(1.0, SPACING_M * count / (2 * math.pi))
     argv = [
         sys.executable,
@@ -62,6 +64,8 @@ def run_one(count: int, source: str, dt_s: float, steps: int, out: Path) -> dict
         "--quiet",
         "--out",
         str(out),
+        "--topology",
+        topology,
     ]
     started = time.monotonic()
     done = subprocess.run(argv, capture_output=True, text=True, timeout=1800)
@@ -99,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--dt", type=float, default=0.1, help="control period in s [0.1]")
     parser.add_argument("--steps", type=int, default=100, help="simulator ticks per run")
+    parser.add_argument(
+        "--topology", choices=("mesh", "router"), default="mesh", help="Zenoh topology"
+    )
     parser.add_argument("--out", type=Path, default=None, help="JSON output")
     args = parser.parse_args(argv)
     rows = []
@@ -107,7 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         for source in args.sources:
             with tempfile.TemporaryDirectory() as tmp:
                 try:
-                    row = run_one(count, source, args.dt, args.steps, Path(tmp) / "run")
+                    row = run_one(
+                        count, source, args.dt, args.steps, Path(tmp) / "run", args.topology
+                    )
                 except (RuntimeError, subprocess.TimeoutExpired) as error:
                     # An overloaded run is a result too: record it and go on.
                     print(f"{count:>5} {source:>7} failed: {str(error)[:200]}", flush=True)
@@ -121,7 +130,11 @@ def main(argv: list[str] | None = None) -> int:
                 f"{row['messages_per_agent_per_s']:>8.1f}",
                 flush=True,
             )
-    path = write("fanin", {"dt_s": args.dt, "steps": args.steps, "rows": rows}, args.out)
+    path = write(
+        "fanin",
+        {"dt_s": args.dt, "steps": args.steps, "topology": args.topology, "rows": rows},
+        args.out,
+    )
     print(f"wrote {path}")
     return 0
 

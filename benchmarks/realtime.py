@@ -10,7 +10,9 @@ resident memory. Two configurations in the same run:
   tick, agents stepping on their own timer);
 - ``scoped``: agents hear only their grid cell (``--pose-source cells``), step as soon
   as a new frame arrives (``--trigger pose``, the default with cells) and report status
-  at 10 Hz instead of every step (``--status-rate 10``).
+  at 10 Hz instead of every step (``--status-rate 10``);
+- ``scoped-router``: the same, every process a Zenoh client of the launcher acting as
+  router (``--topology router``: N links instead of a mesh's N^2/2).
 
     python -m benchmarks.realtime [--agents 32] [--rate 50] [--seconds 20]
 
@@ -32,6 +34,14 @@ from benchmarks._common import write
 CONFIGS = {
     "baseline": ["--pose-source", "frames", "--trigger", "timer"],
     "scoped": ["--pose-source", "cells", "--status-rate", "10"],
+    "scoped-router": [
+        "--pose-source",
+        "cells",
+        "--status-rate",
+        "10",
+        "--topology",
+        "router",
+    ],
 }
 
 

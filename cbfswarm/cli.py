@@ -316,15 +316,22 @@ def _add_zenoh_options(parser: argparse.ArgumentParser) -> None:
         help="Zenoh transport lease in ms: how soon a frozen peer counts as gone "
         "[default: Zenoh's 10000]",
     )
+    group.add_argument(
+        "--mode",
+        choices=("peer", "client"),
+        default="peer",
+        help="peer: join a mesh (every process links to every other); client: link only "
+        "to the router given with --connect (scales to many processes) [default: peer]",
+    )
 
 
 def _session(args: argparse.Namespace) -> Any:
     from cbfswarm.transport import LOOPBACK_LISTEN, open_session
 
-    listen = (
-        args.listen if args.listen is not None else ([] if args.zenoh_config else [LOOPBACK_LISTEN])
-    )
-    return open_session(listen, args.connect, args.zenoh_config, args.lease_ms)
+    mode = getattr(args, "mode", "peer")
+    default_listen = [] if args.zenoh_config or mode == "client" else [LOOPBACK_LISTEN]
+    listen = args.listen if args.listen is not None else default_listen
+    return open_session(listen, args.connect, args.zenoh_config, args.lease_ms, mode)
 
 
 def _agent_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -740,6 +747,14 @@ def _launch_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> 
         "counts as gone [default: Zenoh's 10000]",
     )
     parser.add_argument(
+        "--topology",
+        choices=("mesh", "router"),
+        default="mesh",
+        help="mesh: every process a Zenoh peer of every other; router: the launcher "
+        "routes and every process is its client (N links instead of N^2/2: use it for "
+        "large swarms) [default: mesh]",
+    )
+    parser.add_argument(
         "--pose-source",
         choices=("frames", "cells", "poses"),
         default="frames",
@@ -793,6 +808,8 @@ def _run_launch(args: argparse.Namespace) -> int:
             passthrough += [flag, str(value)]
     if args.lease_ms is not None:
         passthrough += ["--lease-ms", str(args.lease_ms)]
+    if args.topology == "router":
+        passthrough += ["--mode", "client"]
     faults = faults_from_args(args)
     fault_flags: list[str] = []
     if faults is not None:

@@ -180,7 +180,14 @@ def launch(
         for robot in scenario.robot_ids
     ]
     telemetry = _Telemetry()
-    session = open_session(listen=[endpoint], lease_ms=getattr(args, "lease_ms", None))
+    # Mesh: the launcher is one more peer (the others find each other through it);
+    # router: it routes for every child, each a client with one link.
+    router = getattr(args, "topology", "mesh") == "router"
+    session = open_session(
+        listen=[endpoint],
+        lease_ms=getattr(args, "lease_ms", None),
+        mode="router" if router else "peer",
+    )
     subscriber = session.declare_subscriber(protocol.status_key(swarm, "*"), telemetry.on_status)
     print(
         f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock {args.clock}; "

@@ -36,8 +36,9 @@ def make_config(
     connect: Sequence[str] = (),
     config_file: str | Path | None = None,
     lease_ms: int | None = None,
+    mode: str = "peer",
 ) -> zenoh.Config:
-    """A Zenoh peer configuration.
+    """A Zenoh configuration (a peer of a loopback mesh by default).
 
     Args:
         listen: Endpoints to listen on (``tcp/127.0.0.1:0`` = any free loopback port).
@@ -47,6 +48,10 @@ def make_config(
             non-empty.
         lease_ms: Transport lease (ms): how long a silent peer stays "alive". Zenoh's
             default is 10 s; a short lease detects frozen processes sooner.
+        mode: ``peer`` (a full mesh: every process links to every other), ``client``
+            (links only to the router it connects to) or ``router`` (routes for its
+            clients). A mesh of N processes opens N^2/2 links; clients of one router
+            open N. Ignored with ``config_file`` (the file says).
 
     Raises:
         ConfigError: the file is missing or not valid Zenoh JSON5.
@@ -64,9 +69,14 @@ def make_config(
         if connect:
             config.insert_json5("connect/endpoints", json.dumps(list(connect)))
     else:
+        if mode not in ("peer", "client", "router"):
+            raise ConfigError(f"mode must be peer, client or router, got {mode!r}")
         data: dict[str, Any] = {
-            "mode": "peer",
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
+            "mode": mode,
+            "scouting": {
+                "multicast": {"enabled": False},
+                "gossip": {"enabled": mode == "peer"},
+            },
             "listen": {"endpoints": list(listen)},
             "connect": {"endpoints": list(connect)},
         }
@@ -84,6 +94,7 @@ def open_session(
     connect: Sequence[str] = (),
     config_file: str | Path | None = None,
     lease_ms: int | None = None,
+    mode: str = "peer",
 ) -> zenoh.Session:
     """Open a Zenoh session (see :func:`make_config`). Close it when done."""
-    return zenoh.open(make_config(listen, connect, config_file, lease_ms))
+    return zenoh.open(make_config(listen, connect, config_file, lease_ms, mode))

@@ -67,11 +67,19 @@ def assert_all_stopped(out: Path) -> None:
     assert not still, f"processes outlived the launcher: {still}"
 
 
-@pytest.mark.parametrize("filter_name", ["local", "central"])
-def test_lockstep_swarm_equals_the_in_process_run(tmp_path: Path, filter_name: str) -> None:
+@pytest.mark.parametrize(
+    ("filter_name", "topology"), [("local", "mesh"), ("central", "mesh"), ("local", "router")]
+)
+def test_lockstep_swarm_equals_the_in_process_run(
+    tmp_path: Path, filter_name: str, topology: str
+) -> None:
+    """Lockstep reproduces the in-process run, with every process a peer of a mesh or
+    a client of the launcher's router."""
     out = tmp_path / "lockstep"
     done = launch(
         out,
+        "--topology",
+        topology,
         "--filter",
         filter_name,
         "--agents",
