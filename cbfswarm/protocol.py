@@ -922,8 +922,10 @@ class AgentStatus(_MessageBase):
         robot: Robot id.
         stamp_s: Time of the report, seconds (>= 0).
         tick: Control-loop iteration (the sim tick in lockstep mode), >= 0.
-        filter_status: Safety-filter outcome of the last step, a token such as ``"ok"``,
-            ``"infeasible"``, ``"relaxed"``, ``"stale_pose"`` (``[A-Za-z0-9_./-]{1,64}``).
+        filter_status: Outcome of the last step, a token (``[A-Za-z0-9_./-]{1,64}``):
+            ``"optimal"``, ``"infeasible"``, ``"solver_failed"``, ``"no_answer"``,
+            ``"idle"``, ``"stale_pose"``, ``"awaiting_cell"`` or ``"error"`` (see
+            docs/protocol.md).
         active_constraints: Number of CBF constraints active at the last solution.
         solve_time_s: Duration of the last QP solve, seconds (>= 0).
         neighbors_seen: Number of neighbors with a fresh pose.
