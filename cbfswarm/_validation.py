@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+import tomllib
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from cbfswarm.errors import InvalidParameterError, InvalidStateError
+from cbfswarm.errors import ConfigError, InvalidParameterError, InvalidStateError
 
 
 def positive(name: str, value: float) -> float:
@@ -65,3 +68,15 @@ def finite_array(name: str, value: ArrayLike, shape: tuple[int | None, ...]) -> 
     if not np.all(np.isfinite(array)):
         raise InvalidStateError(name, "contains NaN or inf", tuple(array.shape))
     return array
+
+
+def load_toml(path: Path, what: str) -> dict[str, Any]:
+    """The table of a TOML file, or ConfigError naming the file and ``what`` it is."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{what} not found: {path}") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: cannot read the {what}: {error}") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML: {error}") from None

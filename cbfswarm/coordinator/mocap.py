@@ -61,7 +61,6 @@ import signal
 import sys
 import threading
 import time
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -70,6 +69,7 @@ from typing import Any, Literal, Protocol
 
 import zenoh
 
+from cbfswarm import _validation
 from cbfswarm.errors import CbfSwarmError, ConfigError, MissingExtraError
 from cbfswarm.protocol import (
     Pose,
@@ -227,14 +227,7 @@ def load_mocap_config(path: str | Path) -> MocapConfig:
             The message names the file and the offending entry.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"mocap bodies file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise ConfigError(f"{path}: cannot read the mocap bodies file: {error}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    data = _validation.load_toml(path, "mocap bodies file")
     return parse_mocap_config(data, str(path))
 
 

@@ -24,7 +24,6 @@ import math
 import sys
 import threading
 import time
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +32,7 @@ from typing import Any, Literal, Self
 
 import zenoh
 
+from cbfswarm import _validation
 from cbfswarm.errors import ConfigError, DecodeError, InvalidParameterError
 from cbfswarm.protocol import (
     DEFAULT_ARENA_HALF_SIZE_M,
@@ -852,14 +852,7 @@ def load_waypoints(path: str | Path) -> Waypoints:
             finite numbers, or a tolerance that is not a number > 0.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"waypoint file not found: {path}") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise ConfigError(f"{path}: cannot read the waypoint file: {error}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    data = _validation.load_toml(path, "waypoint file")
     unknown = set(data) - {"robot", "tolerance", "name"}
     if unknown:
         raise ConfigError(f"{path}: unknown keys {sorted(unknown)} (known: robot, tolerance)")

@@ -7,7 +7,6 @@ frame in metres, headings in radians (counter-clockwise from +x).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -198,12 +197,7 @@ def load_scenario_file(path: str | Path) -> Scenario:
         ConfigError: the file is missing, not TOML, or a robot entry is malformed.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"scenario file not found: {path}") from None
-    except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    data = _validation.load_toml(path, "scenario file")
     robots = data.get("robot")
     if not isinstance(robots, list) or not robots:
         raise ConfigError(f"{path}: needs at least one [[robot]] table with start and goal")
