@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import platform
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -36,6 +38,35 @@ def machine() -> dict[str, Any]:
         "packages": versions,
         "date_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
+
+
+def launch_realtime(agents: int, dt_s: float, steps: int, out: Path, *flags: str) -> dict[str, Any]:
+    """Run ``cbfswarm launch --clock realtime`` (quiet, no plots) into ``out`` and return
+    its ``metrics.json``; RuntimeError with the launcher's stderr tail if it fails."""
+    argv = [
+        sys.executable,
+        "-m",
+        "cbfswarm.cli",
+        "launch",
+        "--agents",
+        str(agents),
+        "--clock",
+        "realtime",
+        "--dt",
+        str(dt_s),
+        "--max-steps",
+        str(steps),
+        "--no-plots",
+        "--quiet",
+        "--out",
+        str(out),
+        *flags,
+    ]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=1800)
+    if done.returncode != 0:
+        raise RuntimeError(f"launch failed ({done.returncode}):\n{done.stderr[-2000:]}")
+    metrics: dict[str, Any] = json.loads((out / "metrics.json").read_text())
+    return metrics
 
 
 def timed(function: Callable[..., Any], *args: Any) -> tuple[float, Any]:

@@ -21,7 +21,6 @@ that matter are per tick (messages or bytes per agent per simulator tick).
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import re
 import subprocess
@@ -31,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from benchmarks._common import write
+from benchmarks._common import launch_realtime, write
 
 SUMMARY = re.compile(
     r"agent (\S+): .* (\d+) pose messages received \(([\d.]+) per s, ([\d.]+) KiB/s"
@@ -43,35 +42,9 @@ def run_one(
     count: int, source: str, dt_s: float, steps: int, out: Path, topology: str = "mesh"
 ) -> dict[str, Any]:
     radius = max(1.0, SPACING_M * count / (2 * math.pi))
-    argv = [
-        sys.executable,
-        "-m",
-        "cbfswarm.cli",
-        "launch",
-        "--agents",
-        str(count),
-        "--radius",
-        f"{radius:.3f}",
-        "--clock",
-        "realtime",
-        "--pose-source",
-        source,
-        "--dt",
-        str(dt_s),
-        "--max-steps",
-        str(steps),
-        "--no-plots",
-        "--quiet",
-        "--out",
-        str(out),
-        "--topology",
-        topology,
-    ]
     started = time.monotonic()
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=1800)
-    if done.returncode != 0:
-        raise RuntimeError(f"launch failed ({done.returncode}):\n{done.stderr[-2000:]}")
-    report = json.loads((out / "sim_report.json").read_text())
+    flags = ["--radius", f"{radius:.3f}", "--pose-source", source, "--topology", topology]
+    report = launch_realtime(count, dt_s, steps, out, *flags)["simulator"]
     rates, kib = [], []
     for log in sorted((out / "logs").glob("agent-*.log")):
         match = SUMMARY.search(log.read_text(errors="replace"))

@@ -22,14 +22,12 @@ Targets: 50 Hz held, < 1 % missed ticks, p99 latency <= 5 ms, <= 60 MB per agent
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from benchmarks._common import write
+from benchmarks._common import launch_realtime, write
 
 CONFIGS = {
     "baseline": ["--pose-source", "frames", "--trigger", "timer"],
@@ -47,29 +45,7 @@ CONFIGS = {
 
 def run(agents: int, rate_hz: float, seconds: float, extra: list[str], out: Path) -> dict[str, Any]:
     steps = int(seconds * rate_hz)
-    argv = [
-        sys.executable,
-        "-m",
-        "cbfswarm.cli",
-        "launch",
-        "--agents",
-        str(agents),
-        "--clock",
-        "realtime",
-        "--dt",
-        str(1.0 / rate_hz),
-        "--max-steps",
-        str(steps),
-        "--no-plots",
-        "--quiet",
-        "--out",
-        str(out),
-        *extra,
-    ]
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=1800)
-    if done.returncode != 0:
-        raise RuntimeError(f"launch failed ({done.returncode}):\n{done.stderr[-2000:]}")
-    metrics = json.loads((out / "metrics.json").read_text())
+    metrics = launch_realtime(agents, 1.0 / rate_hz, steps, out, *extra)
     sim = metrics["simulator"]
     robot_ticks = max(1, sim["ticks"] * agents)
     return {
