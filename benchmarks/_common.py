@@ -46,7 +46,7 @@ def launch_realtime(agents: int, dt_s: float, steps: int, out: Path, *flags: str
     argv = [
         sys.executable,
         "-m",
-        "cbfswarm.cli",
+        "cbfswarm",
         "launch",
         "--agents",
         str(agents),

@@ -1,51 +1,61 @@
 """cbfswarm: control-barrier-function safety layer for robot swarms.
 
-The public API: the two filters, their results, the commander and mapper, and the
-in-process simulator. Everything raised on purpose derives from :class:`CbfSwarmError`.
+The public API: the two filters and their results, the commander and mapper, the swarm
+configuration and the in-process simulator. Everything raised on purpose derives from
+:class:`CbfSwarmError`.
+
+Names are loaded on first use (PEP 562), so ``import cbfswarm.agent.runtime`` in an
+agent process does not pull in the simulator, the centralized QP solver or the plots.
 """
 
-from cbfswarm.agent.controller import PController, PDController
-from cbfswarm.agent.deadlock import DeadlockConfig, DeadlockResolver
-from cbfswarm.agent.local_cbf import BatchLocalResult, LocalFilter, LocalFilterResult
-from cbfswarm.agent.mapper import (
-    MapperConfig,
-    UnicycleCommand,
-    WheelCalibration,
-    WheelCommand,
-    algorithm1,
-    near_identity,
-    unicycle_to_wheels,
-)
-from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m, safe_sensing_radius_m
-from cbfswarm.errors import (
-    CbfSwarmError,
-    ConfigError,
-    DecodeError,
-    InvalidParameterError,
-    InvalidStateError,
-    ProtocolError,
-    SolverError,
-)
-from cbfswarm.sim.runner import RunMetrics, SimConfig, SimResult, simulate
-from cbfswarm.sim.scenarios import Scenario, build_scenario, circle_swap, load_scenario_file
-from cbfswarm.sim.trajectory import Trajectory
+from __future__ import annotations
 
-__version__ = "0.1.0"
+import importlib
+from typing import TYPE_CHECKING
 
-_LAZY = {
+__version__ = "0.2.0"
+
+_EXPORTS = {
+    "PController": "cbfswarm.agent.controller",
+    "PDController": "cbfswarm.agent.controller",
+    "DeadlockConfig": "cbfswarm.agent.deadlock",
+    "DeadlockResolver": "cbfswarm.agent.deadlock",
+    "BatchLocalResult": "cbfswarm.agent.local_cbf",
+    "LocalFilter": "cbfswarm.agent.local_cbf",
+    "LocalFilterResult": "cbfswarm.agent.local_cbf",
+    "DutyCycles": "cbfswarm.agent.mapper",
+    "UnicycleCommand": "cbfswarm.agent.mapper",
+    "WheelCalibration": "cbfswarm.agent.mapper",
+    "algorithm1": "cbfswarm.agent.mapper",
+    "near_identity": "cbfswarm.agent.mapper",
+    "unicycle_to_wheels": "cbfswarm.agent.mapper",
+    "ClassK": "cbfswarm.cbf",
+    "FilterParams": "cbfswarm.cbf",
+    "FilterStatus": "cbfswarm.cbf",
+    "no_bind_radius_m": "cbfswarm.cbf",
+    "safe_sensing_radius_m": "cbfswarm.cbf",
+    "MapperConfig": "cbfswarm.config",
+    "SwarmConfig": "cbfswarm.config",
     "CentralFilter": "cbfswarm.coordinator.central_cbf",
     "CentralFilterResult": "cbfswarm.coordinator.central_cbf",
+    "CbfSwarmError": "cbfswarm.errors",
+    "ConfigError": "cbfswarm.errors",
+    "DecodeError": "cbfswarm.errors",
+    "InvalidParameterError": "cbfswarm.errors",
+    "InvalidStateError": "cbfswarm.errors",
+    "ProtocolError": "cbfswarm.errors",
+    "SessionError": "cbfswarm.errors",
+    "SolverError": "cbfswarm.errors",
+    "RunMetrics": "cbfswarm.sim.runner",
+    "SimConfig": "cbfswarm.sim.runner",
+    "SimResult": "cbfswarm.sim.runner",
+    "simulate": "cbfswarm.sim.runner",
+    "Scenario": "cbfswarm.sim.scenarios",
+    "build_scenario": "cbfswarm.sim.scenarios",
+    "circle_swap": "cbfswarm.sim.scenarios",
+    "load_scenario_file": "cbfswarm.sim.scenarios",
+    "Trajectory": "cbfswarm.sim.trajectory",
 }
-
-
-def __getattr__(name: str) -> object:
-    # The centralized filter pulls in proxsuite; agent processes never need it, and
-    # every MiB of an agent's memory counts on a robot.
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'cbfswarm' has no attribute {name!r}")
 
 __all__ = [
     "BatchLocalResult",
@@ -57,6 +67,7 @@ __all__ = [
     "DeadlockConfig",
     "DeadlockResolver",
     "DecodeError",
+    "DutyCycles",
     "FilterParams",
     "FilterStatus",
     "InvalidParameterError",
@@ -69,13 +80,14 @@ __all__ = [
     "ProtocolError",
     "RunMetrics",
     "Scenario",
+    "SessionError",
     "SimConfig",
     "SimResult",
     "SolverError",
+    "SwarmConfig",
     "Trajectory",
     "UnicycleCommand",
     "WheelCalibration",
-    "WheelCommand",
     "__version__",
     "algorithm1",
     "build_scenario",
@@ -87,3 +99,52 @@ __all__ = [
     "simulate",
     "unicycle_to_wheels",
 ]
+
+
+def __getattr__(name: str) -> object:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'cbfswarm' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return __all__
+
+
+if TYPE_CHECKING:  # what type checkers and IDEs see
+    from cbfswarm.agent.controller import PController, PDController
+    from cbfswarm.agent.deadlock import DeadlockConfig, DeadlockResolver
+    from cbfswarm.agent.local_cbf import BatchLocalResult, LocalFilter, LocalFilterResult
+    from cbfswarm.agent.mapper import (
+        DutyCycles,
+        UnicycleCommand,
+        WheelCalibration,
+        algorithm1,
+        near_identity,
+        unicycle_to_wheels,
+    )
+    from cbfswarm.cbf import (
+        ClassK,
+        FilterParams,
+        FilterStatus,
+        no_bind_radius_m,
+        safe_sensing_radius_m,
+    )
+    from cbfswarm.config import MapperConfig, SwarmConfig
+    from cbfswarm.coordinator.central_cbf import CentralFilter, CentralFilterResult
+    from cbfswarm.errors import (
+        CbfSwarmError,
+        ConfigError,
+        DecodeError,
+        InvalidParameterError,
+        InvalidStateError,
+        ProtocolError,
+        SessionError,
+        SolverError,
+    )
+    from cbfswarm.sim.runner import RunMetrics, SimConfig, SimResult, simulate
+    from cbfswarm.sim.scenarios import Scenario, build_scenario, circle_swap, load_scenario_file
+    from cbfswarm.sim.trajectory import Trajectory

@@ -17,6 +17,7 @@ __all__ = [
     "MissingExtraError",
     "ProtocolError",
     "RobotUnreachableError",
+    "SessionError",
     "SolverError",
 ]
 
@@ -78,6 +79,30 @@ class SolverError(CbfSwarmError, RuntimeError):
 
 class ProtocolError(CbfSwarmError):
     """Root of wire-protocol errors (Zenoh key expressions, msgpack payloads)."""
+
+
+class SessionError(ProtocolError):
+    """A Zenoh session could not be opened (bad or unusable endpoint).
+
+    Attributes:
+        listen: The endpoints it was to listen on.
+        connect: The endpoints it was to connect to.
+        reason: Zenoh's reason, in one line.
+    """
+
+    def __init__(self, listen: list[str], connect: list[str], reason: str) -> None:
+        where = ", ".join(
+            part
+            for part in (
+                f"listen {' '.join(listen)}" if listen else "",
+                f"connect {' '.join(connect)}" if connect else "",
+            )
+            if part
+        )
+        super().__init__(f"cannot open a Zenoh session ({where or 'no endpoints'}): {reason}")
+        self.listen = listen
+        self.connect = connect
+        self.reason = reason
 
 
 class DecodeError(ProtocolError, ValueError):

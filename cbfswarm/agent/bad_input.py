@@ -1,6 +1,6 @@
 """What an agent checks in a message beyond strict decoding, and how it drops a bad one.
 
-The decoders of :mod:`cbfswarm.protocol` reject malformed payloads (types, NaN / inf,
+The decoders of :mod:`cbfswarm.wire` reject malformed payloads (types, NaN / inf,
 ranges, sizes, version). A decoded message can still be wrong *for this receiver*: a
 pose published on robot X's key that names robot Y, a stamp from the future, a safe
 velocity for another robot or faster than any filter answer can be, a tick whose nested
@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeAlias
 
-from cbfswarm import protocol
+from cbfswarm import wire
 from cbfswarm.cbf import FilterStatus
 
 __all__ = [
@@ -32,7 +32,7 @@ __all__ = [
 ]
 
 MAX_SAFE_VELOCITY_TICKS_AHEAD = 10
-"""A :class:`~cbfswarm.protocol.SafeVelocity` for a tick more than this far ahead of the
+"""A :class:`~cbfswarm.wire.SafeVelocity` for a tick more than this far ahead of the
 agent's last step is dropped: it cannot answer a request, and a huge tick would evict
 the genuine answers (the agent keeps only the newest ones)."""
 
@@ -45,26 +45,26 @@ Check: TypeAlias = Callable[[Any], str | None]
 
 class GoalPayload:
     """Decoder of a goal payload *for replying*: :meth:`decode` is
-    :meth:`Goal.decode_for_reply <cbfswarm.protocol.Goal.decode_for_reply>` (a
-    :class:`~cbfswarm.protocol.GoalReply`, or ``DecodeError`` if it cannot be answered)."""
+    :meth:`Goal.decode_for_reply <cbfswarm.wire.Goal.decode_for_reply>` (a
+    :class:`~cbfswarm.wire.GoalReply`, or ``DecodeError`` if it cannot be answered)."""
 
-    TYPE_TAG: ClassVar[str] = protocol.Goal.TYPE_TAG
+    TYPE_TAG: ClassVar[str] = wire.Goal.TYPE_TAG
 
     @staticmethod
-    def decode(payload: bytes) -> protocol.GoalReply:
-        return protocol.Goal.decode_for_reply(payload)
+    def decode(payload: bytes) -> wire.GoalReply:
+        return wire.Goal.decode_for_reply(payload)
 
 
 def _stamp_problem(what: str, stamp_s: float, now_s: float) -> str | None:
-    if stamp_s > now_s + protocol.MAX_FUTURE_STAMP_S:
+    if stamp_s > now_s + wire.MAX_FUTURE_STAMP_S:
         return (
             f"{what} stamp {stamp_s:.3f} s is {stamp_s - now_s:.3g} s ahead of this clock "
-            f"(limit {protocol.MAX_FUTURE_STAMP_S} s)"
+            f"(limit {wire.MAX_FUTURE_STAMP_S} s)"
         )
     return None
 
 
-def pose_problem(pose: protocol.Pose, key_robot: str | None, now_s: float) -> str | None:
+def pose_problem(pose: wire.Pose, key_robot: str | None, now_s: float) -> str | None:
     """Why ``pose``, received on the pose key of ``key_robot``, must be dropped, or None.
 
     Args:
@@ -78,8 +78,8 @@ def pose_problem(pose: protocol.Pose, key_robot: str | None, now_s: float) -> st
     return _stamp_problem("pose", pose.stamp_s, now_s)
 
 
-def tick_problem(tick: protocol.SimTick, now_s: float) -> str | None:
-    """Why a :class:`~cbfswarm.protocol.SimTick` (lockstep tick or realtime frame) must be
+def tick_problem(tick: wire.SimTick, now_s: float) -> str | None:
+    """Why a :class:`~cbfswarm.wire.SimTick` (lockstep tick or realtime frame) must be
     dropped, or None: a stamp from the future, or a nested pose of another tick.
 
     Distinct, valid robot ids are already guaranteed by the decoder.
@@ -100,10 +100,15 @@ _FILTER_STATUSES = frozenset(status.value for status in FilterStatus)
 
 
 def safe_velocity_problem(
-    answer: protocol.SafeVelocity, robot: str, max_speed_mps: float, last_tick: int
+    answer: wire.SafeVelocity,
+    robot: str,
+    max_speed_mps: float,
+    last_tick: int,
+    now_s: float | None = None,
 ) -> str | None:
     """Why a coordinator's answer must be dropped, or None: another robot's, an unknown
-    filter status, faster than the speed bound, or for a tick far ahead.
+    filter status, faster than the speed bound, for a tick far ahead, or stamped in the
+    future.
 
     Args:
         answer: The decoded safe velocity.
@@ -111,6 +116,7 @@ def safe_velocity_problem(
         max_speed_mps: The bound alpha on each velocity component; the centralized
             filter never answers beyond it (up to :data:`SPEED_TOLERANCE`).
         last_tick: The agent's last step (tick).
+        now_s: The receiver's wall clock (default ``time.time()``).
     """
     if answer.robot != robot:
         return f"safe velocity names robot {answer.robot!r} but came on the key of {robot!r}"
@@ -124,7 +130,7 @@ def safe_velocity_problem(
         )
     if answer.tick > last_tick + MAX_SAFE_VELOCITY_TICKS_AHEAD:
         return f"safe velocity for tick {answer.tick}, but the last step was tick {last_tick}"
-    return None
+    return _stamp_problem("safe velocity", answer.stamp_s, time.time() if now_s is None else now_s)
 
 
 class DropLog:

@@ -19,13 +19,15 @@ for the box alone.
 
 from __future__ import annotations
 
+from typing import Protocol
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfswarm._validation import finite_array, non_negative, positive, positive_or_inf
 from cbfswarm.errors import InvalidStateError
 
-__all__ = ["PController", "PDController"]
+__all__ = ["Commander", "PController", "PDController"]
 
 FloatArray = NDArray[np.float64]
 
@@ -58,6 +60,20 @@ def _saturate(velocities: FloatArray, max_speed_mps: float) -> FloatArray:
     return velocities
 
 
+class Commander(Protocol):
+    """What the pipeline asks of a commander: P and PD answer the same call."""
+
+    def command_batch(
+        self, positions_in_world: ArrayLike, goals_in_world: ArrayLike, dt_s: float
+    ) -> FloatArray:
+        """(N, 2) desired velocities (m/s) for N robots; ``dt_s`` since the last call."""
+        ...
+
+    def reset(self) -> None:
+        """Forget history (after a goal change)."""
+        ...
+
+
 class PController:
     """Proportional velocity commander ``u = gain * (goal - x)``, norm-saturated.
 
@@ -74,12 +90,22 @@ class PController:
     def __repr__(self) -> str:
         return f"PController(gain_per_s={self.gain_per_s}, max_speed_mps={self.max_speed_mps})"
 
-    def command_batch(self, positions_in_world: ArrayLike, goals_in_world: ArrayLike) -> FloatArray:
+    def reset(self) -> None:
+        """Nothing to forget (stateless); for the :class:`Commander` interface."""
+
+    def command_batch(
+        self,
+        positions_in_world: ArrayLike,
+        goals_in_world: ArrayLike,
+        dt_s: float | None = None,
+    ) -> FloatArray:
         """Desired velocities for N robots.
 
         Args:
             positions_in_world: (N, 2) current positions, m.
             goals_in_world: (N, 2) goal positions, m.
+            dt_s: Ignored (a P commander has no memory); accepted so that P and PD
+                answer the same call.
 
         Returns:
             (N, 2) world-frame velocities, m/s, each with norm <= ``max_speed_mps``.
@@ -90,7 +116,9 @@ class PController:
         positions, goals = _positions_and_goals(positions_in_world, goals_in_world)
         return _saturate(self.gain_per_s * (goals - positions), self.max_speed_mps)
 
-    def command(self, position_in_world: ArrayLike, goal_in_world: ArrayLike) -> FloatArray:
+    def command(
+        self, position_in_world: ArrayLike, goal_in_world: ArrayLike, dt_s: float | None = None
+    ) -> FloatArray:
         """Desired velocity (2,) in m/s for one robot at ``position_in_world`` (2,), m."""
         position, goal = _position_and_goal(position_in_world, goal_in_world)
         return self.command_batch(position, goal)[0]

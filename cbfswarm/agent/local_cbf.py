@@ -496,9 +496,9 @@ def _solve_proxsuite(
     desired: FloatArray, A: FloatArray, b: FloatArray, box: float
 ) -> tuple[bool, FloatArray, NDArray[np.bool_]]:
     """Reference path: the same QP through proxsuite (dense, box constraints)."""
-    from cbfswarm.qp import polish, solve_dense_qp
+    from cbfswarm.qp import polish, proxsuite_solver
 
-    solution = solve_dense_qp(desired[None, :].reshape(-1), A, b, box)
+    solution = proxsuite_solver.solve(desired[None, :].reshape(-1), A, b, box)
     if solution.status == "infeasible":
         return False, np.zeros(2), np.zeros(len(b), dtype=bool)
     if solution.status != "solved":

@@ -28,13 +28,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfswarm._validation import finite_array, positive
+from cbfswarm.config import MapperConfig
 from cbfswarm.errors import InvalidParameterError, InvalidStateError
 
 __all__ = [
+    "DutyCycles",
     "MapperConfig",
     "UnicycleCommand",
     "WheelCalibration",
-    "WheelCommand",
     "algorithm1",
     "algorithm1_batch",
     "near_identity",
@@ -52,32 +53,6 @@ FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
-class MapperConfig:
-    """Parameters of the seed's Algorithm 1.
-
-    Attributes:
-        theta_max_rad: Half-angle (rad) of the cone around the body x-axis inside which
-            the robot drives forward while turning; heading errors ``|e| >= theta_max``
-            give pure rotation. Must be in ``(0, pi]``. Values above ``pi/2`` let the
-            robot back up along an arc when the target is behind it (``v = ṽx * G`` with
-            ``ṽx < 0``); the default ``pi/2`` keeps ``v >= 0``.
-        gain_v: ``P_v``, dimensionless gain on the body-frame forward speed.
-        gain_theta: ``P_theta`` in 1/s: ``omega = P_theta * e``.
-    """
-
-    theta_max_rad: float = math.pi / 2.0
-    gain_v: float = 1.0
-    gain_theta: float = 4.0
-
-    def __post_init__(self) -> None:
-        theta_max = positive("theta_max_rad", self.theta_max_rad)
-        if theta_max > math.pi:
-            raise InvalidParameterError("theta_max_rad", self.theta_max_rad, "must be <= pi")
-        positive("gain_v", self.gain_v)
-        positive("gain_theta", self.gain_theta)
-
-
-@dataclass(frozen=True)
 class UnicycleCommand:
     """Unicycle command: forward speed (m/s) along the body x-axis and yaw rate (rad/s, CCW +)."""
 
@@ -86,7 +61,7 @@ class UnicycleCommand:
 
 
 @dataclass(frozen=True)
-class WheelCommand:
+class DutyCycles:
     """Normalised wheel duty cycles, each in ``[-limit, limit]`` (Duckietown ``WheelsCmd``)."""
 
     left: float
@@ -321,12 +296,12 @@ def unicycle_to_wheels(
     v_mps: float,
     omega_radps: float,
     calibration: WheelCalibration = _DEFAULT_CALIBRATION,
-) -> WheelCommand:
+) -> DutyCycles:
     """Duckietown inverse kinematics for one robot; see :func:`unicycle_to_wheels_batch`."""
     left, right = unicycle_to_wheels_batch(
         _scalar_array("v_mps", v_mps), _scalar_array("omega_radps", omega_radps), calibration
     )
-    return WheelCommand(float(left[0]), float(right[0]))
+    return DutyCycles(float(left[0]), float(right[0]))
 
 
 def wheels_to_unicycle_batch(

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfswarm.protocol import Pose
+from cbfswarm.wire import Pose
 
 __all__ = ["NeighborPose", "NeighborTable", "NeighborView"]
 

@@ -3,6 +3,8 @@
 This is the per-robot twin of the in-process simulator's batched step
 (:func:`cbfswarm.sim.runner.simulate` with ``filter="local"``): the same functions on a
 batch of one, so that a lockstep multi-process run reproduces the in-process trajectory.
+The factories below build the parts from a :class:`~cbfswarm.config.SwarmConfig`; the
+simulator builds its batched parts with the same ones.
 """
 
 from __future__ import annotations
@@ -12,21 +14,64 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfswarm.agent.controller import PController, PDController
+from cbfswarm.agent.controller import Commander, PController, PDController
 from cbfswarm.agent.deadlock import DeadlockResolver
 from cbfswarm.agent.local_cbf import LocalFilter
-from cbfswarm.agent.mapper import (
-    WheelCalibration,
-    algorithm1_batch,
-    near_identity_batch,
-    unicycle_to_wheels,
-)
+from cbfswarm.agent.mapper import algorithm1_batch, near_identity_batch
 from cbfswarm.cbf import FilterStatus
-from cbfswarm.sim.runner import SimConfig
+from cbfswarm.config import SwarmConfig
 
-__all__ = ["RobotController", "StepCommand"]
+__all__ = [
+    "RobotController",
+    "StepCommand",
+    "make_commander",
+    "make_deadlock_resolver",
+    "make_local_filter",
+    "map_to_unicycle",
+]
 
 FloatArray = NDArray[np.float64]
+
+
+def make_commander(config: SwarmConfig) -> Commander:
+    """The velocity commander the configuration asks for (P or PD)."""
+    if config.controller == "p":
+        return PController(config.gain_p_per_s, config.max_speed_mps)
+    return PDController(config.gain_p_per_s, config.gain_d, config.max_speed_mps)
+
+
+def make_local_filter(config: SwarmConfig, compiled: bool | None = None) -> LocalFilter:
+    """The decentralized filter of the configuration (``compiled``: numba kernels)."""
+    return LocalFilter(
+        config.safety_distance_m,
+        config.gamma_per_s,
+        config.max_speed_mps,
+        config.effective_sensing_radius_m(),
+        config.class_k,
+        compiled=compiled,
+    )
+
+
+def make_deadlock_resolver(
+    config: SwarmConfig, robot_ids: tuple[str, ...] | list[str]
+) -> DeadlockResolver | None:
+    """The deadlock rule for ``robot_ids`` (None with ``deadlock="none"``)."""
+    if config.deadlock != "right_hand":
+        return None
+    return DeadlockResolver(len(robot_ids), config.dt_s, robot_ids=list(robot_ids))
+
+
+def map_to_unicycle(
+    config: SwarmConfig, safe: FloatArray, headings_rad: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """(v, omega) of N robots for (N, 2) planar velocities: the configured mapper, then
+    the turn-rate limit."""
+    if config.mapper == "algorithm1":
+        v, omega = algorithm1_batch(safe, headings_rad, config.mapper_config())
+    else:
+        v, omega = near_identity_batch(safe, headings_rad, config.projection_distance_m)
+    limit = config.omega_max_radps
+    return v, np.clip(omega, -limit, limit)
 
 
 @dataclass(frozen=True)
@@ -37,7 +82,6 @@ class StepCommand:
         desired: (2,) desired velocity after the deadlock rule (m/s, world frame).
         safe: (2,) filtered velocity (m/s, world frame).
         v_mps, omega_radps: Unicycle command (zero v and omega for single integrators).
-        left, right: Wheel duty cycles in [-1, 1] (Duckietown kinematics).
         status: The filter's outcome.
         solve_time_s: The filter's solve time (s).
         active_rows: Binding rows of this robot at the solution.
@@ -48,8 +92,6 @@ class StepCommand:
     safe: FloatArray
     v_mps: float
     omega_radps: float
-    left: float
-    right: float
     status: FilterStatus
     solve_time_s: float
     active_rows: int
@@ -65,33 +107,12 @@ class RobotController:
     """
 
     def __init__(
-        self,
-        config: SimConfig,
-        robot: str = "r0",
-        calibration: WheelCalibration | None = None,
-        compiled: bool | None = None,
+        self, config: SwarmConfig, robot: str = "r0", compiled: bool | None = None
     ) -> None:
         self.config = config
-        self.calibration = calibration or WheelCalibration()
-        self.commander: PController | PDController
-        if config.controller == "p":
-            self.commander = PController(config.gain_p_per_s, config.max_speed_mps)
-        else:
-            self.commander = PDController(config.gain_p_per_s, config.gain_d, config.max_speed_mps)
-        self.resolver = (
-            DeadlockResolver(1, config.dt_s, robot_ids=[robot])
-            if config.deadlock == "right_hand"
-            else None
-        )
-        self.filter = LocalFilter(
-            config.safety_distance_m,
-            config.gamma_per_s,
-            config.max_speed_mps,
-            config.effective_sensing_radius_m(),
-            config.class_k,
-            compiled=compiled,
-        )
-        self._mapper = config.mapper_config()
+        self.commander = make_commander(config)
+        self.resolver = make_deadlock_resolver(config, [robot])
+        self.filter = make_local_filter(config, compiled)
 
     @property
     def deadlock_events(self) -> int:
@@ -102,8 +123,7 @@ class RobotController:
         """Forget progress history (the deadlock rule restarts for the new goal)."""
         if self.resolver is not None:
             self.resolver.reset()
-        if isinstance(self.commander, PDController):
-            self.commander.reset()
+        self.commander.reset()
 
     def desired(
         self, position_in_world: FloatArray, goal_in_world: FloatArray
@@ -112,10 +132,7 @@ class RobotController:
         the rule rotated it."""
         position = position_in_world.reshape(1, 2)
         goal = goal_in_world.reshape(1, 2)
-        if isinstance(self.commander, PDController):
-            desired = self.commander.command_batch(position, goal, self.config.dt_s)
-        else:
-            desired = self.commander.command_batch(position, goal)
+        desired = self.commander.command_batch(position, goal, self.config.dt_s)
         if self.resolver is None:
             return desired[0], False
         adjusted, rotated = self.resolver.adjust(position, goal, desired)
@@ -131,29 +148,18 @@ class RobotController:
         solve_time_s: float,
         perturbed: bool,
     ) -> StepCommand:
-        """Close the step: record binding rows, map the safe velocity to wheels."""
+        """Close the step: record binding rows, map the safe velocity to (v, omega)."""
         if self.resolver is not None:
             self.resolver.observe(np.array([active_rows]))
         v = omega = 0.0
         if self.config.dynamics == "unicycle":
-            headings = np.array([heading_rad])
-            if self.config.mapper == "algorithm1":
-                v_a, omega_a = algorithm1_batch(safe[None, :], headings, self._mapper)
-            else:
-                v_a, omega_a = near_identity_batch(
-                    safe[None, :], headings, self.config.projection_distance_m
-                )
-            v = float(v_a[0])
-            limit = self.config.omega_max_radps
-            omega = float(np.clip(omega_a[0], -limit, limit))
-        wheels = unicycle_to_wheels(v, omega, self.calibration)
+            v_a, omega_a = map_to_unicycle(self.config, safe[None, :], np.array([heading_rad]))
+            v, omega = float(v_a[0]), float(omega_a[0])
         return StepCommand(
             desired,
             safe,
             v,
             omega,
-            wheels.left,
-            wheels.right,
             status,
             solve_time_s,
             active_rows,

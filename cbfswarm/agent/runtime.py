@@ -28,17 +28,18 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from cbfswarm import protocol
+from cbfswarm import wire
 from cbfswarm.agent import bad_input
-from cbfswarm.agent.drivers import SimWheelDriver, WheelDriver
+from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
+from cbfswarm.agent.drivers.sim import SimWheelDriver
 from cbfswarm.agent.neighbors import NeighborTable, NeighborView
 from cbfswarm.agent.pipeline import RobotController, StepCommand
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
 from cbfswarm.cbf import FilterStatus
-from cbfswarm.cells import CELL_SWITCH_MARGIN_M, cell_distance_m, cell_of, default_cell_size_m
+from cbfswarm.config import SwarmConfig
 from cbfswarm.errors import DecodeError, InvalidParameterError
-from cbfswarm.faults import FaultConfig, FaultInjector
-from cbfswarm.sim.runner import SimConfig
+from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, cell_distance_m, cell_of, default_cell_size_m
+from cbfswarm.wire.faults import FaultConfig
 
 __all__ = ["Agent", "AgentOptions", "AgentReport"]
 
@@ -57,7 +58,8 @@ class AgentOptions:
     Attributes:
         robot: This robot's id.
         swarm: Swarm namespace.
-        clock: ``lockstep`` (answer the simulator's ticks) or ``realtime`` (own timer).
+        clock: ``realtime`` (step on new poses or an own timer) or ``lockstep`` (answer
+            the simulator's ticks).
         rate_hz: Realtime control rate (Hz); default 1 / dt.
         arena_half_size_m: Goals farther than this from the origin on either axis are
             rejected (m).
@@ -68,7 +70,7 @@ class AgentOptions:
             pose at once: one message per tick instead of N, so N agents cost the
             publisher N deliveries per tick instead of N^2), or ``cells`` (realtime):
             the simulator's frame of the grid cell it is in, so what it receives does
-            not grow with the swarm (:mod:`cbfswarm.cells`).
+            not grow with the swarm (:mod:`cbfswarm.wire.cells`).
         stale_after_s, static_after_s, motion_horizon_s: The stale-data rule's
             thresholds (s), see :mod:`cbfswarm.agent.staleness`.
         liveliness_grace_s: A robot seen without a liveliness token for longer than this
@@ -77,7 +79,7 @@ class AgentOptions:
             agent brakes and reports ``stale_pose`` (s).
         faults: Faults injected into the wheel commands this agent publishes (testing).
         cell_size_m: Grid cell size for ``pose_source="cells"`` (m); default the
-            sensing radius + :data:`cbfswarm.cells.CELL_SWITCH_MARGIN_M`.
+            sensing radius + :data:`cbfswarm.wire.cells.CELL_SWITCH_MARGIN_M`.
         trigger: Realtime: ``timer`` (step every period) or ``pose`` (step as soon as
             a new pose of this robot or frame arrives: no timer phase in the latency;
             the period then only paces the own-pose watchdog). Default: ``pose``
@@ -93,7 +95,7 @@ class AgentOptions:
 
     robot: str
     swarm: str
-    clock: Clock = "lockstep"
+    clock: Clock = "realtime"
     rate_hz: float | None = None
     arena_half_size_m: float = 100.0
     central_timeout_s: float = 2.0
@@ -161,18 +163,17 @@ class Agent:
     def __init__(
         self,
         options: AgentOptions,
-        config: SimConfig,
+        config: SwarmConfig,
         session: zenoh.Session,
         driver: WheelDriver | None = None,
     ) -> None:
         self.options = options
         self.config = config
         self.session = session
-        self.robot = protocol.validate_id("robot", options.robot)
-        self.swarm = protocol.validate_id("swarm", options.swarm)
-        self._fault_injector = FaultInjector(options.faults) if options.faults is not None else None
+        self.robot = wire.validate_id("robot", options.robot)
+        self.swarm = wire.validate_id("swarm", options.swarm)
         self.driver = driver or SimWheelDriver(
-            session, self.swarm, self.robot, faults=self._fault_injector
+            session, self.swarm, self.robot, faults=options.faults
         )
         self.staleness = StalenessPolicy(
             config.safety_distance_m,
@@ -199,17 +200,10 @@ class Agent:
             )
         self._cell_subscribers: dict[tuple[int, int], Any] = {}
         self._own_pose_subscriber: Any = None
-        self._cell_frames: dict[tuple[int, int], protocol.SimTick] = {}
+        self._cell_frames: dict[tuple[int, int], wire.SimTick] = {}
         self._stale_pose_logged_s = -math.inf
         self._next_status_s = -math.inf
-        # The robot's own wheel calibration when its driver has one (status duty cycles
-        # then match what the wheels get).
-        self.controller = RobotController(
-            config,
-            self.robot,
-            getattr(self.driver, "calibration", None),
-            compiled=options.compiled_kernels,
-        )
+        self.controller = RobotController(config, self.robot, compiled=options.compiled_kernels)
         self.neighbors = NeighborTable()
         self.report = AgentReport()
         self._lock = threading.Lock()
@@ -219,8 +213,8 @@ class Agent:
         self._last: StepCommand | None = None
         self._tick = 0
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._ticks: asyncio.Queue[protocol.SimTick] | None = None
-        self._safe: dict[int, protocol.SafeVelocity] = {}
+        self._ticks: asyncio.Queue[wire.SimTick] | None = None
+        self._safe: dict[int, wire.SafeVelocity] = {}
         self._safe_arrived: asyncio.Event | None = None
         self._desired_publisher: Any = None
         self._declared: list[Any] = []
@@ -244,17 +238,17 @@ class Agent:
         except DecodeError as error:
             with self._lock:
                 self.report.decode_errors += 1
-                self.report.last_error = str(error)[: protocol.MAX_TEXT_LEN]
+                self.report.last_error = str(error)[: wire.MAX_TEXT_LEN]
             self.report.drops.drop(self.robot, error.kind, f"{error.reason} (on {sample.key_expr})")
             return None
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         try:
-            key_robot: str | None = protocol.parse_robot_key(str(sample.key_expr)).robot
+            key_robot: str | None = wire.parse_robot_key(str(sample.key_expr)).robot
         except DecodeError:
             key_robot = None
         pose = self._decode(
-            protocol.Pose,
+            wire.Pose,
             sample,
             lambda p: (
                 bad_input.pose_problem(p, key_robot, time.time()) or self._stranger((p.robot,))
@@ -288,7 +282,7 @@ class Agent:
             )
         else:
             accepted, reason = True, ""
-        reason = reason[: protocol.MAX_TEXT_LEN]
+        reason = reason[: wire.MAX_TEXT_LEN]
         with self._lock:
             if accepted:
                 assert goal is not None
@@ -298,7 +292,7 @@ class Agent:
             else:
                 self.report.goals_rejected += 1
                 self.report.last_error = reason
-        ack = protocol.GoalAck(
+        ack = wire.GoalAck(
             robot=self.robot,
             accepted=accepted,
             reason=reason,
@@ -306,11 +300,11 @@ class Agent:
             issuer=reply.issuer,
             goal_stamp_s=reply.goal_stamp_s,
         )
-        self.session.put(protocol.goal_ack_key(self.swarm, self.robot), ack.encode())
+        self.session.put(wire.goal_ack_key(self.swarm, self.robot), ack.encode())
 
     def _on_safe(self, sample: zenoh.Sample) -> None:
         answer = self._decode(
-            protocol.SafeVelocity,
+            wire.SafeVelocity,
             sample,
             lambda a: bad_input.safe_velocity_problem(
                 a, self.robot, self.config.max_speed_mps, self._tick
@@ -320,7 +314,7 @@ class Agent:
             return
         self._loop.call_soon_threadsafe(self._store_safe, answer)
 
-    def _store_safe(self, answer: protocol.SafeVelocity) -> None:
+    def _store_safe(self, answer: wire.SafeVelocity) -> None:
         self._safe[answer.tick] = answer
         for old in [k for k in self._safe if k < answer.tick - 2]:
             del self._safe[old]
@@ -328,7 +322,7 @@ class Agent:
             self._safe_arrived.set()
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        tick = self._decode(protocol.SimTick, sample, self._tick_problem)
+        tick = self._decode(wire.SimTick, sample, self._tick_problem)
         if tick is None or self._loop is None or self._ticks is None:
             return
         self._loop.call_soon_threadsafe(self._ticks.put_nowait, tick)
@@ -342,14 +336,14 @@ class Agent:
         unknown = sorted(set(robots) - known)
         return f"unknown robot id(s) {unknown[:5]}" if unknown else None
 
-    def _tick_problem(self, tick: protocol.SimTick) -> str | None:
+    def _tick_problem(self, tick: wire.SimTick) -> str | None:
         return bad_input.tick_problem(tick, time.time()) or self._stranger(
             p.robot for p in tick.poses
         )
 
-    def _take_frame(self, sample: zenoh.Sample) -> protocol.SimTick | None:
+    def _take_frame(self, sample: zenoh.Sample) -> wire.SimTick | None:
         """Decode and check a frame (whole-swarm or one cell's) and store its poses."""
-        frame = self._decode(protocol.SimTick, sample, self._tick_problem)
+        frame = self._decode(wire.SimTick, sample, self._tick_problem)
         if frame is None:
             return None
         now = time.monotonic()
@@ -400,14 +394,14 @@ class Agent:
     def _cell_members(self, position_in_world: FloatArray) -> frozenset[str] | None:
         """Robots in the frame of the cell this robot is in, subscribing to it when the
         robot has just moved in. Until that frame arrives: the newest frame of a cell it
-        came from, if it is still within :data:`~cbfswarm.cells.CELL_SWITCH_MARGIN_M` of
+        came from, if it is still within :data:`~cbfswarm.wire.cells.CELL_SWITCH_MARGIN_M` of
         that cell (the frame then still covers the sensing radius, see
-        :mod:`cbfswarm.cells`). ``None`` when no frame covers it: the robot must not move.
+        :mod:`cbfswarm.wire.cells`). ``None`` when no frame covers it: the robot must not move.
         """
         cell = cell_of(position_in_world, self._cell_size_m)
         new_subscriber = None
         if cell not in self._cell_subscribers:
-            key = protocol.sim_cell_key(self.swarm, self._cell_size_m, *cell)
+            key = wire.sim_cell_key(self.swarm, self._cell_size_m, *cell)
             new_subscriber = self.session.declare_subscriber(
                 key, self._counted(functools.partial(self._on_cell, cell))
             )
@@ -443,7 +437,7 @@ class Agent:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
-            robot = protocol.parse_robot_key(str(sample.key_expr)).robot
+            robot = wire.parse_robot_key(str(sample.key_expr)).robot
         except DecodeError:
             with self._lock:
                 self.report.decode_errors += 1
@@ -472,59 +466,59 @@ class Agent:
         self.controller.filter.filter(np.zeros(2), np.zeros(2), np.array([[1.0, 0.0]]))
         swarm = self.swarm
         self._declared = [
-            self.session.declare_subscriber(protocol.goal_key(swarm, self.robot), self._on_goal),
+            self.session.declare_subscriber(wire.goal_key(swarm, self.robot), self._on_goal),
         ]
         if self.options.pose_source == "poses":
             self._declared.append(
                 self.session.declare_subscriber(
-                    protocol.pose_key(swarm, "*"), self._counted(self._on_pose)
+                    wire.pose_key(swarm, "*"), self._counted(self._on_pose)
                 )
             )
         elif self.options.pose_source == "cells":
             # Its own pose locates it (and its cell) at first; from then on the cell's
             # frame carries it too, and this subscription is dropped (_cell_members).
             self._own_pose_subscriber = self.session.declare_subscriber(
-                protocol.pose_key(swarm, self.robot), self._counted(self._on_pose)
+                wire.pose_key(swarm, self.robot), self._counted(self._on_pose)
             )
         if self.options.clock == "lockstep":
             self._declared.append(
                 self.session.declare_subscriber(
-                    protocol.sim_tick_key(swarm), self._counted(self._on_tick)
+                    wire.sim_tick_key(swarm), self._counted(self._on_tick)
                 )
             )
         elif self.options.pose_source == "frames":
             self._declared.append(
                 self.session.declare_subscriber(
-                    protocol.sim_tick_key(swarm), self._counted(self._on_frame)
+                    wire.sim_tick_key(swarm), self._counted(self._on_frame)
                 )
             )
         # Who is alive: a withdrawn token (crash, lease expiry) makes that robot a
         # static obstacle this agent avoids alone. history=True: tokens already there.
         self._declared.append(
             self.session.liveliness().declare_subscriber(
-                protocol.alive_key(swarm, "*"), self._on_alive, history=True
+                wire.alive_key(swarm, "*"), self._on_alive, history=True
             )
         )
         self._safe_arrived = asyncio.Event()
         if self.config.filter == "central":
             self._declared.append(
                 self.session.declare_subscriber(
-                    protocol.safe_velocity_key(swarm, self.robot), self._on_safe
+                    wire.safe_velocity_key(swarm, self.robot), self._on_safe
                 )
             )
             self._desired_publisher = self.session.declare_publisher(
-                protocol.desired_key(swarm, self.robot),
+                wire.desired_key(swarm, self.robot),
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
             self._declared.append(self._desired_publisher)
         # Lockstep: a dropped status or command stalls a tick; block instead of dropping.
         self._status_publisher = self.session.declare_publisher(
-            protocol.status_key(swarm, self.robot),
+            wire.status_key(swarm, self.robot),
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
         # The token last: whoever sees it may rely on every subscription above.
         self._declared.append(
-            self.session.liveliness().declare_token(protocol.alive_key(swarm, self.robot))
+            self.session.liveliness().declare_token(wire.alive_key(swarm, self.robot))
         )
         try:
             if self.options.clock == "lockstep":
@@ -555,9 +549,9 @@ class Agent:
         finally:
             stopping.cancel()
 
-    async def _step_from_tick(self, tick: protocol.SimTick) -> None:
+    async def _step_from_tick(self, tick: wire.SimTick) -> None:
         now = time.monotonic()
-        own: protocol.Pose | None = None
+        own: wire.Pose | None = None
         others = []
         ids = []
         for pose in tick.poses:
@@ -651,7 +645,7 @@ class Agent:
                 view.ages_s[keep],
             )
         trust = self._trust_in(view.robots, view.ages_s, own_age, now)
-        pose = protocol.Pose(
+        pose = wire.Pose(
             robot=self.robot,
             stamp_s=own.stamp_s,
             frame="world",
@@ -699,7 +693,7 @@ class Agent:
 
     async def _step(
         self,
-        own: protocol.Pose,
+        own: wire.Pose,
         neighbor_positions: FloatArray,
         tick: int | None,
         trust: NeighborTrust | None = None,
@@ -732,17 +726,12 @@ class Agent:
             self.report.infeasible += 1
         single = self.config.dynamics == "single"
         self.driver.send(
-            protocol.WheelCommand(
-                robot=self.robot,
-                stamp_s=time.time(),
-                left=command.left,
-                right=command.right,
-                v_mps=command.v_mps,
-                omega_radps=command.omega_radps,
-                tick=tick,
-                vx_mps=float(command.safe[0]) if single else None,
-                vy_mps=float(command.safe[1]) if single else None,
-                pose_stamp_s=own.stamp_s,
+            DriveCommand(
+                command.v_mps,
+                command.omega_radps,
+                (float(command.safe[0]), float(command.safe[1])) if single else None,
+                tick,
+                own.stamp_s,
             )
         )
         self._tick = tick if tick is not None else self._tick + 1
@@ -763,7 +752,7 @@ class Agent:
                 desired, desired, heading_rad, FilterStatus.OPTIMAL, 0, 0.0, perturbed
             )
         step_tick = self._tick + 1 if tick is None else tick
-        request = protocol.DesiredVelocity(
+        request = wire.DesiredVelocity(
             robot=self.robot,
             stamp_s=time.time(),
             tick=step_tick,
@@ -788,7 +777,7 @@ class Agent:
             perturbed,
         )
 
-    async def _central_answer(self, tick: int) -> protocol.SafeVelocity | None:
+    async def _central_answer(self, tick: int) -> wire.SafeVelocity | None:
         """Lockstep: wait for the answer to ``tick``. Realtime: the newest answer, if it
         is at most two ticks old (the service runs on its own timer)."""
         assert self._safe_arrived is not None
@@ -807,7 +796,7 @@ class Agent:
 
     def _publish_status(
         self,
-        own: protocol.Pose | None,
+        own: wire.Pose | None,
         neighbor_positions: FloatArray | None = None,
         *,
         filter_status: str | None = None,
@@ -827,7 +816,7 @@ class Agent:
             min_distance = distance
             min_barrier = distance**2 - self.config.safety_distance_m**2
         own_entry = self.neighbors.get(self.robot)
-        status = protocol.AgentStatus(
+        status = wire.AgentStatus(
             robot=self.robot,
             stamp_s=time.time(),
             tick=self._tick,
@@ -835,13 +824,13 @@ class Agent:
             active_constraints=command.active_rows if command else 0,
             solve_time_s=command.solve_time_s if command else 0.0,
             neighbors_seen=max(0, len(self.neighbors.robots()) - (own_entry is not None)),
-            last_error=last_error[: protocol.MAX_TEXT_LEN] if last_error else None,
+            last_error=last_error[: wire.MAX_TEXT_LEN] if last_error else None,
             desired_vx_mps=float(command.desired[0]) if command else 0.0,
             desired_vy_mps=float(command.desired[1]) if command else 0.0,
             safe_vx_mps=float(command.safe[0]) if command else 0.0,
             safe_vy_mps=float(command.safe[1]) if command else 0.0,
-            wheel_left=command.left if command else 0.0,
-            wheel_right=command.right if command else 0.0,
+            wheel_left=self.driver.last_duty[0],
+            wheel_right=self.driver.last_duty[1],
             infeasible_count=report.infeasible,
             dropped_messages=self.neighbors.out_of_order,
             decode_errors=decode_errors,
@@ -878,5 +867,3 @@ class Agent:
             with contextlib.suppress(Exception):
                 self._status_publisher.undeclare()
             self.driver.close()
-            if self._fault_injector is not None:
-                self._fault_injector.close()

@@ -28,12 +28,14 @@ from __future__ import annotations
 import functools
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfswarm import _validation
 from cbfswarm.cbf import ClassK, FilterParams, FilterStatus
+from cbfswarm.config import SwarmConfig
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.qp import QPSolution, polish, solve_projection
 
@@ -146,6 +148,18 @@ class CentralFilter:
         self._warm_keys = np.zeros(0, dtype=np.int64)
         self._warm_count = -1
         self._warm_box = np.zeros(0, dtype=np.int8)  # components at +box / -box
+
+    @classmethod
+    def from_config(cls, config: SwarmConfig, **options: Any) -> CentralFilter:
+        """The centralized filter of a swarm configuration (``options``: ``prune``,
+        ``solver``, ``working_set``)."""
+        return cls(
+            config.safety_distance_m,
+            config.gamma_per_s,
+            config.max_speed_mps,
+            config.class_k,
+            **options,
+        )
 
     def filter(self, positions: ArrayLike, desired: ArrayLike) -> CentralFilterResult:
         """Closest safe velocities to ``desired`` for robots at ``positions``.

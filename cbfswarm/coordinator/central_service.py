@@ -23,10 +23,10 @@ from typing import Literal
 import numpy as np
 import zenoh
 
-from cbfswarm import protocol
+from cbfswarm import wire
+from cbfswarm.config import SwarmConfig
 from cbfswarm.coordinator.central_cbf import CentralFilter
 from cbfswarm.errors import DecodeError
-from cbfswarm.sim.runner import SimConfig
 
 __all__ = ["CentralService", "CentralServiceReport"]
 
@@ -61,31 +61,29 @@ class CentralService:
         session: zenoh.Session,
         swarm: str,
         robots: Sequence[str],
-        config: SimConfig,
+        config: SwarmConfig,
         clock: Literal["lockstep", "realtime"] = "lockstep",
         gather_s: float = 1.0,
     ) -> None:
         self.session = session
-        self.swarm = protocol.validate_id("swarm", swarm)
-        self.robots = tuple(protocol.validate_id("robot", r) for r in robots)
+        self.swarm = wire.validate_id("swarm", swarm)
+        self.robots = tuple(wire.validate_id("robot", r) for r in robots)
         self.index = {robot: i for i, robot in enumerate(self.robots)}
         self.config = config
         self.clock = clock
         self.gather_s = gather_s
-        self.filter = CentralFilter(
-            config.safety_distance_m, config.gamma_per_s, config.max_speed_mps, config.class_k
-        )
+        self.filter = CentralFilter.from_config(config)
         self.report = CentralServiceReport()
         self._cond = threading.Condition()
-        self._desired: dict[int, dict[str, protocol.DesiredVelocity]] = {}
-        self._latest_desired: dict[str, protocol.DesiredVelocity] = {}
-        self._poses: dict[str, protocol.Pose] = {}
-        self._ticks: list[protocol.SimTick] = []
+        self._desired: dict[int, dict[str, wire.DesiredVelocity]] = {}
+        self._latest_desired: dict[str, wire.DesiredVelocity] = {}
+        self._poses: dict[str, wire.Pose] = {}
+        self._ticks: list[wire.SimTick] = []
 
     # Zenoh threads: decode, store, notify; never raise.
     def _on_desired(self, sample: zenoh.Sample) -> None:
         try:
-            message = protocol.DesiredVelocity.decode(sample.payload.to_bytes())
+            message = wire.DesiredVelocity.decode(sample.payload.to_bytes())
         except DecodeError:
             with self._cond:
                 self.report.decode_errors += 1
@@ -99,7 +97,7 @@ class CentralService:
 
     def _on_tick(self, sample: zenoh.Sample) -> None:
         try:
-            tick = protocol.SimTick.decode(sample.payload.to_bytes())
+            tick = wire.SimTick.decode(sample.payload.to_bytes())
         except DecodeError:
             with self._cond:
                 self.report.decode_errors += 1
@@ -110,7 +108,7 @@ class CentralService:
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         try:
-            pose = protocol.Pose.decode(sample.payload.to_bytes())
+            pose = wire.Pose.decode(sample.payload.to_bytes())
         except DecodeError:
             with self._cond:
                 self.report.decode_errors += 1
@@ -121,20 +119,18 @@ class CentralService:
     def run(self, stop: threading.Event) -> CentralServiceReport:
         """Serve until ``stop`` is set."""
         swarm = self.swarm
-        declared = [
-            self.session.declare_subscriber(protocol.desired_key(swarm, "*"), self._on_desired)
-        ]
+        declared = [self.session.declare_subscriber(wire.desired_key(swarm, "*"), self._on_desired)]
         if self.clock == "lockstep":
             declared.append(
-                self.session.declare_subscriber(protocol.sim_tick_key(swarm), self._on_tick)
+                self.session.declare_subscriber(wire.sim_tick_key(swarm), self._on_tick)
             )
         else:
             declared.append(
-                self.session.declare_subscriber(protocol.pose_key(swarm, "*"), self._on_pose)
+                self.session.declare_subscriber(wire.pose_key(swarm, "*"), self._on_pose)
             )
         publishers = {
             robot: self.session.declare_publisher(
-                protocol.safe_velocity_key(swarm, robot),
+                wire.safe_velocity_key(swarm, robot),
                 congestion_control=zenoh.CongestionControl.BLOCK,
             )
             for robot in self.robots
@@ -194,8 +190,8 @@ class CentralService:
 
     def _solve_and_answer(
         self,
-        poses: dict[str, protocol.Pose],
-        desired: dict[str, protocol.DesiredVelocity],
+        poses: dict[str, wire.Pose],
+        desired: dict[str, wire.DesiredVelocity],
         publishers: dict[str, zenoh.Publisher],
         ticks: dict[str, int],
     ) -> None:
@@ -217,7 +213,7 @@ class CentralService:
         for i, robot in enumerate(robots):
             if robot not in ticks or robot not in desired:
                 continue
-            answer = protocol.SafeVelocity(
+            answer = wire.SafeVelocity(
                 robot=robot,
                 stamp_s=now,
                 tick=ticks[robot],

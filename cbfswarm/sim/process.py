@@ -5,9 +5,9 @@ and integrates the wheel commands the agents (one process per robot) send back. 
 clocks:
 
 ``lockstep``
-    Tick k: publish one :class:`~cbfswarm.protocol.SimTick` with all poses (and each
-    :class:`~cbfswarm.protocol.Pose` on its own key, for outside tools), wait until every
-    live agent has answered with a :class:`~cbfswarm.protocol.WheelCommand` of tick k (or
+    Tick k: publish one :class:`~cbfswarm.wire.SimTick` with all poses (and each
+    :class:`~cbfswarm.wire.Pose` on its own key, for outside tools), wait until every
+    live agent has answered with a :class:`~cbfswarm.wire.WheelCommand` of tick k (or
     ``tick_timeout_s`` passed: a missing command brakes the robot, zero velocity), then
     integrate one step exactly like :func:`cbfswarm.sim.runner.simulate`. With agents that
     compute the same commands, the trajectory is bitwise the in-process one.
@@ -17,7 +17,7 @@ clocks:
     command was computed from a stale pose, and late ticks.
 
 Startup handshake (both clocks): until every robot of the scenario has a liveliness token
-on its ``alive`` key and has published an :class:`~cbfswarm.protocol.AgentStatus` with a
+on its ``alive`` key and has published an :class:`~cbfswarm.wire.AgentStatus` with a
 goal, the initial poses are published every 0.1 s (``tick`` nil), so agents can see their
 own pose and report their goal. The handshake also proves that Zenoh delivers in both
 directions, so tick 0 is not lost.
@@ -25,12 +25,9 @@ directions, so tick 0 is not lost.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
-import signal
-import sys
 import threading
 import time
 from dataclasses import asdict, dataclass
@@ -41,11 +38,14 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from cbfswarm.cells import cells_covering, default_cell_size_m
 from cbfswarm.errors import DecodeError, InvalidParameterError
-from cbfswarm.faults import FaultConfig, FaultInjector, faults_from_args
-from cbfswarm.protocol import (
+from cbfswarm.sim.runner import SimConfig, all_reached
+from cbfswarm.sim.scenarios import Scenario
+from cbfswarm.sim.trajectory import Trajectory
+from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
+from cbfswarm.wire import (
     ALIVE_TOPIC,
+    DEFAULT_SWARM,
     AgentStatus,
     Pose,
     SimTick,
@@ -59,17 +59,13 @@ from cbfswarm.protocol import (
     validate_id,
     wheels_key,
 )
-from cbfswarm.sim.runner import SimConfig, all_reached
-from cbfswarm.sim.scenarios import Scenario
-from cbfswarm.sim.trajectory import Trajectory
-from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
+from cbfswarm.wire.cells import cells_covering
+from cbfswarm.wire.faults import FaultConfig, FaultInjector
 
 __all__ = [
     "SimulatorOptions",
     "SimulatorProcess",
     "SimulatorReport",
-    "add_arguments",
-    "run_from_args",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -95,8 +91,8 @@ class SimulatorOptions:
 
     Attributes:
         swarm: Swarm id (the ``<swarm>`` of every key).
-        clock: ``lockstep`` (wait for every agent at each tick) or ``realtime``
-            (wall-clock period ``dt_s``).
+        clock: ``realtime`` (wall-clock period ``dt_s``) or ``lockstep`` (wait for
+            every agent at each tick).
         tick_timeout_s: Lockstep: how long to wait for the commands of one tick (s).
         start_timeout_s: How long to wait for all agents before tick 0 (s).
         out_dir: Where ``trajectory.npz`` and ``sim_report.json`` go; ``None`` writes
@@ -108,11 +104,11 @@ class SimulatorOptions:
             ticks), for testing; ``None`` for none.
         cell_size_m: Also publish one frame per grid cell of this size at every tick
             (agents with ``--pose-source cells`` hear only their own cell's, see
-            :mod:`cbfswarm.cells`); ``None`` for none (m).
+            :mod:`cbfswarm.wire.cells`); ``None`` for none (m).
     """
 
-    swarm: str = "lab"
-    clock: Clock = "lockstep"
+    swarm: str = DEFAULT_SWARM
+    clock: Clock = "realtime"
     tick_timeout_s: float = 2.0
     start_timeout_s: float = 60.0
     out_dir: Path | None = None
@@ -810,106 +806,3 @@ class SimulatorProcess:
         (out / "sim_report.json").write_text(
             json.dumps(report.to_dict(), indent=2) + "\n", encoding="utf-8"
         )
-
-
-# --------------------------------------------------------------------------------------
-# CLI wiring
-# --------------------------------------------------------------------------------------
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the simulator-only flags (``--swarm``, ``--clock``, ``--tick-timeout``,
-    ``--start-timeout``); scenario, SimConfig, ``--connect`` and ``--out`` come from the
-    main CLI."""
-    group = parser.add_argument_group("simulator process")
-    group.add_argument("--swarm", default="swarm", help="swarm id (key namespace) [default: swarm]")
-    group.add_argument(
-        "--clock",
-        choices=("lockstep", "realtime"),
-        default="lockstep",
-        help="lockstep: wait for every agent's command at each tick (reproduces the "
-        "in-process run); realtime: wall-clock ticks of dt [default: lockstep]",
-    )
-    group.add_argument(
-        "--tick-timeout",
-        type=float,
-        default=2.0,
-        metavar="S",
-        help="lockstep: seconds to wait for the commands of one tick; a robot whose "
-        "command is late brakes for that tick [default: 2.0]",
-    )
-    group.add_argument(
-        "--cell-frames",
-        action="store_true",
-        help="also publish one frame per grid cell each tick, for agents with "
-        "--pose-source cells (see --cell-size)",
-    )
-    group.add_argument(
-        "--cell-size",
-        type=float,
-        default=None,
-        metavar="M",
-        help="grid cell size in m [default: the agents' sensing radius + 0.2, "
-        "computed from the same flags]",
-    )
-    group.add_argument(
-        "--wheel-timeout",
-        type=float,
-        default=1.0,
-        metavar="S",
-        help="realtime: a robot whose latest wheel command is older than this stops, "
-        "like a Duckiebot's own safety stop [default: 1.0]",
-    )
-    group.add_argument(
-        "--start-timeout",
-        type=float,
-        default=60.0,
-        metavar="S",
-        help="seconds to wait for every agent (liveliness token + status with a goal) "
-        "before tick 0 [default: 60]",
-    )
-
-
-def run_from_args(
-    args: argparse.Namespace, scenario: Scenario, config: SimConfig, session: zenoh.Session
-) -> int:
-    """Run the simulator from parsed flags; 0 on success, 1 if the agents never showed up.
-
-    SIGINT / SIGTERM (main thread only) stop the run cleanly, outputs included.
-    """
-    options = SimulatorOptions(
-        swarm=args.swarm,
-        clock=args.clock,
-        tick_timeout_s=args.tick_timeout,
-        start_timeout_s=args.start_timeout,
-        out_dir=args.out,
-        wheel_timeout_s=args.wheel_timeout,
-        faults=faults_from_args(args),
-        cell_size_m=(
-            (args.cell_size or default_cell_size_m(config.effective_sensing_radius_m()))
-            if args.cell_frames
-            else None
-        ),
-    )
-    simulator = SimulatorProcess(scenario, config, options, session)
-    stop = threading.Event()
-    previous: dict[signal.Signals, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            previous[signum] = signal.signal(signum, lambda *_: stop.set())
-    try:
-        report = simulator.run(stop)
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, signal.SIG_DFL if handler is None else handler)
-    if not report.started:
-        print(f"simulator: agents did not all show up ({report.end_reason})", file=sys.stderr)
-        return 1
-    reach = "n/a" if report.reach_time_s is None else f"{report.reach_time_s:.2f} s"
-    print(
-        f"simulator: {report.ticks} ticks ({report.end_reason}) at {report.tick_rate_hz:.1f} Hz,"
-        f" reached all: {report.reached_all} ({reach}), timeouts {report.timeouts},"
-        f" missed {report.missed_ticks}, decode errors {report.decode_errors}"
-        + (f"; outputs in {options.out_dir}" if options.out_dir is not None else "")
-    )
-    return 0

@@ -5,17 +5,20 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfswarm import _validation
-from cbfswarm.agent.controller import PController, PDController
-from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.local_cbf import LocalFilter
-from cbfswarm.agent.mapper import MapperConfig, algorithm1_batch, near_identity_batch
-from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m, safe_sensing_radius_m
+from cbfswarm.agent.pipeline import (
+    make_commander,
+    make_deadlock_resolver,
+    make_local_filter,
+    map_to_unicycle,
+)
+from cbfswarm.cbf import FilterParams, FilterStatus, safe_sensing_radius_m
+from cbfswarm.config import SwarmConfig, setting
+from cbfswarm.coordinator.central_cbf import CentralFilter
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
@@ -28,103 +31,24 @@ FloatArray = NDArray[np.float64]
 COLLISION_TOLERANCE_M = 1e-9
 """A pair counts as colliding when closer than Ds by more than this (rounding) (m)."""
 
-FilterName = Literal["none", "central", "local"]
-Dynamics = Literal["single", "unicycle"]
-MapperName = Literal["algorithm1", "near_identity"]
-
 
 @dataclass(frozen=True)
-class SimConfig:
-    """Settings of one simulated run. Units are in the names.
+class SimConfig(SwarmConfig):
+    """Settings of one in-process run: the swarm's control configuration
+    (:class:`~cbfswarm.config.SwarmConfig`) plus what only a simulated run has.
 
     Attributes:
-        filter: ``none`` (raw commands), ``central`` (one QP for all) or ``local``
-            (each robot its own half-shared QP).
-        dynamics: ``single`` (single integrator, x' = u) or ``unicycle`` (Duckiebot:
-            the filter's planar velocity goes through the motion mapper).
-        dt_s: Control and integration step (s).
         max_steps: The run stops after this many steps if goals are not all reached.
-        safety_distance_m: Ds (m).
-        gamma_per_s: CBF gain (1/s); with single integrators h stays >= 0 exactly when
-            gamma_per_s * dt_s <= 1. The seed's per-step gamma is gamma_per_s * dt_s.
-        max_speed_mps: Box bound on each velocity component (m/s); the commander's
-            output is saturated to this Euclidean speed.
-        class_k: ``linear`` or ``cubic``.
-        sensing_radius_m: Local filter only: neighbours beyond are ignored (m). ``None``
-            picks the no-bind radius, where sensing no longer changes the solution.
-        controller: ``p`` or ``pd``.
-        gain_p_per_s: Proportional gain of the commander (1/s).
-        gain_d: Derivative gain of the PD commander (dimensionless).
-        goal_tolerance_m: A robot within this distance of its goal has reached it (m).
-        mapper: ``algorithm1`` (seed) or ``near_identity`` (Robotarium), unicycle only.
-        theta_max_rad, gain_v, gain_theta_per_s: Algorithm 1's parameters.
-        projection_distance_m: Near-identity map's look-ahead distance (m).
-        omega_max_radps: Turn-rate limit applied after the mapper (rad/s).
         stop_when_reached: End the run as soon as every robot has reached its goal.
-        deadlock: ``right_hand`` (detect blocked robots and let them keep right, see
-            :mod:`cbfswarm.agent.deadlock`) or ``none`` (the plain formulation).
     """
 
-    filter: FilterName = "local"
-    dynamics: Dynamics = "single"
-    dt_s: float = 0.033
-    max_steps: int = 6000
-    safety_distance_m: float = 0.17
-    gamma_per_s: float = 1.0
-    max_speed_mps: float = 0.2
-    class_k: str = "linear"
-    sensing_radius_m: float | None = None
-    controller: Literal["p", "pd"] = "p"
-    gain_p_per_s: float = 1.0
-    gain_d: float = 0.0
-    goal_tolerance_m: float = 0.05
-    mapper: MapperName = "algorithm1"
-    theta_max_rad: float = math.pi / 2.0
-    gain_v: float = 1.0
-    gain_theta_per_s: float = 4.0
-    projection_distance_m: float = 0.05
-    omega_max_radps: float = 8.0
+    max_steps: int = setting(6000, "--max-steps", "stop after this many steps", metavar="STEPS")
     stop_when_reached: bool = True
-    deadlock: Literal["none", "right_hand"] = "right_hand"
 
     def __post_init__(self) -> None:
-        _choice("deadlock", self.deadlock, ("none", "right_hand"))
-        _choice("filter", self.filter, ("none", "central", "local"))
-        _choice("dynamics", self.dynamics, ("single", "unicycle"))
-        _choice("controller", self.controller, ("p", "pd"))
-        _choice("mapper", self.mapper, ("algorithm1", "near_identity"))
-        _validation.positive("dt_s", self.dt_s)
+        super().__post_init__()
         if not isinstance(self.max_steps, int) or self.max_steps < 1:
             raise InvalidParameterError("max_steps", self.max_steps, "must be an integer >= 1")
-        self.filter_params()  # validates Ds, gamma, speed, class_k
-        if self.sensing_radius_m is not None:
-            _validation.positive_or_inf("sensing_radius_m", self.sensing_radius_m)
-        _validation.positive("gain_p_per_s", self.gain_p_per_s)
-        _validation.non_negative("gain_d", self.gain_d)
-        _validation.positive("goal_tolerance_m", self.goal_tolerance_m)
-        _validation.positive("projection_distance_m", self.projection_distance_m)
-        _validation.positive("omega_max_radps", self.omega_max_radps)
-        self.mapper_config()
-
-    def filter_params(self) -> FilterParams:
-        """The filters' parameters."""
-        return FilterParams(
-            self.safety_distance_m, self.gamma_per_s, self.max_speed_mps, ClassK(self.class_k)
-        )
-
-    def mapper_config(self) -> MapperConfig:
-        """Algorithm 1's parameters."""
-        return MapperConfig(self.theta_max_rad, self.gain_v, self.gain_theta_per_s)
-
-    def effective_sensing_radius_m(self) -> float:
-        """The sensing radius the local filter uses (m)."""
-        if self.sensing_radius_m is not None:
-            return self.sensing_radius_m
-        return no_bind_radius_m(self.filter_params())
-
-    def with_options(self, **options: Any) -> SimConfig:
-        """A copy with some fields replaced (validated again)."""
-        return replace(self, **options)
 
 
 @dataclass(frozen=True)
@@ -229,18 +153,9 @@ def simulate(
     headings = scenario.start_headings.astype(np.float64).copy()
     goals = scenario.goals.astype(np.float64)
     dt = config.dt_s
-    controller: PController | PDController
-    if config.controller == "p":
-        controller = PController(config.gain_p_per_s, config.max_speed_mps)
-    else:
-        controller = PDController(config.gain_p_per_s, config.gain_d, config.max_speed_mps)
+    controller = make_commander(config)
     step_filter = make_step_filter(config)
-    resolver = (
-        DeadlockResolver(count, dt, robot_ids=scenario.robot_ids)
-        if config.deadlock == "right_hand"
-        else None
-    )
-    mapper_config = config.mapper_config()
+    resolver = make_deadlock_resolver(config, scenario.robot_ids)
 
     positions_log = [positions.copy()]
     headings_log = [headings.copy()]
@@ -255,10 +170,7 @@ def simulate(
     for step in range(config.max_steps):
         if reach_step is not None and config.stop_when_reached:
             break
-        if isinstance(controller, PDController):
-            desired = controller.command_batch(positions, goals, dt)
-        else:
-            desired = controller.command_batch(positions, goals)
+        desired = controller.command_batch(positions, goals, dt)
         if resolver is not None:
             desired, _ = resolver.adjust(positions, goals, desired)
         outcome = step_filter(positions, desired)
@@ -274,11 +186,7 @@ def simulate(
         if config.dynamics == "single":
             positions = integrate_single_integrator(positions, safe, dt)
         else:
-            if config.mapper == "algorithm1":
-                v, omega = algorithm1_batch(safe, headings, mapper_config)
-            else:
-                v, omega = near_identity_batch(safe, headings, config.projection_distance_m)
-            omega = np.clip(omega, -config.omega_max_radps, config.omega_max_radps)
+            v, omega = map_to_unicycle(config, safe, headings)
             positions, headings = integrate_unicycle(positions, headings, v, omega, dt)
         desired_log.append(desired)
         safe_log.append(safe)
@@ -342,19 +250,14 @@ class _StepOutcome:
     active_rows: NDArray[np.int64]
 
 
-def make_step_filter(config: SimConfig) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
+def make_step_filter(config: SwarmConfig) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
+    """One filter step over the whole swarm, as the configuration asks."""
     if config.filter == "none":
         return lambda positions, desired: _StepOutcome(
             desired, 0.0, 0, 0, 0, np.zeros(len(desired), np.int64)
         )
     if config.filter == "central":
-        # Imported here: an agent process (which only needs SimConfig) does not load the
-        # centralized QP solver.
-        from cbfswarm.coordinator.central_cbf import CentralFilter
-
-        central = CentralFilter(
-            config.safety_distance_m, config.gamma_per_s, config.max_speed_mps, config.class_k
-        )
+        central = CentralFilter.from_config(config)
 
         def central_step(positions: FloatArray, desired: FloatArray) -> _StepOutcome:
             result = central.filter(positions, desired)
@@ -368,13 +271,7 @@ def make_step_filter(config: SimConfig) -> Callable[[FloatArray, FloatArray], _S
             )
 
         return central_step
-    local = LocalFilter(
-        config.safety_distance_m,
-        config.gamma_per_s,
-        config.max_speed_mps,
-        config.effective_sensing_radius_m(),
-        config.class_k,
-    )
+    local = make_local_filter(config)
 
     def local_step(positions: FloatArray, desired: FloatArray) -> _StepOutcome:
         result = local.filter_batch(positions, desired)
@@ -452,11 +349,6 @@ def _metrics(
         deadlock_events=0,
         perturbed_fraction=0.0,
     )
-
-
-def _choice(name: str, value: object, allowed: tuple[str, ...]) -> None:
-    if value not in allowed:
-        raise InvalidParameterError(name, value, f"must be one of {allowed}")
 
 
 def metrics_from_trajectory(

@@ -27,15 +27,15 @@ import zenoh
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from cbfswarm import protocol
+from cbfswarm import wire
 from cbfswarm.agent import bad_input
 from cbfswarm.agent.runtime import Agent, AgentOptions
-from cbfswarm.coordinator.process import GoalIssuer, add_goto_arguments, run_goto
+from cbfswarm.cli import goto
+from cbfswarm.coordinator.goals import GoalIssuer
 from cbfswarm.errors import DecodeError, InvalidParameterError
 from cbfswarm.sim.runner import SimConfig
-from tests.agent.test_runtime import pose
-from tests.test_protocol import msgpack_values
-from tests.zenoh_helpers import Inbox, session_pair
+from tests.support.messages import msgpack_values, pose
+from tests.support.zenoh import Inbox, session_pair
 
 ROBOT = "r0"
 NEIGHBOR = "r1"
@@ -66,19 +66,19 @@ def test_pose_problem() -> None:
 
 def test_tick_problem() -> None:
     now = 1000.0
-    good = protocol.SimTick(3, 0.1, now, (pose("a", 0, 0, 3, now), pose("b", 1, 0, None, now)))
+    good = wire.SimTick(3, 0.1, now, (pose("a", 0, 0, 3, now), pose("b", 1, 0, None, now)))
     assert bad_input.tick_problem(good, now) is None
-    other_tick = protocol.SimTick(3, 0.1, now, (pose("a", 0, 0, 4, now),))
+    other_tick = wire.SimTick(3, 0.1, now, (pose("a", 0, 0, 4, now),))
     assert "for tick 4, the tick is 3" in (bad_input.tick_problem(other_tick, now) or "")
-    future_pose = protocol.SimTick(3, 0.1, now, (pose("a", 0, 0, 3, now + 100),))
+    future_pose = wire.SimTick(3, 0.1, now, (pose("a", 0, 0, 3, now + 100),))
     assert "ahead" in (bad_input.tick_problem(future_pose, now) or "")
-    future_tick = protocol.SimTick(3, 0.1, now + 100, ())
+    future_tick = wire.SimTick(3, 0.1, now + 100, ())
     assert "ahead" in (bad_input.tick_problem(future_tick, now) or "")
 
 
 def test_safe_velocity_problem() -> None:
-    def answer(robot: str = "r0", vx: float = 0.1, tick: int = 5) -> protocol.SafeVelocity:
-        return protocol.SafeVelocity(robot, 0.0, tick, vx, 0.0, "optimal")
+    def answer(robot: str = "r0", vx: float = 0.1, tick: int = 5) -> wire.SafeVelocity:
+        return wire.SafeVelocity(robot, 0.0, tick, vx, 0.0, "optimal")
 
     check = bad_input.safe_velocity_problem
     assert check(answer(), "r0", 0.2, 4) is None
@@ -154,17 +154,17 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str 
         time.sleep(0.005)
 
 
-def put_until_acked(session: zenoh.Session, swarm: str, goal: protocol.Goal, acks: Inbox) -> None:
+def put_until_acked(session: zenoh.Session, swarm: str, goal: wire.Goal, acks: Inbox) -> None:
     deadline = time.monotonic() + 10.0
     while True:
-        session.put(protocol.goal_key(swarm, goal.robot), goal.encode())
+        session.put(wire.goal_key(swarm, goal.robot), goal.encode())
         time.sleep(0.1)
         if any(a.goal_stamp_s == goal.stamp_s for a in acks.items):
             return
         assert time.monotonic() < deadline, f"goal never acknowledged in swarm {swarm}"
 
 
-def same_command(a: protocol.WheelCommand, b: protocol.WheelCommand) -> bool:
+def same_command(a: wire.WheelCommand, b: wire.WheelCommand) -> bool:
     return (a.left, a.right, a.v_mps, a.omega_radps, a.tick, a.vx_mps, a.vy_mps) == (
         b.left,
         b.right,
@@ -196,9 +196,9 @@ class Rig:
         stamp = time.time()
         x = 0.001 * k
         poses = (pose(ROBOT, x, 0.0, k, stamp), pose(NEIGHBOR, x + 0.4, 0.05, k, stamp))
-        payload = protocol.SimTick(k, 0.033 * k, stamp, poses).encode()
+        payload = wire.SimTick(k, 0.033 * k, stamp, poses).encode()
         for swarm in ("fz", "ref"):
-            self.tool.put(protocol.sim_tick_key(swarm), payload)
+            self.tool.put(wire.sim_tick_key(swarm), payload)
         fuzzed = self.wheels["fz"].wait_for(lambda c: c.tick == k)
         reference = self.wheels["ref"].wait_for(lambda c: c.tick == k)
         assert same_command(fuzzed, reference), (fuzzed, reference)
@@ -215,18 +215,14 @@ class Rig:
 def rig() -> Iterator[Rig]:
     config = SimConfig(filter="local", gamma_per_s=1.0)
     with session_pair() as (agent_session, tool, _):
-        wheels = {s: Inbox(protocol.WheelCommand.decode) for s in ("fz", "ref")}
-        acks = {s: Inbox(protocol.GoalAck.decode) for s in ("fz", "ref")}
+        wheels = {s: Inbox(wire.WheelCommand.decode) for s in ("fz", "ref")}
+        acks = {s: Inbox(wire.GoalAck.decode) for s in ("fz", "ref")}
         declared: list[Any] = []
         for swarm in ("fz", "ref"):
-            declared.append(
-                tool.declare_subscriber(protocol.wheels_key(swarm, ROBOT), wheels[swarm])
-            )
-            declared.append(
-                tool.declare_subscriber(protocol.goal_ack_key(swarm, ROBOT), acks[swarm])
-            )
+            declared.append(tool.declare_subscriber(wire.wheels_key(swarm, ROBOT), wheels[swarm]))
+            declared.append(tool.declare_subscriber(wire.goal_ack_key(swarm, ROBOT), acks[swarm]))
             # The neighbour is a live, cooperating agent for both (same half-shared rows).
-            declared.append(tool.liveliness().declare_token(protocol.alive_key(swarm, NEIGHBOR)))
+            declared.append(tool.liveliness().declare_token(wire.alive_key(swarm, NEIGHBOR)))
         agents = [
             Agent(
                 AgentOptions(ROBOT, swarm, clock="lockstep", arena_half_size_m=ARENA_M),
@@ -238,7 +234,7 @@ def rig() -> Iterator[Rig]:
         running = Running(agents)
         try:
             for i, swarm in enumerate(("fz", "ref")):
-                goal = protocol.Goal(ROBOT, *GOAL, None, 1.0 + i, "test")
+                goal = wire.Goal(ROBOT, *GOAL, None, 1.0 + i, "test")
                 put_until_acked(tool, swarm, goal, acks[swarm])
             setup = Rig(tool, agents[0], agents[1], wheels, acks, running, good_stamps=set())
             # The tick subscription is up once a tick is answered.
@@ -265,7 +261,7 @@ BAD_VALUES = st.sampled_from(
 )
 
 
-_DECODERS = {"goal": protocol.Goal.decode, "tick": protocol.SimTick.decode}
+_DECODERS = {"goal": wire.Goal.decode, "tick": wire.SimTick.decode}
 
 
 @dataclass(frozen=True)
@@ -284,24 +280,24 @@ class Bad:
 
     def key(self) -> str:
         if self.topic == "tick":
-            return protocol.sim_tick_key("fz")
+            return wire.sim_tick_key("fz")
         if self.topic == "goal":
-            return protocol.goal_key("fz", ROBOT)
-        return protocol.pose_key("fz", self.topic.split(":")[1])
+            return wire.goal_key("fz", ROBOT)
+        return wire.pose_key("fz", self.topic.split(":")[1])
 
     def decodes(self) -> bool:
         try:
-            _DECODERS.get(self.topic, protocol.Pose.decode)(self.payload)
+            _DECODERS.get(self.topic, wire.Pose.decode)(self.payload)
         except DecodeError:
             return False
         return True
 
-    def expect(self) -> tuple[int, int, protocol.GoalReply | None]:
+    def expect(self) -> tuple[int, int, wire.GoalReply | None]:
         """(decode errors, rejected goals, the reply a goal must get, if any)."""
         if self.topic != "goal":
             return 1, 0, None
         try:
-            reply = protocol.Goal.decode_for_reply(self.payload)
+            reply = wire.Goal.decode_for_reply(self.payload)
         except DecodeError:
             return 1, 0, None  # cannot be addressed: dropped silently
         if reply.goal is not None:  # valid, but another robot's or outside the arena
@@ -309,14 +305,14 @@ class Bad:
         return 1, 1, reply
 
 
-def _outside(goal: protocol.Goal) -> bool:
+def _outside(goal: wire.Goal) -> bool:
     return abs(goal.x_m) > ARENA_M or abs(goal.y_m) > ARENA_M
 
 
-def _mutate(message: protocol.Message, key: str, value: object) -> bytes:
-    wire = msgpack.unpackb(message.encode())
-    wire[key] = value
-    return bytes(msgpack.packb(wire))
+def _mutate(message: wire.Message, key: str, value: object) -> bytes:
+    raw = msgpack.unpackb(message.encode())
+    raw[key] = value
+    return bytes(msgpack.packb(raw))
 
 
 @st.composite
@@ -346,7 +342,7 @@ _goal_stamps = itertools.count()  # distinct stamps: each rejection is matched t
 
 @st.composite
 def wrong_goal(draw: st.DrawFn) -> Bad:
-    good = protocol.Goal(ROBOT, 0.5, 0.5, None, 100.0 + next(_goal_stamps), "fuzz")
+    good = wire.Goal(ROBOT, 0.5, 0.5, None, 100.0 + next(_goal_stamps), "fuzz")
     kind = draw(st.sampled_from(["field", "version", "robot", "outside", "extra"]))
     if kind == "field":
         key = draw(st.sampled_from(["x", "y", "h", "s", "r"]))
@@ -356,12 +352,12 @@ def wrong_goal(draw: st.DrawFn) -> Bad:
     elif kind == "robot":
         payload = _mutate(good, "r", draw(st.sampled_from([NEIGHBOR, "r2", "sim"])))
     elif kind == "outside":
-        limit = st.floats(ARENA_M * 1.01, protocol.MAX_ABS_POSITION_M)
+        limit = st.floats(ARENA_M * 1.01, wire.MAX_ABS_POSITION_M)
         payload = _mutate(good, draw(st.sampled_from(["x", "y"])), draw(limit))
     else:
-        wire = msgpack.unpackb(good.encode())
-        wire["extra"] = draw(msgpack_values)
-        payload = bytes(msgpack.packb(wire))
+        raw = msgpack.unpackb(good.encode())
+        raw["extra"] = draw(msgpack_values)
+        payload = bytes(msgpack.packb(raw))
     bad = Bad("goal", payload, known=kind in ("robot", "outside"))
     assume(bad.known or not bad.decodes())
     return bad
@@ -372,26 +368,26 @@ def wrong_tick(draw: st.DrawFn) -> Bad:
     now = time.time()
     k = draw(st.integers(0, 10**6))
     poses = (pose(ROBOT, 0.0, 0.0, k, now), pose(NEIGHBOR, 0.3, 0.0, k, now))
-    good = protocol.SimTick(k, 0.0, now, poses)
+    good = wire.SimTick(k, 0.0, now, poses)
     kind = draw(st.sampled_from(["field", "nested", "duplicate", "future", "other_tick"]))
-    wire = msgpack.unpackb(good.encode())
+    raw = msgpack.unpackb(good.encode())
     if kind == "field":
-        wire[draw(st.sampled_from(["k", "st", "s", "p", "v", "t"]))] = draw(BAD_VALUES)
+        raw[draw(st.sampled_from(["k", "st", "s", "p", "v", "t"]))] = draw(BAD_VALUES)
     elif kind == "nested":
         index = draw(st.integers(0, 1))
-        wire["p"][index][draw(st.sampled_from(["x", "y", "r", "s", "k"]))] = draw(BAD_VALUES)
+        raw["p"][index][draw(st.sampled_from(["x", "y", "r", "s", "k"]))] = draw(BAD_VALUES)
     elif kind == "duplicate":
-        wire["p"][1]["r"] = ROBOT
+        raw["p"][1]["r"] = ROBOT
     elif kind == "future":
         where = draw(st.sampled_from(["tick", "pose"]))
         future = now + draw(st.floats(10.0, 1e6))
         if where == "tick":
-            wire["s"] = future
+            raw["s"] = future
         else:
-            wire["p"][draw(st.integers(0, 1))]["s"] = future
+            raw["p"][draw(st.integers(0, 1))]["s"] = future
     else:
-        wire["p"][draw(st.integers(0, 1))]["k"] = k + draw(st.integers(1, 100))
-    bad = Bad("tick", bytes(msgpack.packb(wire)), known=kind in ("future", "other_tick"))
+        raw["p"][draw(st.integers(0, 1))]["k"] = k + draw(st.integers(1, 100))
+    bad = Bad("tick", bytes(msgpack.packb(raw)), known=kind in ("future", "other_tick"))
     assume(bad.known or not bad.decodes())
     return bad
 
@@ -417,7 +413,7 @@ def test_fuzzed_agent_drops_bad_input_and_answers_good_ticks_like_the_reference(
 ) -> None:
     decode_before, rejected_before, accepted_before = _counters(rig.fuzzed)
     expected_decode = expected_rejected = 0
-    replies: list[protocol.GoalReply] = []
+    replies: list[wire.GoalReply] = []
     for bad in batch:
         decode_errors, rejected, reply = bad.expect()
         expected_decode += decode_errors
@@ -447,7 +443,7 @@ def test_fuzzed_agent_drops_bad_input_and_answers_good_ticks_like_the_reference(
         )
         assert not ack.accepted and ack.reason
         if reply.goal is None:
-            assert ack.reason == f"invalid goal: {reply.reason}"[: protocol.MAX_TEXT_LEN]
+            assert ack.reason == f"invalid goal: {reply.reason}"[: wire.MAX_TEXT_LEN]
     rig.assert_no_command_from_bad_data()
     with rig.fuzzed._lock:
         goal = rig.fuzzed._goal
@@ -457,10 +453,10 @@ def test_fuzzed_agent_drops_bad_input_and_answers_good_ticks_like_the_reference(
 def test_nan_goal_from_a_hand_written_client_is_rejected_with_the_reason(rig: Rig) -> None:
     # What a non-Python client could send: x is NaN. Strict decoding fails, but the
     # issuer still gets a rejection it can match by (issuer, stamp).
-    wire = {"v": 1, "t": "goal", "r": ROBOT, "x": math.nan, "y": 0.0, "h": None}
-    wire |= {"s": 4242.0, "i": "handmade"}
+    raw = {"v": 1, "t": "goal", "r": ROBOT, "x": math.nan, "y": 0.0, "h": None}
+    raw |= {"s": 4242.0, "i": "handmade"}
     before = _counters(rig.fuzzed)
-    rig.tool.put(protocol.goal_key("fz", ROBOT), msgpack.packb(wire))
+    rig.tool.put(wire.goal_key("fz", ROBOT), msgpack.packb(raw))
     ack = rig.acks["fz"].wait_for(lambda a: a.issuer == "handmade")
     assert not ack.accepted and ack.goal_stamp_s == 4242.0 and ack.robot == ROBOT
     assert "field 'x' (x_m): must be finite, got nan" in ack.reason
@@ -472,13 +468,13 @@ def test_nan_goal_from_a_hand_written_client_is_rejected_with_the_reason(rig: Ri
 def test_goto_reports_the_rejection_reason_and_validates_first(
     rig: Rig, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    def goto(*argv: str) -> argparse.Namespace:
+    def goto_args(*argv: str) -> argparse.Namespace:
         parser = argparse.ArgumentParser()
-        add_goto_arguments(parser)
+        goto.add_arguments(parser)
         return parser.parse_args([*argv, "--swarm", "fz", "--timeout", "5"])
 
     # The agent's arena (5 m) is smaller than the one goto checks: the agent rejects it.
-    assert run_goto(goto(ROBOT, "7", "0", "--arena", "10"), rig.tool) == 1
+    assert goto.send_goal(goto_args(ROBOT, "7", "0", "--arena", "10"), rig.tool) == 1
     err = capsys.readouterr().err.strip()
     assert (
         err
@@ -487,9 +483,9 @@ def test_goto_reports_the_rejection_reason_and_validates_first(
     # Outside goto's own arena: refused before anything is sent.
     before = _counters(rig.fuzzed)
     with pytest.raises(InvalidParameterError, match="outside the arena"):
-        run_goto(goto(ROBOT, "0", "250"), rig.tool)
+        goto.send_goal(goto_args(ROBOT, "0", "250"), rig.tool)
     with pytest.raises(SystemExit):
-        goto(ROBOT, "nan", "0")
+        goto_args(ROBOT, "nan", "0")
     with GoalIssuer(rig.tool, "fz", "checker") as issuer:
         for x, y in ((math.nan, 0.0), (0.0, math.inf), (2e6, 0.0)):
             with pytest.raises(InvalidParameterError):
@@ -508,7 +504,7 @@ def test_drops_are_logged_at_most_once_a_second_per_kind(
     rig: Rig, caplog: pytest.LogCaptureFixture
 ) -> None:
     time.sleep(1.1)  # let the budget of earlier tests expire
-    key = protocol.pose_key("fz", NEIGHBOR)
+    key = wire.pose_key("fz", NEIGHBOR)
     with caplog.at_level(logging.WARNING, logger="cbfswarm.agent"):
         before = _counters(rig.fuzzed)[0]
         for i in range(40):
@@ -534,7 +530,7 @@ def test_drops_are_logged_at_most_once_a_second_per_kind(
 
 @st.composite
 def wrong_answers(draw: st.DrawFn, tick: int) -> bytes:
-    good = protocol.SafeVelocity(ROBOT, time.time(), tick, 0.05, -0.05, "optimal")
+    good = wire.SafeVelocity(ROBOT, time.time(), tick, 0.05, -0.05, "optimal")
     kind = draw(
         st.sampled_from(["garbage", "field", "status", "robot", "speed", "far_tick", "tag"])
     )
@@ -557,13 +553,13 @@ def wrong_answers(draw: st.DrawFn, tick: int) -> bytes:
 def central() -> Iterator[dict[str, Any]]:
     config = SimConfig(filter="central", gamma_per_s=1.0)
     with session_pair() as (agent_session, tool, _):
-        wheels = Inbox(protocol.WheelCommand.decode)
-        desired = Inbox(protocol.DesiredVelocity.decode)
-        statuses = Inbox(protocol.AgentStatus.decode)
+        wheels = Inbox(wire.WheelCommand.decode)
+        desired = Inbox(wire.DesiredVelocity.decode)
+        statuses = Inbox(wire.AgentStatus.decode)
         subs = [
-            tool.declare_subscriber(protocol.wheels_key("c", ROBOT), wheels),
-            tool.declare_subscriber(protocol.desired_key("c", ROBOT), desired),
-            tool.declare_subscriber(protocol.status_key("c", ROBOT), statuses),
+            tool.declare_subscriber(wire.wheels_key("c", ROBOT), wheels),
+            tool.declare_subscriber(wire.desired_key("c", ROBOT), desired),
+            tool.declare_subscriber(wire.status_key("c", ROBOT), statuses),
         ]
         agent = Agent(
             AgentOptions(ROBOT, "c", clock="lockstep", central_timeout_s=3.0),
@@ -586,7 +582,7 @@ _central_tick = [0]
 
 def _central_tick_payload(k: int) -> bytes:
     stamp = time.time()
-    return protocol.SimTick(k, 0.0, stamp, (pose(ROBOT, 0.0, 0.0, k, stamp),)).encode()
+    return wire.SimTick(k, 0.0, stamp, (pose(ROBOT, 0.0, 0.0, k, stamp),)).encode()
 
 
 def _warm_up(tool: zenoh.Session, desired: Inbox, wheels: Inbox) -> int:
@@ -598,14 +594,14 @@ def _warm_up(tool: zenoh.Session, desired: Inbox, wheels: Inbox) -> int:
     while not desired.items:
         assert time.monotonic() < deadline, "the agent never asked for a safe velocity"
         k += 1
-        tool.put(protocol.sim_tick_key("c"), _central_tick_payload(k))
+        tool.put(wire.sim_tick_key("c"), _central_tick_payload(k))
         time.sleep(0.2)
     answered: set[int] = set()
     while len(answered) < len(desired.items):  # until no question is left for 0.5 s
         for asked in list(desired.items):
             if asked.tick not in answered:
-                answer = protocol.SafeVelocity(ROBOT, time.time(), asked.tick, 0, 0, "optimal")
-                tool.put(protocol.safe_velocity_key("c", ROBOT), answer.encode())
+                answer = wire.SafeVelocity(ROBOT, time.time(), asked.tick, 0, 0, "optimal")
+                tool.put(wire.safe_velocity_key("c", ROBOT), answer.encode())
                 wheels.wait_for(lambda c, t=asked.tick: c.tick == t)
                 answered.add(asked.tick)
         time.sleep(0.5)
@@ -624,17 +620,17 @@ def test_central_agent_uses_only_the_good_safe_velocity(
     # unanswered (the agent would wait central_timeout_s for it).
     answers = data.draw(st.lists(wrong_answers(k), min_size=1, max_size=5))
     vx, vy = data.draw(st.sampled_from([(0.1, 0.0), (-0.2, 0.2), (0.0, 0.15)]))
-    tool.put(protocol.sim_tick_key("c"), _central_tick_payload(k))
+    tool.put(wire.sim_tick_key("c"), _central_tick_payload(k))
     central["desired"].wait_for(lambda d: d.tick == k)
     before = _counters(agent)[0]
     for payload in answers:
-        tool.put(protocol.safe_velocity_key("c", ROBOT), payload)
+        tool.put(wire.safe_velocity_key("c", ROBOT), payload)
     wait_until(
         lambda: _counters(agent)[0] >= before + len(answers),
         what=f"{_counters(agent)[0] - before} of {answers} counted",
     )
-    good = protocol.SafeVelocity(ROBOT, time.time(), k, vx, vy, "optimal", 0, 0.001)
-    tool.put(protocol.safe_velocity_key("c", ROBOT), good.encode())
+    good = wire.SafeVelocity(ROBOT, time.time(), k, vx, vy, "optimal", 0, 0.001)
+    tool.put(wire.safe_velocity_key("c", ROBOT), good.encode())
     command = central["wheels"].wait_for(lambda c: c.tick == k)
     assert (command.vx_mps, command.vy_mps) == (vx, vy)
     assert _counters(agent)[0] == before + len(answers)
@@ -650,10 +646,10 @@ def test_realtime_agent_ignores_bad_poses_and_future_stamps(pose_source: str) ->
     config = SimConfig(gamma_per_s=1.0, dt_s=0.05)
     swarms = ("rfz", "rref")
     with session_pair() as (agent_session, tool, _):
-        wheels = {s: Inbox(protocol.WheelCommand.decode) for s in swarms}
-        acks = {s: Inbox(protocol.GoalAck.decode) for s in swarms}
-        subs = [tool.declare_subscriber(protocol.wheels_key(s, ROBOT), wheels[s]) for s in swarms]
-        subs += [tool.declare_subscriber(protocol.goal_ack_key(s, ROBOT), acks[s]) for s in swarms]
+        wheels = {s: Inbox(wire.WheelCommand.decode) for s in swarms}
+        acks = {s: Inbox(wire.GoalAck.decode) for s in swarms}
+        subs = [tool.declare_subscriber(wire.wheels_key(s, ROBOT), wheels[s]) for s in swarms]
+        subs += [tool.declare_subscriber(wire.goal_ack_key(s, ROBOT), acks[s]) for s in swarms]
         agents = [
             Agent(
                 AgentOptions(ROBOT, s, clock="realtime", pose_source=pose_source),  # type: ignore[arg-type]
@@ -666,7 +662,7 @@ def test_realtime_agent_ignores_bad_poses_and_future_stamps(pose_source: str) ->
         try:
             for i, swarm in enumerate(swarms):
                 put_until_acked(
-                    tool, swarm, protocol.Goal(ROBOT, 0.0, 1.0, None, 5.0 + i, "t"), acks[swarm]
+                    tool, swarm, wire.Goal(ROBOT, 0.0, 1.0, None, 5.0 + i, "t"), acks[swarm]
                 )
             now = time.time()
             if pose_source == "poses":
@@ -678,13 +674,13 @@ def test_realtime_agent_ignores_bad_poses_and_future_stamps(pose_source: str) ->
                     b"\xc1",
                 ]
                 for payload in bad:
-                    tool.put(protocol.pose_key("rfz", ROBOT), payload)
+                    tool.put(wire.pose_key("rfz", ROBOT), payload)
             else:
-                future = protocol.SimTick(1, 0.0, now + 1000.0, (pose(ROBOT, 0.5, 0.5, 1),))
-                shadow = protocol.SimTick(1, 0.0, now, (pose(ROBOT, 0.5, 0.5, 1, now + 1000),))
-                nested = protocol.SimTick(1, 0.0, now, (pose(ROBOT, 0.5, 0.5, 2),)).encode()
+                future = wire.SimTick(1, 0.0, now + 1000.0, (pose(ROBOT, 0.5, 0.5, 1),))
+                shadow = wire.SimTick(1, 0.0, now, (pose(ROBOT, 0.5, 0.5, 1, now + 1000),))
+                nested = wire.SimTick(1, 0.0, now, (pose(ROBOT, 0.5, 0.5, 2),)).encode()
                 for payload in (future.encode(), shadow.encode(), nested, b"\x00"):
-                    tool.put(protocol.sim_tick_key("rfz"), payload)
+                    tool.put(wire.sim_tick_key("rfz"), payload)
             expected = 5 if pose_source == "poses" else 4
             wait_until(lambda: _counters(agents[0])[0] >= expected, what="bad poses counted")
             time.sleep(0.2)  # several realtime steps with only bad data
@@ -696,11 +692,11 @@ def test_realtime_agent_ignores_bad_poses_and_future_stamps(pose_source: str) ->
             good = pose(ROBOT, 0.0, 0.0, tick=7, stamp=stamp)
             for swarm in swarms:
                 if pose_source == "poses":
-                    tool.put(protocol.pose_key(swarm, ROBOT), good.encode())
+                    tool.put(wire.pose_key(swarm, ROBOT), good.encode())
                 else:
                     tool.put(
-                        protocol.sim_tick_key(swarm),
-                        protocol.SimTick(7, 0.0, stamp, (good,)).encode(),
+                        wire.sim_tick_key(swarm),
+                        wire.SimTick(7, 0.0, stamp, (good,)).encode(),
                     )
             fuzzed = wheels["rfz"].wait_for(lambda c: c.pose_stamp_s == stamp)
             reference = wheels["rref"].wait_for(lambda c: c.pose_stamp_s == stamp)

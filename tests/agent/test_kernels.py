@@ -11,7 +11,7 @@ from cbfswarm.agent import _kernels
 from cbfswarm.agent.local_cbf import LocalFilter, _all_pairs_within, _candidate_pairs
 from cbfswarm.agent.qp2d import project_onto_polygons
 from cbfswarm.cbf import no_bind_radius_m
-from tests.builders import (
+from tests.support.builders import (
     MAX_SPEED_MPS,
     SAFETY_DISTANCE_M,
     local_reference,

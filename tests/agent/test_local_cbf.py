@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from cbfswarm import CbfSwarmError
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.cbf import FilterStatus, no_bind_radius_m
-from tests.builders import (
+from tests.support.builders import (
     MAX_SPEED_MPS,
     SAFETY_DISTANCE_M,
     central_violation,

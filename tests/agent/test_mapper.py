@@ -10,10 +10,10 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent.mapper import (
+    DutyCycles,
     MapperConfig,
     UnicycleCommand,
     WheelCalibration,
-    WheelCommand,
     algorithm1,
     algorithm1_batch,
     near_identity,
@@ -250,7 +250,7 @@ def test_default_calibration_values() -> None:
 
 def test_wheels_straight() -> None:
     command = unicycle_to_wheels(0.2, 0.0)
-    assert isinstance(command, WheelCommand)
+    assert isinstance(command, DutyCycles)
     assert command.left == pytest.approx(0.2 / 0.0318 / 27.0)
     assert command.right == pytest.approx(0.2 / 0.0318 / 27.0)
     assert command.left == pytest.approx(0.232937, abs=1e-6)
@@ -284,10 +284,10 @@ def test_wheels_gain_scales_both() -> None:
 
 def test_wheels_output_clipped_at_limit() -> None:
     # 1.0 m/s needs duty 1.1647 > 1: both wheels saturate at +-limit.
-    assert unicycle_to_wheels(1.0, 0.0) == WheelCommand(1.0, 1.0)
-    assert unicycle_to_wheels(-1.0, 0.0) == WheelCommand(-1.0, -1.0)
+    assert unicycle_to_wheels(1.0, 0.0) == DutyCycles(1.0, 1.0)
+    assert unicycle_to_wheels(-1.0, 0.0) == DutyCycles(-1.0, -1.0)
     calibration = WheelCalibration(limit=0.5)
-    assert unicycle_to_wheels(0.5, 0.0, calibration) == WheelCommand(0.5, 0.5)  # 0.582 -> 0.5
+    assert unicycle_to_wheels(0.5, 0.0, calibration) == DutyCycles(0.5, 0.5)  # 0.582 -> 0.5
     # Only the outer wheel saturates on a tight arc.
     command = unicycle_to_wheels(0.4, 8.0, calibration)
     assert command.right == 0.5

@@ -7,7 +7,7 @@ import threading
 import numpy as np
 
 from cbfswarm.agent.neighbors import NeighborTable
-from cbfswarm.protocol import Pose
+from cbfswarm.wire import Pose
 
 
 def pose(robot: str, x: float, y: float, stamp: float) -> Pose:

@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent.qp2d import project_onto_polygons
-from tests.builders import quadprog_projection
+from tests.support.builders import quadprog_projection
 
 
 @settings(max_examples=200, deadline=None, derandomize=True)

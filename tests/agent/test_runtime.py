@@ -8,65 +8,46 @@ import time
 import numpy as np
 import pytest
 
-from cbfswarm import protocol
+from cbfswarm import wire
 from cbfswarm.agent.pipeline import RobotController
 from cbfswarm.agent.runtime import Agent, AgentOptions
 from cbfswarm.sim.runner import SimConfig
-from tests.zenoh_helpers import Inbox, session_pair
+from tests.support.messages import pose
+from tests.support.waiting import until
+from tests.support.zenoh import Inbox, put_until_acked, session_pair
 
 SWARM = "t"
-
-
-def pose(
-    robot: str, x: float, y: float, tick: int | None = None, stamp: float | None = None
-) -> protocol.Pose:
-    return protocol.Pose(
-        robot=robot,
-        stamp_s=time.time() if stamp is None else stamp,
-        frame="world",
-        x_m=x,
-        y_m=y,
-        theta_rad=0.0,
-        source="sim",
-        tick=tick,
-    )
-
-
-async def until(predicate, timeout_s: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(0.02)
 
 
 @pytest.mark.asyncio
 async def test_lockstep_agent_answers_ticks_with_the_pipeline_command() -> None:
     config = SimConfig(filter="local", gamma_per_s=1.0)
     with session_pair() as (agent_session, sim, _):
-        wheels = Inbox(protocol.WheelCommand.decode)
-        acks = Inbox(protocol.GoalAck.decode)
-        statuses = Inbox(protocol.AgentStatus.decode)
+        wheels = Inbox(wire.WheelCommand.decode)
+        acks = Inbox(wire.GoalAck.decode)
+        statuses = Inbox(wire.AgentStatus.decode)
         subs = [
-            sim.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
-            sim.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
-            sim.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
+            sim.declare_subscriber(wire.wheels_key(SWARM, "r0"), wheels),
+            sim.declare_subscriber(wire.goal_ack_key(SWARM, "r0"), acks),
+            sim.declare_subscriber(wire.status_key(SWARM, "r0"), statuses),
         ]
         agent = Agent(AgentOptions("r0", SWARM, clock="lockstep"), config, agent_session)
         stop = asyncio.Event()
         task = asyncio.create_task(agent.run(stop))
         try:
-            goal = protocol.Goal(
+            goal = wire.Goal(
                 robot="r0", x_m=1.0, y_m=0.0, heading_rad=None, stamp_s=1.0, issuer="test"
             )
-            await until(lambda: _put_until_acked(sim, goal, acks))
+            await until(
+                lambda: put_until_acked(sim, wire.goal_key(SWARM, goal.robot), goal.encode(), acks)
+            )
             assert acks.items[-1].accepted
             # Idle heartbeat carries the goal (the simulator waits for it before tick 0).
             await asyncio.to_thread(statuses.wait_for, lambda s: s.goal_x_m == 1.0)
             poses = (pose("r0", 0.0, 0.0, tick=0), pose("r1", 0.4, 0.05, tick=0))
             sim.put(
-                protocol.sim_tick_key(SWARM),
-                protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses).encode(),
+                wire.sim_tick_key(SWARM),
+                wire.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses).encode(),
             )
             command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 0)
             expected = RobotController(config).step(
@@ -91,19 +72,11 @@ async def test_lockstep_agent_answers_ticks_with_the_pipeline_command() -> None:
             sub.undeclare()
 
 
-def _put_until_acked(session, goal, acks: Inbox) -> bool:
-    if acks.items:
-        return True
-    session.put(protocol.goal_key(SWARM, goal.robot), goal.encode())
-    time.sleep(0.1)
-    return bool(acks.items)
-
-
 @pytest.mark.asyncio
 async def test_bad_goal_is_rejected_and_garbage_is_counted() -> None:
     with session_pair() as (agent_session, tool, _):
-        acks = Inbox(protocol.GoalAck.decode)
-        sub = tool.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks)
+        acks = Inbox(wire.GoalAck.decode)
+        sub = tool.declare_subscriber(wire.goal_ack_key(SWARM, "r0"), acks)
         agent = Agent(
             AgentOptions("r0", SWARM, clock="realtime", arena_half_size_m=5.0),
             SimConfig(),
@@ -112,14 +85,16 @@ async def test_bad_goal_is_rejected_and_garbage_is_counted() -> None:
         stop = asyncio.Event()
         task = asyncio.create_task(agent.run(stop))
         try:
-            far = protocol.Goal(
+            far = wire.Goal(
                 robot="r0", x_m=50.0, y_m=0.0, heading_rad=None, stamp_s=2.0, issuer="test"
             )
-            await until(lambda: _put_until_acked(tool, far, acks))
+            await until(
+                lambda: put_until_acked(tool, wire.goal_key(SWARM, far.robot), far.encode(), acks)
+            )
             assert not acks.items[-1].accepted and "outside the arena" in acks.items[-1].reason
-            tool.put(protocol.pose_key(SWARM, "r1"), b"\x00garbage")
+            tool.put(wire.pose_key(SWARM, "r1"), b"\x00garbage")
             tool.put(
-                protocol.pose_key(SWARM, "r2"), pose("r9", 0.0, 0.0).encode()
+                wire.pose_key(SWARM, "r2"), pose("r9", 0.0, 0.0).encode()
             )  # key/payload mismatch
             await until(lambda: agent.report.decode_errors >= 2)
             assert agent.neighbors.robots() == ()
@@ -133,24 +108,24 @@ async def test_bad_goal_is_rejected_and_garbage_is_counted() -> None:
 async def test_realtime_agent_drives_from_latest_pose() -> None:
     config = SimConfig(gamma_per_s=1.0, dt_s=0.05)
     with session_pair() as (agent_session, sim, _):
-        wheels = Inbox(protocol.WheelCommand.decode)
-        acks = Inbox(protocol.GoalAck.decode)
+        wheels = Inbox(wire.WheelCommand.decode)
+        acks = Inbox(wire.GoalAck.decode)
         subs = [
-            sim.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
-            sim.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
+            sim.declare_subscriber(wire.wheels_key(SWARM, "r0"), wheels),
+            sim.declare_subscriber(wire.goal_ack_key(SWARM, "r0"), acks),
         ]
         agent = Agent(AgentOptions("r0", SWARM, clock="realtime"), config, agent_session)
         stop = asyncio.Event()
         task = asyncio.create_task(agent.run(stop))
         try:
-            goal = protocol.Goal(
+            goal = wire.Goal(
                 robot="r0", x_m=0.0, y_m=1.0, heading_rad=None, stamp_s=3.0, issuer="test"
             )
-            await until(lambda: _put_until_acked(sim, goal, acks))
-            stamp = time.time()
-            sim.put(
-                protocol.pose_key(SWARM, "r0"), pose("r0", 0.0, 0.0, tick=7, stamp=stamp).encode()
+            await until(
+                lambda: put_until_acked(sim, wire.goal_key(SWARM, goal.robot), goal.encode(), acks)
             )
+            stamp = time.time()
+            sim.put(wire.pose_key(SWARM, "r0"), pose("r0", 0.0, 0.0, tick=7, stamp=stamp).encode())
             command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 7)
             assert command.pose_stamp_s == stamp
             assert command.vy_mps == pytest.approx(0.2) and command.vx_mps == 0.0
@@ -165,13 +140,13 @@ async def test_realtime_agent_drives_from_latest_pose() -> None:
 async def test_central_mode_brakes_and_counts_without_an_answer() -> None:
     config = SimConfig(filter="central", gamma_per_s=1.0)
     with session_pair() as (agent_session, sim, _):
-        wheels = Inbox(protocol.WheelCommand.decode)
-        desired = Inbox(protocol.DesiredVelocity.decode)
-        statuses = Inbox(protocol.AgentStatus.decode)
+        wheels = Inbox(wire.WheelCommand.decode)
+        desired = Inbox(wire.DesiredVelocity.decode)
+        statuses = Inbox(wire.AgentStatus.decode)
         subs = [
-            sim.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
-            sim.declare_subscriber(protocol.desired_key(SWARM, "r0"), desired),
-            sim.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
+            sim.declare_subscriber(wire.wheels_key(SWARM, "r0"), wheels),
+            sim.declare_subscriber(wire.desired_key(SWARM, "r0"), desired),
+            sim.declare_subscriber(wire.status_key(SWARM, "r0"), statuses),
         ]
         options = AgentOptions("r0", SWARM, clock="lockstep", central_timeout_s=0.3)
         agent = Agent(options, config, agent_session)
@@ -180,8 +155,8 @@ async def test_central_mode_brakes_and_counts_without_an_answer() -> None:
         try:
             await asyncio.to_thread(statuses.wait_for, lambda s: s.filter_status == "idle")
             poses = (pose("r0", 0.0, 0.0, tick=0), pose("r1", 0.5, 0.0, tick=0))
-            tick = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
-            sim.put(protocol.sim_tick_key(SWARM), tick.encode())
+            tick = wire.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+            sim.put(wire.sim_tick_key(SWARM), tick.encode())
             asked = await asyncio.to_thread(desired.wait_for, lambda d: d.tick == 0)
             assert (asked.vx_mps, asked.vy_mps) == (0.0, 0.0)  # no goal yet: hold position
             command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 0)

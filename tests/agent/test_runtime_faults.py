@@ -12,19 +12,21 @@ import numpy as np
 import pytest
 import zenoh
 
-from cbfswarm import protocol
-from cbfswarm.agent.drivers import SimWheelDriver, WheelDriver
+from cbfswarm import wire
+from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
+from cbfswarm.agent.drivers.sim import SimWheelDriver
 from cbfswarm.agent.pipeline import RobotController
 from cbfswarm.agent.runtime import Agent, AgentOptions
 from cbfswarm.errors import DriverError
 from cbfswarm.sim.runner import SimConfig
-from tests.agent.test_runtime import _put_until_acked, pose, until
-from tests.zenoh_helpers import Inbox, session_pair
+from tests.support.messages import pose
+from tests.support.waiting import until
+from tests.support.zenoh import Inbox, put_until_acked, session_pair
 
 SWARM = "t"
 # No deadlock rule: each step's command depends on that step's poses only.
 CONFIG = SimConfig(filter="local", gamma_per_s=1.0, deadlock="none")
-GOAL = protocol.Goal(robot="r0", x_m=1.0, y_m=0.0, heading_rad=None, stamp_s=1.0, issuer="test")
+GOAL = wire.Goal(robot="r0", x_m=1.0, y_m=0.0, heading_rad=None, stamp_s=1.0, issuer="test")
 NEIGHBOUR = (0.3, 0.02)  # close enough ahead that r0's row toward it binds
 
 
@@ -35,13 +37,13 @@ async def running_agent(
     """An agent with its goal acknowledged, and the other session with inboxes for its
     wheel commands and statuses (``driver`` builds its wheel driver from its session)."""
     with session_pair() as (agent_session, tool, _):
-        wheels = Inbox(protocol.WheelCommand.decode)
-        statuses = Inbox(protocol.AgentStatus.decode)
-        acks = Inbox(protocol.GoalAck.decode)
+        wheels = Inbox(wire.WheelCommand.decode)
+        statuses = Inbox(wire.AgentStatus.decode)
+        acks = Inbox(wire.GoalAck.decode)
         subs = [
-            tool.declare_subscriber(protocol.wheels_key(SWARM, "r0"), wheels),
-            tool.declare_subscriber(protocol.status_key(SWARM, "r0"), statuses),
-            tool.declare_subscriber(protocol.goal_ack_key(SWARM, "r0"), acks),
+            tool.declare_subscriber(wire.wheels_key(SWARM, "r0"), wheels),
+            tool.declare_subscriber(wire.status_key(SWARM, "r0"), statuses),
+            tool.declare_subscriber(wire.goal_ack_key(SWARM, "r0"), acks),
         ]
         agent = Agent(
             options, CONFIG, agent_session, None if driver is None else driver(agent_session)
@@ -49,7 +51,9 @@ async def running_agent(
         stop = asyncio.Event()
         task = asyncio.create_task(agent.run(stop))
         try:
-            await until(lambda: _put_until_acked(tool, GOAL, acks))
+            await until(
+                lambda: put_until_acked(tool, wire.goal_key(SWARM, GOAL.robot), GOAL.encode(), acks)
+            )
             yield agent, tool, wheels, statuses
         finally:
             stop.set()
@@ -78,10 +82,10 @@ def expected_command(share: float, neighbour_speed_mps: float = 0.0) -> np.ndarr
     )
 
 
-async def tick(tool: zenoh.Session, wheels: Inbox, k: int) -> protocol.WheelCommand:
+async def tick(tool: zenoh.Session, wheels: Inbox, k: int) -> wire.WheelCommand:
     poses = (pose("r0", 0.0, 0.0, tick=k), pose("r1", *NEIGHBOUR, tick=k))
-    message = protocol.SimTick(tick=k, sim_time_s=k * 0.033, stamp_s=time.time(), poses=poses)
-    tool.put(protocol.sim_tick_key(SWARM), message.encode())
+    message = wire.SimTick(tick=k, sim_time_s=k * 0.033, stamp_s=time.time(), poses=poses)
+    tool.put(wire.sim_tick_key(SWARM), message.encode())
     return await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == k)
 
 
@@ -96,7 +100,7 @@ async def test_a_neighbour_whose_agent_dies_is_avoided_with_full_responsibility(
         wheels,
         statuses,
     ):
-        token = tool.liveliness().declare_token(protocol.alive_key(SWARM, "r1"))
+        token = tool.liveliness().declare_token(wire.alive_key(SWARM, "r1"))
         await until(lambda: bool(agent.neighbors.cooperative(("r1",), time.monotonic(), 0.0)[0]))
         command = await tick(tool, wheels, 0)
         assert (command.vx_mps, command.vy_mps) == (half[0], half[1])
@@ -110,7 +114,7 @@ async def test_a_neighbour_whose_agent_dies_is_avoided_with_full_responsibility(
         status = await asyncio.to_thread(statuses.wait_for, lambda s: s.tick == 1)
         assert status.uncooperative_neighbors == 1 and status.stale_neighbors == 0
         # It comes back: cooperative again.
-        token = tool.liveliness().declare_token(protocol.alive_key(SWARM, "r1"))
+        token = tool.liveliness().declare_token(wire.alive_key(SWARM, "r1"))
         await until(lambda: bool(agent.neighbors.cooperative(("r1",), time.monotonic(), 0.0)[0]))
         command = await tick(tool, wheels, 2)
         assert (command.vx_mps, command.vy_mps) == (half[0], half[1])
@@ -136,7 +140,7 @@ async def publish_poses(tool: zenoh.Session, ages: dict[str, float], stop: async
         for robot, (x, y) in (("r0", (0.0, 0.0)), ("r1", NEIGHBOUR)):
             if robot in ages:
                 message = pose(robot, x, y, stamp=time.time() - ages[robot])
-                tool.put(protocol.pose_key(SWARM, robot), message.encode())
+                tool.put(wire.pose_key(SWARM, robot), message.encode())
         await asyncio.sleep(0.02)
 
 
@@ -144,7 +148,7 @@ async def publish_poses(tool: zenoh.Session, ages: dict[str, float], stop: async
 async def test_old_neighbour_poses_inflate_then_become_static_obstacles() -> None:
     options = AgentOptions("r0", SWARM, clock="realtime", pose_source="poses")
     async with running_agent(options) as (_, tool, _wheels, statuses):
-        token = tool.liveliness().declare_token(protocol.alive_key(SWARM, "r1"))
+        token = tool.liveliness().declare_token(wire.alive_key(SWARM, "r1"))
         ages = {"r0": 0.0, "r1": 0.0}
         stop = asyncio.Event()
         feeder = asyncio.create_task(publish_poses(tool, ages, stop))
@@ -214,8 +218,8 @@ async def test_an_infeasible_step_brakes_and_is_counted_in_the_status() -> None:
             pose("r1", 0.1, 0.0, tick=0),
             pose("r2", -0.1, 0.0, tick=0),
         )
-        message = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
-        tool.put(protocol.sim_tick_key(SWARM), message.encode())
+        message = wire.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+        tool.put(wire.sim_tick_key(SWARM), message.encode())
         command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 0)
         assert (command.vx_mps, command.vy_mps, command.left, command.right) == (0, 0, 0, 0)
         status = await asyncio.to_thread(statuses.wait_for, lambda s: s.tick == 0)
@@ -232,7 +236,7 @@ class FlakyDriver(SimWheelDriver):
         super().__init__(session, SWARM, "r0")
         self.fail = fail
 
-    def send(self, command: protocol.WheelCommand) -> None:
+    def send(self, command: DriveCommand) -> None:
         if self.fail > 0:
             self.fail -= 1
             raise DriverError("wheel link broke")
@@ -249,8 +253,8 @@ async def test_an_exception_in_a_step_brakes_and_the_loop_goes_on() -> None:
         statuses,
     ):
         poses = (pose("r0", 0.0, 0.0, tick=0), pose("r1", *NEIGHBOUR, tick=0))
-        message = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
-        tool.put(protocol.sim_tick_key(SWARM), message.encode())
+        message = wire.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+        tool.put(wire.sim_tick_key(SWARM), message.encode())
         status = await asyncio.to_thread(statuses.wait_for, lambda s: s.filter_status == "error")
         assert status.last_error is not None and "wheel link broke" in status.last_error
         # The brake after the failure went out, and the next tick is answered.
@@ -265,9 +269,9 @@ async def test_poses_of_robots_outside_the_roster_are_dropped_and_counted() -> N
     options = AgentOptions("r0", SWARM, clock="lockstep", known_robots=frozenset({"r0", "r1"}))
     async with running_agent(options) as (agent, tool, wheels, _statuses):
         poses = (pose("r0", 0.0, 0.0, tick=0), pose("r9", 0.3, 0.0, tick=0))
-        message = protocol.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
-        tool.put(protocol.sim_tick_key(SWARM), message.encode())
-        tool.put(protocol.pose_key(SWARM, "r9"), pose("r9", 0.3, 0.0).encode())
+        message = wire.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses)
+        tool.put(wire.sim_tick_key(SWARM), message.encode())
+        tool.put(wire.pose_key(SWARM, "r9"), pose("r9", 0.3, 0.0).encode())
         await until(lambda: agent.report.decode_errors >= 2)
         assert agent.neighbors.get("r9") is None
         command = await tick(tool, wheels, 1)  # r0 and r1 only: answered

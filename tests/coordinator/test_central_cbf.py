@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from cbfswarm import CbfSwarmError
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.coordinator.central_cbf import CentralFilter, central_rows
-from tests.builders import (
+from tests.support.builders import (
     MAX_SPEED_MPS,
     SAFETY_DISTANCE_M,
     central_reference,

@@ -35,9 +35,9 @@ from cbfswarm.coordinator.mocap import (
     wrap_angle,
 )
 from cbfswarm.errors import ConfigError
-from cbfswarm.protocol import Pose, parse_robot_key, pose_key
-from cbfswarm.transport import free_tcp_port, open_session
-from tests.zenoh_helpers import session_pair
+from cbfswarm.wire import Pose, parse_robot_key, pose_key
+from cbfswarm.wire.session import free_tcp_port, open_session
+from tests.support.zenoh import session_pair
 
 motioncapture = pytest.importorskip("motioncapture", reason="needs the mocap extra")
 
@@ -516,7 +516,7 @@ def test_cli_mocap_process_publishes_and_stops_on_sigterm(tmp_path: Path) -> Non
     argv = [
         sys.executable,
         "-m",
-        "cbfswarm.cli",
+        "cbfswarm",
         "mocap",
         "--system",
         "mock",

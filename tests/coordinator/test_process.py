@@ -17,21 +17,16 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from cbfswarm.coordinator.process import (
-    Coordinator,
-    GoalIssuer,
-    Progress,
-    add_coordinator_arguments,
-    add_goto_arguments,
-    load_waypoints,
-    plan_from_scenario,
-    run_coordinator,
-    run_goto,
-)
+from cbfswarm.cli import coordinator as coordinator_cli
+from cbfswarm.cli import goto as goto_cli
+from cbfswarm.cli.coordinator import plan_from_scenario
+from cbfswarm.coordinator.goals import GoalIssuer
+from cbfswarm.coordinator.process import Coordinator, Progress
+from cbfswarm.coordinator.waypoints import load_waypoints
 from cbfswarm.errors import ConfigError, InvalidParameterError
-from cbfswarm.protocol import Goal, GoalAck, Pose, goal_ack_key, goal_key, pose_key
 from cbfswarm.sim.scenarios import head_on
-from cbfswarm.transport import free_tcp_port, open_session
+from cbfswarm.wire import Goal, GoalAck, Pose, goal_ack_key, goal_key, pose_key
+from cbfswarm.wire.session import free_tcp_port, open_session
 
 RETRY_S = 0.15
 
@@ -433,13 +428,13 @@ def test_load_waypoints_missing_file(tmp_path: Path) -> None:
 
 def coordinator_args(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
-    add_coordinator_arguments(parser)
+    coordinator_cli.add_arguments(parser)
     return parser.parse_args(argv)
 
 
 def goto_args(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
-    add_goto_arguments(parser)
+    goto_cli.add_arguments(parser)
     return parser.parse_args(argv)
 
 
@@ -467,7 +462,7 @@ def test_run_coordinator_with_waypoint_file(
         '[[robot]]\nid = "b"\nwaypoints = [[1.0, 0.4]]\n'
     )
     args = coordinator_args("--swarm", swarm, "--waypoints", str(path), "--timeout", "10")
-    assert run_coordinator(args, head_on(), session) == 0
+    assert coordinator_cli.coordinate(args, head_on(), session) == 0
     out = capsys.readouterr().out
     assert "robots at goal 0/2, t=0.0 s" in out
     assert "all 2 robots reached their last waypoint" in out
@@ -477,7 +472,7 @@ def test_run_coordinator_with_scenario_quiet(session, swarm, make_agent, capsys)
     scenario = head_on(distance_m=1.0)
     make_agent(starts={"r0": (-0.5, 0.0), "r1": (0.5, 0.0)})
     args = coordinator_args("--swarm", swarm, "--timeout", "10", "--quiet")
-    assert run_coordinator(args, scenario, session) == 0
+    assert coordinator_cli.coordinate(args, scenario, session) == 0
     captured = capsys.readouterr()
     assert captured.out == "" and captured.err == ""
 
@@ -485,30 +480,33 @@ def test_run_coordinator_with_scenario_quiet(session, swarm, make_agent, capsys)
 def test_run_coordinator_failures(session, swarm, make_agent, capsys) -> None:
     make_agent(starts={"r0": (-0.5, 0.0), "r1": (0.5, 0.0)}, box=(-0.6, -1.0, 0.0, 1.0))
     args = coordinator_args("--swarm", swarm, "--timeout", "10")
-    assert run_coordinator(args, head_on(distance_m=1.0), session) == 1
+    assert coordinator_cli.coordinate(args, head_on(distance_m=1.0), session) == 1
     err = capsys.readouterr().err
     assert "r0 rejected waypoint 1/1 (0.50, 0.00): outside the arena" in err
 
     args = coordinator_args("--swarm", f"{swarm}x", "--timeout", "0.3", "--quiet")
-    assert run_coordinator(args, head_on(), session) == 1
+    assert coordinator_cli.coordinate(args, head_on(), session) == 1
     err = capsys.readouterr().err
     assert "timeout after" in err and "robots at goal 0/2" in err
 
     with pytest.raises(ConfigError):
-        run_coordinator(coordinator_args(), None, session)
+        coordinator_cli.coordinate(coordinator_args(), None, session)
 
 
 def test_goto_exit_codes(session, swarm, make_agent, capsys) -> None:
     make_agent(box=(-1.0, -1.0, 1.0, 1.0))
-    assert run_goto(goto_args("r3", "1", "0.5", "--swarm", swarm), session) == 0
+    assert goto_cli.send_goal(goto_args("r3", "1", "0.5", "--swarm", swarm), session) == 0
     assert capsys.readouterr().out.strip() == "r3 accepted goal (1.00, 0.50)"
 
-    assert run_goto(goto_args("r3", "2", "0", "--swarm", swarm, "--heading", "1.5"), session) == 1
+    assert (
+        goto_cli.send_goal(goto_args("r3", "2", "0", "--swarm", swarm, "--heading", "1.5"), session)
+        == 1
+    )
     assert capsys.readouterr().err.strip() == "r3 rejected goal (2.00, 0.00): outside the arena"
 
     args = goto_args("r3", "0", "0", "--swarm", f"{swarm}x", "--timeout", "0.3")
     assert args.heading is None
-    assert run_goto(args, session) == 2
+    assert goto_cli.send_goal(args, session) == 2
     err = capsys.readouterr().err
     assert "no answer from r3" in err and "endpoint may be wrong" in err
     assert not session.is_closed()

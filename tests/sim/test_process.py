@@ -17,8 +17,18 @@ import zenoh
 from cbfswarm.agent.controller import PController
 from cbfswarm.agent.deadlock import DeadlockResolver
 from cbfswarm.agent.mapper import algorithm1_batch
+from cbfswarm.cli import simulator as simulator_cli
 from cbfswarm.errors import InvalidParameterError
-from cbfswarm.protocol import (
+from cbfswarm.sim.process import (
+    SimulatorOptions,
+    SimulatorProcess,
+    SimulatorReport,
+)
+from cbfswarm.sim.runner import SimConfig, make_step_filter, simulate
+from cbfswarm.sim.scenarios import Scenario, circle_swap
+from cbfswarm.sim.trajectory import Trajectory
+from cbfswarm.sim.world import integrate_single_integrator
+from cbfswarm.wire import (
     AgentStatus,
     Pose,
     SimTick,
@@ -29,18 +39,7 @@ from cbfswarm.protocol import (
     status_key,
     wheels_key,
 )
-from cbfswarm.sim.process import (
-    SimulatorOptions,
-    SimulatorProcess,
-    SimulatorReport,
-    add_arguments,
-    run_from_args,
-)
-from cbfswarm.sim.runner import SimConfig, make_step_filter, simulate
-from cbfswarm.sim.scenarios import Scenario, circle_swap
-from cbfswarm.sim.trajectory import Trajectory
-from cbfswarm.sim.world import integrate_single_integrator
-from cbfswarm.transport import free_tcp_port, open_session
+from cbfswarm.wire.session import free_tcp_port, open_session
 
 SWARM = "test"
 RUN_TIMEOUT_S = 15.0
@@ -215,7 +214,12 @@ def run_in_thread(
 
 
 def options(tmp_path: Path | None, **overrides: Any) -> SimulatorOptions:
-    values: dict[str, Any] = {"swarm": SWARM, "start_timeout_s": 10.0, "out_dir": tmp_path}
+    values: dict[str, Any] = {
+        "swarm": SWARM,
+        "clock": "lockstep",
+        "start_timeout_s": 10.0,
+        "out_dir": tmp_path,
+    }
     values.update(overrides)
     return SimulatorOptions(**values)
 
@@ -464,12 +468,12 @@ def test_start_timeout_returns_1_from_the_cli(
 ) -> None:
     sim_session, _ = sessions
     parser = argparse.ArgumentParser()
-    add_arguments(parser)
-    args = parser.parse_args(["--swarm", SWARM, "--start-timeout", "0.3"])
+    simulator_cli.add_arguments(parser)
+    args = parser.parse_args(["--swarm", SWARM, "--start-timeout", "0.3", "--clock", "lockstep"])
     assert args.clock == "lockstep" and args.tick_timeout == 2.0
     args.out = tmp_path / "out"
     began = time.monotonic()
-    code = run_from_args(args, line_scenario(2), SimConfig(), sim_session)
+    code = simulator_cli.serve(args, line_scenario(2), SimConfig(), sim_session)
     assert code == 1
     assert time.monotonic() - began < 3.0
     saved = json.loads((args.out / "sim_report.json").read_text())

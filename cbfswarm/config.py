@@ -1,0 +1,294 @@
+"""The swarm's control configuration, shared by every role (neutral: imports no role).
+
+:class:`SwarmConfig` is what every robot's control step needs: the filter and its
+parameters, the robot model, the commander, the mapper, the deadlock rule. The
+in-process simulator adds its run length (:class:`~cbfswarm.sim.runner.SimConfig`);
+agents, the coordinator's centralized filter and the simulator process all take a
+``SwarmConfig``. Units are in the field names.
+
+Each field also carries its command-line flag and help text (:func:`setting`), so the
+CLI's flags, their defaults in ``--help`` and the flag named in an error message all
+come from this one declaration.
+
+The parts are built from a configuration where they live:
+:func:`cbfswarm.agent.pipeline.make_commander`, ``make_local_filter``,
+``make_deadlock_resolver`` and ``map_to_unicycle`` (the simulator and the agent use the
+same ones), and :meth:`cbfswarm.coordinator.central_cbf.CentralFilter.from_config`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Literal
+
+from cbfswarm import _validation
+from cbfswarm.cbf import ClassK, FilterParams, no_bind_radius_m
+from cbfswarm.errors import InvalidParameterError
+
+__all__ = [
+    "CONTROLLERS",
+    "DEADLOCK_RULES",
+    "DYNAMICS",
+    "FILTERS",
+    "MAPPERS",
+    "Dynamics",
+    "FilterName",
+    "MapperConfig",
+    "MapperName",
+    "SwarmConfig",
+    "config_flags",
+    "flag_of",
+    "setting",
+]
+
+FilterName = Literal["none", "central", "local"]
+Dynamics = Literal["single", "unicycle"]
+MapperName = Literal["algorithm1", "near_identity"]
+ControllerName = Literal["p", "pd"]
+DeadlockRule = Literal["none", "right_hand"]
+
+FILTERS: tuple[FilterName, ...] = ("none", "central", "local")
+DYNAMICS: tuple[Dynamics, ...] = ("single", "unicycle")
+MAPPERS: tuple[MapperName, ...] = ("algorithm1", "near_identity")
+CONTROLLERS: tuple[ControllerName, ...] = ("p", "pd")
+DEADLOCK_RULES: tuple[DeadlockRule, ...] = ("none", "right_hand")
+
+
+def setting(
+    default: Any,
+    flag: str,
+    help: str,
+    *,
+    choices: tuple[str, ...] | None = None,
+    metavar: str | None = None,
+    shown_default: str | None = None,
+) -> Any:
+    """A configuration field with its command-line flag and help text (no default in
+    the help: the CLI appends the field's own, or ``shown_default``)."""
+    return field(
+        default=default,
+        metadata={
+            "flag": flag,
+            "help": help,
+            "choices": choices,
+            "metavar": metavar,
+            "shown_default": shown_default,
+        },
+    )
+
+
+def flag_of(field_name: str, config_type: type | None = None) -> str | None:
+    """The command-line flag of a configuration field (``gamma_per_s`` -> ``--gamma``),
+    or None if it has none."""
+    for f in fields(config_type or SwarmConfig):
+        if f.name == field_name:
+            flag = f.metadata.get("flag")
+            return str(flag) if flag else None
+    return None
+
+
+def config_flags(config: SwarmConfig, config_type: type | None = None) -> list[str]:
+    """The command-line flags that reproduce ``config``'s fields of ``config_type``
+    (default: all of ``config``'s; only values that differ from the defaults), to hand a
+    configuration to a child process."""
+    flags: list[str] = []
+    for f in fields(config_type or type(config)):
+        flag = f.metadata.get("flag")
+        value = getattr(config, f.name)
+        if flag and value != f.default:
+            flags += [flag, repr(value) if isinstance(value, float) else str(value)]
+    return flags
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """Parameters of the seed's Algorithm 1.
+
+    Attributes:
+        theta_max_rad: Half-angle (rad) of the cone around the body x-axis inside which
+            the robot drives forward while turning; heading errors ``|e| >= theta_max``
+            give pure rotation. Must be in ``(0, pi]``. Values above ``pi/2`` let the
+            robot back up along an arc when the target is behind it (``v = ṽx * G`` with
+            ``ṽx < 0``); the default ``pi/2`` keeps ``v >= 0``.
+        gain_v: ``P_v``, dimensionless gain on the body-frame forward speed.
+        gain_theta: ``P_theta`` in 1/s: ``omega = P_theta * e``.
+    """
+
+    theta_max_rad: float = math.pi / 2.0
+    gain_v: float = 1.0
+    gain_theta: float = 4.0
+
+    def __post_init__(self) -> None:
+        theta_max = _validation.positive("theta_max_rad", self.theta_max_rad)
+        if theta_max > math.pi:
+            raise InvalidParameterError("theta_max_rad", self.theta_max_rad, "must be <= pi")
+        _validation.positive("gain_v", self.gain_v)
+        _validation.positive("gain_theta", self.gain_theta)
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    """How every robot of the swarm is controlled. Units are in the names.
+
+    Attributes:
+        filter: ``none`` (raw commands), ``central`` (one QP for all) or ``local``
+            (each robot its own half-shared QP).
+        dynamics: ``single`` (single integrator, x' = u) or ``unicycle`` (Duckiebot:
+            the filter's planar velocity goes through the motion mapper).
+        dt_s: Control step (s).
+        safety_distance_m: Ds (m).
+        gamma_per_s: CBF gain (1/s); with single integrators h stays >= 0 exactly when
+            gamma_per_s * dt_s <= 1. The seed's per-step gamma is gamma_per_s * dt_s.
+        max_speed_mps: Box bound on each velocity component (m/s); the commander's
+            output is saturated to this Euclidean speed.
+        class_k: ``linear`` or ``cubic``.
+        sensing_radius_m: Local filter only: neighbours beyond are ignored (m). ``None``
+            picks the no-bind radius, where sensing no longer changes the solution.
+        controller: ``p`` or ``pd``.
+        gain_p_per_s: Proportional gain of the commander (1/s).
+        gain_d: Derivative gain of the PD commander (dimensionless).
+        goal_tolerance_m: A robot within this distance of its goal has reached it (m).
+        mapper: ``algorithm1`` (seed) or ``near_identity`` (Robotarium), unicycle only.
+        theta_max_rad, gain_v, gain_theta_per_s: Algorithm 1's parameters.
+        projection_distance_m: Near-identity map's look-ahead distance (m).
+        omega_max_radps: Turn-rate limit applied after the mapper (rad/s).
+        deadlock: ``right_hand`` (detect blocked robots and let them keep right, see
+            :mod:`cbfswarm.agent.deadlock`) or ``none`` (the plain formulation).
+    """
+
+    filter: FilterName = setting(
+        "local",
+        "--filter",
+        "safety filter: none, central (one QP for all robots) or local (each robot its "
+        "own half-shared QP)",
+        choices=FILTERS,
+    )
+    dynamics: Dynamics = setting(
+        "single",
+        "--dynamics",
+        "robot model: single (single integrator) or unicycle (Duckiebot, through the "
+        "motion mapper)",
+        choices=DYNAMICS,
+    )
+    dt_s: float = setting(0.033, "--dt", "control step in s", metavar="S")
+    safety_distance_m: float = setting(
+        0.17,
+        "--safety-distance",
+        "Ds, centre-to-centre distance every pair keeps, in m",
+        metavar="M",
+    )
+    gamma_per_s: float = setting(
+        1.0,
+        "--gamma",
+        "CBF gain gamma in 1/s; h stays >= 0 for single integrators when gamma*dt <= 1; "
+        "the seed paper's per-step gamma is gamma*dt",
+        metavar="PER_S",
+    )
+    max_speed_mps: float = setting(
+        0.2, "--max-speed", "alpha, bound on each velocity component, in m/s", metavar="MPS"
+    )
+    class_k: str = setting(
+        "linear",
+        "--class-k",
+        "class-K function: linear (kappa(h)=h) or cubic (h^3, the Robotarium's)",
+        choices=tuple(k.value for k in ClassK),
+    )
+    sensing_radius_m: float | None = setting(
+        None,
+        "--sensing-radius",
+        "local filter: neighbours beyond this distance in m are ignored",
+        metavar="M",
+        shown_default="the no-bind radius, where sensing farther changes nothing",
+    )
+    controller: ControllerName = setting(
+        "p", "--controller", "velocity commander: p or pd", choices=CONTROLLERS
+    )
+    gain_p_per_s: float = setting(
+        1.0, "--gain-p", "proportional gain of the commander in 1/s", metavar="PER_S"
+    )
+    gain_d: float = setting(0.0, "--gain-d", "derivative gain of the pd commander")
+    goal_tolerance_m: float = setting(
+        0.05,
+        "--goal-tolerance",
+        "a robot this close to its goal (m) has reached it",
+        metavar="M",
+    )
+    mapper: MapperName = setting(
+        "algorithm1",
+        "--mapper",
+        "unicycle motion mapper: algorithm1 (seed) or near_identity (Robotarium)",
+        choices=MAPPERS,
+    )
+    theta_max_rad: float = setting(
+        math.pi / 2.0,
+        "--theta-max",
+        "Algorithm 1: heading errors beyond this (rad) rotate in place",
+        metavar="RAD",
+    )
+    gain_v: float = setting(1.0, "--gain-v", "Algorithm 1: P_v, forward-speed gain")
+    gain_theta_per_s: float = setting(
+        4.0, "--gain-theta", "Algorithm 1: P_theta, turn gain in 1/s", metavar="PER_S"
+    )
+    projection_distance_m: float = setting(
+        0.05,
+        "--projection-distance",
+        "near_identity mapper: look-ahead distance of the steered point, in m",
+        metavar="M",
+    )
+    omega_max_radps: float = setting(
+        8.0, "--omega-max", "turn-rate limit after the mapper, in rad/s", metavar="RADPS"
+    )
+    deadlock: DeadlockRule = setting(
+        "right_hand",
+        "--deadlock",
+        "deadlock handling: right_hand (blocked robots keep right) or none (the plain formulation)",
+        choices=DEADLOCK_RULES,
+    )
+
+    def __post_init__(self) -> None:
+        _choice("deadlock", self.deadlock, DEADLOCK_RULES)
+        _choice("filter", self.filter, FILTERS)
+        _choice("dynamics", self.dynamics, DYNAMICS)
+        _choice("controller", self.controller, CONTROLLERS)
+        _choice("mapper", self.mapper, MAPPERS)
+        _validation.positive("dt_s", self.dt_s)
+        self.filter_params()  # validates Ds, gamma, speed, class_k
+        if self.sensing_radius_m is not None:
+            _validation.positive_or_inf("sensing_radius_m", self.sensing_radius_m)
+        _validation.positive("gain_p_per_s", self.gain_p_per_s)
+        _validation.non_negative("gain_d", self.gain_d)
+        _validation.positive("goal_tolerance_m", self.goal_tolerance_m)
+        _validation.positive("projection_distance_m", self.projection_distance_m)
+        _validation.positive("omega_max_radps", self.omega_max_radps)
+        self.mapper_config()
+
+    def filter_params(self) -> FilterParams:
+        """The filters' parameters."""
+        return FilterParams(
+            self.safety_distance_m, self.gamma_per_s, self.max_speed_mps, ClassK(self.class_k)
+        )
+
+    def mapper_config(self) -> MapperConfig:
+        """Algorithm 1's parameters."""
+        return MapperConfig(self.theta_max_rad, self.gain_v, self.gain_theta_per_s)
+
+    def effective_sensing_radius_m(self) -> float:
+        """The sensing radius the local filter uses (m)."""
+        if self.sensing_radius_m is not None:
+            return self.sensing_radius_m
+        return no_bind_radius_m(self.filter_params())
+
+    def with_options(self, **options: Any) -> Any:
+        """A copy with some fields replaced (validated again)."""
+        return replace(self, **options)
+
+    def swarm_config(self) -> SwarmConfig:
+        """Only the control fields (drops what a subclass adds, e.g. a run length)."""
+        names = {f.name for f in fields(SwarmConfig)}
+        return SwarmConfig(**{k: v for k, v in vars(self).items() if k in names})
+
+
+def _choice(name: str, value: object, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise InvalidParameterError(name, value, f"must be one of {allowed}")

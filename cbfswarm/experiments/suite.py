@@ -1,0 +1,538 @@
+"""``cbfswarm suite``: a seeded randomized suite measuring how often every robot arrives.
+
+Issue 5's deadlock target: at least 99 % of a randomized suite of 200 scenarios finish
+(every robot within the goal tolerance before the step limit). Case ``i`` of a suite
+with seed ``s`` is drawn from its own generator ``numpy.random.default_rng([s, i])``,
+so the first 20 cases of a 200-case suite are exactly a 20-case suite. The mix:
+
+- ``random`` (40 %): N = 2..24 robots with random starts and random goals in a square
+  arena whose size follows a random density (share of the arena covered by safety
+  discs, 0.04..0.22); starts pairwise at least ``SPACING_FACTOR * Ds`` apart, goals
+  pairwise ``GOAL_SPACING_FACTOR * Ds`` (``--goal-spacing``; see that constant for why);
+- ``circle`` (25 %): the seed's circle swap, N = 2..24, radius leaving at least
+  ``1.25 Ds`` between neighbours, start noise 0 (exact symmetry), 1 mm or 1 cm;
+- ``head_on`` (10 %): two robots on a line through the origin in a random direction,
+  0.6..3 m apart, swapping; lateral offset 0 (exactly symmetric, the seed's trap), 1 mm
+  or 1 cm;
+- ``antipodal`` (15 %): N = 3..16 robots at random angles on a circle, each sent to the
+  exact antipode of its start (point-symmetric goals; optional start noise);
+- ``crossing`` (10 %): two groups crossing at right angles (N = 4..16).
+
+About 9 % of the cases (a fifth of the random and noisy circle cases) use unicycle
+dynamics through Algorithm 1; the others single integrators. Each case's step budget is
+``SLACK_S`` plus ``BUDGET_FACTOR`` times its longest straight-line trip at full speed.
+Filter: local by default. Named extra cases (not part of the randomized count, reported
+apart) add the dense circle of 64 robots on a 2 m radius and the exactly symmetric
+head-on pair and circle swaps.
+
+Per case the suite records whether it finished, the makespan, the smallest pair
+distance, collisions, deadlock detections, episodes, resolutions, unresolved episodes
+and the time robots spent blocked. Outputs in ``--out``: ``suite.json`` and
+``summary.md``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfswarm import _validation
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.sim.runner import SimConfig, simulate
+from cbfswarm.sim.scenarios import Scenario, circle_swap, crossing_groups, head_on
+
+__all__ = [
+    "KINDS",
+    "SuiteCase",
+    "draw_case",
+    "draw_suite",
+    "named_cases",
+    "random_start_goal",
+    "run_case",
+    "run_suite",
+    "summarize",
+]
+
+FloatArray = NDArray[np.float64]
+Kind = Literal["random", "circle", "head_on", "antipodal", "crossing"]
+Dynamics = Literal["single", "unicycle"]
+
+KINDS: tuple[Kind, ...] = ("random", "circle", "head_on", "antipodal", "crossing")
+KIND_WEIGHTS = (0.40, 0.25, 0.10, 0.15, 0.10)
+SAFETY_DISTANCE_M = 0.17
+"""Ds of every suite run (the default of :class:`~cbfswarm.sim.runner.SimConfig`)."""
+SPACING_FACTOR = 1.05
+"""Starts (and circle or antipodal goals) are drawn at least this many times Ds apart."""
+GOAL_SPACING_FACTOR = 2.2
+"""``random`` goals are drawn at least this many times Ds apart by default. Robots that
+have arrived stay put, and two parked robots closer than 2 Ds form a wall nobody can
+pass between; goals packed tighter can wall a goal in (a trap the deadlock rule, which
+only steers robots that are still travelling, does not undo). ``--goal-spacing 1.05``
+measures that harder variant."""
+GOAL_COVERAGE = 0.35
+"""The ``random`` arena is at least large enough for discs of diameter goal spacing
+around the goals to cover this share of it (so that rejection sampling succeeds)."""
+SPEED_MPS = 0.2
+SLACK_S = 30.0
+BUDGET_FACTOR = 8.0
+"""Step budget of a case: ``SLACK_S`` plus ``BUDGET_FACTOR`` times the longest
+straight-line trip at full speed, in steps of dt."""
+MAX_AGENTS = 24
+DEFAULT_COUNT = 200
+TARGET_RATE = 0.99
+
+
+@dataclass(frozen=True)
+class SuiteCase:
+    """One scenario of the suite: everything needed to rebuild and run it.
+
+    Attributes:
+        name: Unique name, e.g. ``017-circle12``.
+        kind: One of :data:`KINDS`.
+        agents: N.
+        seed: Seed of the scenario's own randomness (starts, goals, noise).
+        dynamics: ``single`` or ``unicycle``.
+        max_steps: Step limit; the case finished if every robot arrived before it.
+        arena_m: ``random``: side of the square arena (m).
+        radius_m: ``circle``/``antipodal``: circle radius; ``head_on``: half the
+            distance between the robots (m).
+        noise_m: ``circle``/``antipodal``: std of the start noise; ``head_on``: lateral
+            offset of the second robot (m). 0 keeps exact symmetry.
+        angle_rad: ``head_on``: direction of the line (rad); ``crossing``: unused.
+        spacing_m: ``crossing``: spacing within a group; ``random``: spacing of the
+            goals (m).
+        distance_m: ``crossing``: distance of each group from the origin (m).
+        named: A named extra case, reported apart from the randomized ones.
+    """
+
+    name: str
+    kind: Kind
+    agents: int
+    seed: int
+    dynamics: Dynamics = "single"
+    max_steps: int = 3000
+    arena_m: float = 0.0
+    radius_m: float = 0.0
+    noise_m: float = 0.0
+    angle_rad: float = 0.0
+    spacing_m: float = 0.0
+    distance_m: float = 0.0
+    named: bool = False
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise InvalidParameterError("kind", self.kind, f"must be one of {KINDS}")
+        if self.dynamics not in ("single", "unicycle"):
+            raise InvalidParameterError("dynamics", self.dynamics, "must be single or unicycle")
+        if not isinstance(self.max_steps, int) or self.max_steps < 1:
+            raise InvalidParameterError("max_steps", self.max_steps, "must be an integer >= 1")
+        _validation.non_negative("noise_m", self.noise_m)
+
+    def build(self) -> Scenario:
+        """The case's scenario (deterministic)."""
+        rng = np.random.default_rng(self.seed)
+        if self.kind == "random":
+            starts, goals = random_start_goal(
+                rng, self.agents, self.arena_m, SPACING_FACTOR * SAFETY_DISTANCE_M, self.spacing_m
+            )
+            scenario = _scenario(self.name, starts, goals)
+        elif self.kind == "circle":
+            scenario = circle_swap(self.agents, self.radius_m, self.noise_m, seed=self.seed)
+        elif self.kind == "head_on":
+            line = head_on(2.0 * self.radius_m, self.noise_m)
+            cos, sin = math.cos(self.angle_rad), math.sin(self.angle_rad)
+            turn = np.array([[cos, sin], [-sin, cos]])
+            scenario = _scenario(self.name, line.start_positions @ turn, line.goals @ turn)
+        elif self.kind == "antipodal":
+            starts = _antipodal_starts(rng, self.agents, self.radius_m)
+            goals = -starts  # exact antipodes (negation is exact in floating point)
+            if self.noise_m > 0:
+                starts = starts + rng.normal(scale=self.noise_m, size=starts.shape)
+            scenario = _scenario(self.name, starts, goals)
+        else:
+            scenario = crossing_groups(self.agents, self.spacing_m, self.distance_m, self.seed)
+        return Scenario(
+            self.name,
+            scenario.start_positions,
+            scenario.start_headings,
+            scenario.goals,
+            scenario.robot_ids,
+        )
+
+    def config(self, filter_name: str = "local", deadlock: str = "right_hand") -> SimConfig:
+        """The simulator settings of the case (defaults apart from these)."""
+        return SimConfig(
+            filter=filter_name,  # type: ignore[arg-type]
+            dynamics=self.dynamics,
+            max_steps=self.max_steps,
+            deadlock=deadlock,  # type: ignore[arg-type]
+        )
+
+
+def random_start_goal(
+    rng: np.random.Generator,
+    count: int,
+    arena_m: float,
+    spacing_m: float,
+    goal_spacing_m: float | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """Random starts and independent random goals in a square arena of side ``arena_m``
+    centred on the origin: starts pairwise ``spacing_m`` apart, goals pairwise
+    ``goal_spacing_m`` apart (default ``spacing_m``) (m).
+
+    Raises:
+        InvalidParameterError: the robots do not fit at that spacing.
+    """
+    arena_m = _validation.positive("arena_m", arena_m)
+    spacing_m = _validation.positive("spacing_m", spacing_m)
+    goal_spacing = spacing_m if goal_spacing_m is None else goal_spacing_m
+    goal_spacing = _validation.positive("goal_spacing_m", goal_spacing)
+    return (
+        _spread(rng, count, arena_m, spacing_m),
+        _spread(rng, count, arena_m, goal_spacing),
+    )
+
+
+def _spread(rng: np.random.Generator, count: int, arena_m: float, spacing_m: float) -> FloatArray:
+    points = np.empty((0, 2))
+    for _ in range(500 * count + 1000):
+        candidate = rng.uniform(-arena_m / 2.0, arena_m / 2.0, size=2)
+        if len(points) == 0 or np.min(np.linalg.norm(points - candidate, axis=1)) >= spacing_m:
+            points = np.vstack([points, candidate])
+            if len(points) == count:
+                return points
+    raise InvalidParameterError(
+        "arena_m", arena_m, f"cannot place {count} robots {spacing_m:.3f} m apart in it"
+    )
+
+
+def _antipodal_starts(rng: np.random.Generator, count: int, radius_m: float) -> FloatArray:
+    """``count`` points at random angles on a circle, pairwise at least
+    ``SPACING_FACTOR * Ds`` apart (m)."""
+    chord = SPACING_FACTOR * SAFETY_DISTANCE_M
+    min_angle = 2.0 * math.asin(min(1.0, chord / (2.0 * radius_m)))
+    angles: list[float] = []
+    for _ in range(500 * count + 1000):
+        candidate = float(rng.uniform(0.0, 2.0 * math.pi))
+        if all(_angle_gap(candidate, a) >= min_angle * 1.0001 for a in angles):
+            angles.append(candidate)
+            if len(angles) == count:
+                ring = np.array(angles)
+                return radius_m * np.column_stack([np.cos(ring), np.sin(ring)])
+    raise InvalidParameterError(
+        "radius_m", radius_m, f"cannot place {count} robots {chord:.3f} m apart on it"
+    )
+
+
+def _angle_gap(a: float, b: float) -> float:
+    gap = abs(a - b) % (2.0 * math.pi)
+    return min(gap, 2.0 * math.pi - gap)
+
+
+def _scenario(name: str, starts: FloatArray, goals: FloatArray) -> Scenario:
+    gap = goals - starts
+    headings = np.arctan2(gap[:, 1], gap[:, 0])
+    ids = tuple(f"r{i}" for i in range(len(starts)))
+    return Scenario(name, starts, headings, goals, ids)
+
+
+def _budget(starts: FloatArray, goals: FloatArray, dt_s: float) -> int:
+    longest = float(np.max(np.linalg.norm(goals - starts, axis=1)))
+    return math.ceil((SLACK_S + BUDGET_FACTOR * longest / SPEED_MPS) / dt_s)
+
+
+def draw_case(
+    suite_seed: int, index: int, goal_spacing_factor: float = GOAL_SPACING_FACTOR
+) -> SuiteCase:
+    """Case ``index`` of the suite with seed ``suite_seed`` (its own generator).
+
+    Args:
+        suite_seed: Seed of the suite.
+        index: Position of the case in the suite (>= 0).
+        goal_spacing_factor: ``random`` cases: goals at least this many times Ds apart.
+    """
+    if not goal_spacing_factor >= 1.0:
+        raise InvalidParameterError("goal_spacing", goal_spacing_factor, "must be >= 1 (x Ds)")
+    rng = np.random.default_rng([suite_seed, index])
+    kind: Kind = KINDS[int(rng.choice(len(KINDS), p=KIND_WEIGHTS))]
+    seed = int(rng.integers(0, 2**31 - 1))
+    ds = SAFETY_DISTANCE_M
+    noise = float(rng.choice([0.0, 0.001, 0.01]))
+    if kind == "random":
+        agents = int(rng.integers(2, MAX_AGENTS + 1))
+        density = float(rng.uniform(0.04, 0.22))
+        goal_spacing = round(goal_spacing_factor * ds, 6)
+        arena = max(
+            1.0,
+            math.sqrt(agents * math.pi * (ds / 2.0) ** 2 / density),
+            math.sqrt(agents * math.pi * (goal_spacing / 2.0) ** 2 / GOAL_COVERAGE),
+        )
+        case = SuiteCase("", kind, agents, seed, arena_m=round(arena, 4), spacing_m=goal_spacing)
+    elif kind == "circle":
+        agents = int(rng.integers(2, MAX_AGENTS + 1))
+        smallest = max(0.5, 1.25 * ds / (2.0 * math.sin(math.pi / agents)))
+        radius = round(smallest + float(rng.uniform(0.0, 0.6)), 4)
+        case = SuiteCase("", kind, agents, seed, radius_m=radius, noise_m=noise)
+    elif kind == "head_on":
+        half = round(float(rng.uniform(0.3, 1.5)), 4)
+        angle = round(float(rng.uniform(0.0, 2.0 * math.pi)), 6)
+        case = SuiteCase("", kind, 2, seed, radius_m=half, noise_m=noise, angle_rad=angle)
+    elif kind == "antipodal":
+        agents = int(rng.integers(3, 17))
+        radius = round(max(0.6, agents * 1.3 * ds / math.pi) + float(rng.uniform(0.0, 0.6)), 4)
+        case = SuiteCase("", kind, agents, seed, radius_m=radius, noise_m=noise)
+    else:
+        agents = int(rng.integers(4, 17))
+        spacing = round(float(rng.uniform(1.3 * ds, 0.4)), 4)
+        # The groups' ends must not meet at the start: the corner robots of the west
+        # column and the south row are sqrt(2) * (distance - half extent) apart.
+        extent = (agents - agents // 2 - 1) / 2.0 * spacing
+        distance = round(max(float(rng.uniform(1.0, 2.0)), extent + 2.0 * ds), 4)
+        case = SuiteCase("", kind, agents, seed, spacing_m=spacing, distance_m=distance)
+    unicycle = kind in ("random", "circle") and noise > 0 and rng.uniform() < 0.2
+    case = _with(case, name=f"{index:03d}-{kind}{case.agents}", dynamics=_dyn(unicycle))
+    scenario = case.build()
+    for _ in range(100):
+        # Start noise can bring two robots closer than Ds: draw the noise again.
+        if _apart(scenario.start_positions) and _apart(scenario.goals):
+            break
+        case = _with(case, seed=int(rng.integers(0, 2**31 - 1)))
+        scenario = case.build()
+    else:  # pragma: no cover - the radii above leave room for the noise
+        raise InvalidParameterError("case", case.name, "no valid draw in 100 tries")
+    return _with(case, max_steps=_budget(scenario.start_positions, scenario.goals, 0.033))
+
+
+def _apart(points: FloatArray, spacing_m: float = SAFETY_DISTANCE_M) -> bool:
+    """Whether every pair of points is at least ``spacing_m`` apart (m)."""
+    if len(points) < 2:
+        return True
+    first, second = np.triu_indices(len(points), k=1)
+    gaps = points[first] - points[second]
+    return bool(np.sqrt(np.einsum("pk,pk->p", gaps, gaps)).min() >= spacing_m)
+
+
+def _dyn(unicycle: bool) -> Dynamics:
+    return "unicycle" if unicycle else "single"
+
+
+def _with(case: SuiteCase, **changes: Any) -> SuiteCase:
+    return SuiteCase(**{**asdict(case), **changes})
+
+
+def draw_suite(
+    count: int = DEFAULT_COUNT, seed: int = 0, goal_spacing_factor: float = GOAL_SPACING_FACTOR
+) -> list[SuiteCase]:
+    """The randomized suite: cases ``0 .. count-1`` of the suite with this seed."""
+    if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+        raise InvalidParameterError("count", count, "must be an integer >= 1")
+    return [draw_case(seed, index, goal_spacing_factor) for index in range(count)]
+
+
+def named_cases() -> list[SuiteCase]:
+    """Named extra cases: the seed's symmetric traps and the dense 64-robot circle."""
+    return [
+        SuiteCase("head_on-exact", "head_on", 2, 0, radius_m=1.0, max_steps=1500, named=True),
+        SuiteCase("circle8-noise0", "circle", 8, 0, radius_m=1.0, max_steps=3000, named=True),
+        SuiteCase("circle32-noise0", "circle", 32, 0, radius_m=1.0, max_steps=6000, named=True),
+        SuiteCase(
+            "circle64-r2", "circle", 64, 0, radius_m=2.0, noise_m=0.001, max_steps=6000, named=True
+        ),
+        SuiteCase("circle64-r2-noise0", "circle", 64, 0, radius_m=2.0, max_steps=6000, named=True),
+    ]
+
+
+def run_case(
+    case: SuiteCase, filter_name: str = "local", deadlock: str = "right_hand"
+) -> dict[str, Any]:
+    """Simulate one case and return its record (JSON-ready)."""
+    scenario = case.build()
+    config = case.config(filter_name, deadlock)
+    started = time.perf_counter()
+    metrics = simulate(scenario, config, lone_baseline=False).metrics
+    return {
+        **asdict(case),
+        "finished": metrics.reached_all,
+        "makespan_s": metrics.reach_time_s,
+        "steps": metrics.steps,
+        "agents_at_goal": metrics.agents_at_goal,
+        "min_distance_m": metrics.min_pair_distance_m if scenario.count > 1 else None,
+        "min_start_distance_m": scenario.min_start_distance_m() if scenario.count > 1 else None,
+        "collision_steps": metrics.collision_steps,
+        "collision_pairs": metrics.collision_pairs,
+        "infeasible_count": metrics.infeasible_count,
+        "deadlock_events": metrics.deadlock_events,
+        "deadlock_episodes": metrics.deadlock_episodes,
+        "deadlock_resolved": metrics.deadlock_resolved,
+        "deadlock_unresolved": metrics.deadlock_unresolved,
+        "deadlock_blocked_s": metrics.deadlock_blocked_s,
+        "perturbed_fraction": metrics.perturbed_fraction,
+        "wall_time_s": time.perf_counter() - started,
+    }
+
+
+def _run_one(job: tuple[SuiteCase, str, str]) -> dict[str, Any]:
+    return run_case(*job)
+
+
+def run_suite(
+    cases: Sequence[SuiteCase],
+    filter_name: str = "local",
+    deadlock: str = "right_hand",
+    jobs: int = 1,
+    progress: Callable[[int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every case (``jobs`` worker processes) and return the records in order."""
+    if not isinstance(jobs, int) or jobs < 1:
+        raise InvalidParameterError("jobs", jobs, "must be an integer >= 1")
+    SimConfig(filter=filter_name, deadlock=deadlock)  # type: ignore[arg-type]  # validates
+    work = [(case, filter_name, deadlock) for case in cases]
+    records: list[dict[str, Any]] = []
+    results: Iterator[dict[str, Any]]
+    if jobs == 1:
+        results = map(_run_one, work)
+        for record in results:
+            records.append(record)
+            if progress is not None:
+                progress(len(records))
+        return records
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        for record in pool.map(_run_one, work, chunksize=1):
+            records.append(record)
+            if progress is not None:
+                progress(len(records))
+    return records
+
+
+def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Completion rate and totals, overall and per kind (the randomized cases only;
+    named cases are listed apart)."""
+    randomized = [r for r in records if not r["named"]]
+
+    def block(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+        finished = [r for r in rows if r["finished"]]
+        makespans = [r["makespan_s"] for r in finished]
+        distances = [r["min_distance_m"] for r in rows if r["min_distance_m"] is not None]
+        episodes = sum(r["deadlock_episodes"] for r in rows)
+        return {
+            "cases": len(rows),
+            "finished": len(finished),
+            "completion_rate": len(finished) / len(rows) if rows else None,
+            "median_makespan_s": float(np.median(makespans)) if makespans else None,
+            "max_makespan_s": max(makespans) if makespans else None,
+            "min_distance_m": min(distances) if distances else None,
+            "collision_cases": sum(1 for r in rows if r["collision_steps"] > 0),
+            "deadlock_events": sum(r["deadlock_events"] for r in rows),
+            "deadlock_episodes": episodes,
+            "deadlock_resolved": sum(r["deadlock_resolved"] for r in rows),
+            "deadlock_unresolved": sum(r["deadlock_unresolved"] for r in rows),
+            "deadlock_blocked_s": sum(r["deadlock_blocked_s"] for r in rows),
+            "cases_with_deadlock": sum(1 for r in rows if r["deadlock_events"] > 0),
+        }
+
+    single = [r for r in randomized if r["dynamics"] == "single"]
+    return {
+        "overall": block(randomized),
+        "by_kind": {kind: block([r for r in randomized if r["kind"] == kind]) for kind in KINDS},
+        "by_dynamics": {
+            "single": block(single),
+            "unicycle": block([r for r in randomized if r["dynamics"] == "unicycle"]),
+        },
+        "unfinished": [r["name"] for r in records if not r["finished"]],
+        "named": {r["name"]: r["finished"] for r in records if r["named"]},
+    }
+
+
+def markdown(document: dict[str, Any]) -> str:
+    """summary.md of a suite document."""
+    summary = document["summary"]
+
+    def num(value: Any, digits: int = 2) -> str:
+        if value is None:
+            return "-"
+        if isinstance(value, float):
+            return f"{value:.{digits}f}"
+        return str(value)
+
+    def row(label: str, b: dict[str, Any]) -> str:
+        rate = b["completion_rate"]
+        return (
+            f"| {label} | {b['cases']} | {b['finished']} | "
+            f"{_percent(rate)} | {num(b['median_makespan_s'], 1)} | "
+            f"{num(b['max_makespan_s'], 1)} | {num(b['min_distance_m'], 4)} | "
+            f"{b['collision_cases']} | {b['deadlock_events']} | {b['deadlock_episodes']} | "
+            f"{b['deadlock_resolved']} | {b['deadlock_unresolved']} | "
+            f"{num(b['deadlock_blocked_s'], 0)} |"
+        )
+
+    overall = summary["overall"]
+    lines = [
+        "# cbfswarm suite",
+        "",
+        f"Command: `{document['command']}`  ",
+        f"{overall['cases']} randomized cases, seed {document['seed']}, filter "
+        f"{document['filter']}, deadlock rule {document['deadlock']}; "
+        f"{document['wall_time_s']:.0f} s wall time with {document['jobs']} jobs.",
+        "",
+        f"**Completion: {overall['finished']}/{overall['cases']} = "
+        f"{_percent(overall['completion_rate'])}** (target {100 * TARGET_RATE:.0f} %).",
+        "",
+        "Finished: every robot within the goal tolerance before the case's step limit. "
+        "Makespan: time until then (s). Collisions: cases with a pair closer than Ds "
+        "(single integrators never; unicycles can dip below, see README). Deadlock: "
+        "detections, episodes (a robot found blocked), resolved (it then got "
+        "`resolved_m` closer to its goal), unresolved at the end, robot-seconds blocked.",
+        "",
+        "| cases | n | finished | rate | median makespan | max makespan | min distance "
+        "| collision cases | detections | episodes | resolved | unresolved | blocked s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        row("all", overall),
+    ]
+    lines += [row(kind, b) for kind, b in summary["by_kind"].items() if b["cases"]]
+    lines += [row(dyn, b) for dyn, b in summary["by_dynamics"].items() if b["cases"]]
+    named = [r for r in document["cases"] if r["named"]]
+    if named:
+        lines += [
+            "",
+            "## Named cases",
+            "",
+            "| case | N | finished | makespan s | min distance | detections | resolved "
+            "| unresolved |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        lines += [
+            f"| {r['name']} | {r['agents']} | {r['finished']} | {num(r['makespan_s'], 1)} | "
+            f"{num(r['min_distance_m'], 4)} | {r['deadlock_events']} | "
+            f"{r['deadlock_resolved']} | {r['deadlock_unresolved']} |"
+            for r in named
+        ]
+    unfinished = [r for r in document["cases"] if not r["finished"]]
+    lines += ["", "## Unfinished cases", ""]
+    if not unfinished:
+        lines.append("None.")
+    for r in unfinished:
+        lines.append(
+            f"- `{r['name']}` ({r['dynamics']}, seed {r['seed']}): "
+            f"{r['agents_at_goal']}/{r['agents']} at goal after {r['steps']} steps, "
+            f"{r['deadlock_unresolved']} unresolved episodes; rerun with "
+            f"`cbfswarm suite --seed {document['seed']} --only {r['name']}`"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _percent(rate: float | None) -> str:
+    return "-" if rate is None else f"{100 * rate:.1f} %"
+
+
+def json_default(value: Any) -> Any:
+    """JSON encoder hook for numpy scalars."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serializable: {type(value).__name__}")

@@ -1,0 +1,475 @@
+"""The schema engine of the wire protocol: payload limits, field checks, message classes.
+
+Payloads are msgpack maps with short string field names plus ``"v"`` (the protocol
+version, :data:`PROTOCOL_VERSION`) and ``"t"`` (the type tag, e.g. ``"pose"``). Every
+field listed in a schema must be present (optional values are sent as nil); unknown
+fields are rejected. Floats must be finite; msgpack integers are accepted for float
+fields (some encoders write ``1.0`` as ``1``) but booleans are never accepted as
+numbers, and floats never as integers. A payload may hold at most
+:data:`MAX_CONTAINERS` maps and arrays (a :class:`~cbfswarm.wire.messages.SimTick` one
+more per pose).
+
+A message is a frozen dataclass whose every field is declared once, with
+:func:`wire_field`: its Python name, type and default come from the annotation, its wire
+name and its check from the call. :func:`message` turns such a class into a message
+type; the same checks run on construction and on decoding, so both accept the same
+values. Decoding is strict: any malformed payload raises
+:class:`~cbfswarm.errors.DecodeError` and nothing else.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+import re
+from collections.abc import Callable
+from typing import Any, ClassVar, Self, TypeAlias, TypeVar, dataclass_transform
+
+import msgpack
+
+from cbfswarm.errors import DecodeError
+from cbfswarm.wire.keys import (
+    ID_PATTERN,
+    RESERVED_ROBOT_IDS,
+    ShortRepr,
+    id_match,
+    invalid_parameter,
+)
+
+__all__ = [
+    "DEFAULT_ARENA_HALF_SIZE_M",
+    "MAX_ABS_POSITION_M",
+    "MAX_CONTAINERS",
+    "MAX_FUTURE_STAMP_S",
+    "MAX_INT",
+    "MAX_PAYLOAD_BYTES",
+    "MAX_TEXT_LEN",
+    "MAX_TOKEN_LEN",
+    "PROTOCOL_VERSION",
+    "TOKEN_PATTERN",
+    "FieldError",
+    "MessageBase",
+    "WireField",
+    "message",
+    "unpack",
+    "wire_field",
+]
+
+PROTOCOL_VERSION = 1
+"""Version carried in every payload (``"v"``); decoders accept exactly this value."""
+
+MAX_PAYLOAD_BYTES = 1 << 20
+"""Largest accepted payload (1 MiB) for every message except a ``SimTick``."""
+
+MAX_TOKEN_LEN = 64
+"""Longest token string (frame name, filter status), in characters."""
+
+MAX_TEXT_LEN = 1024
+"""Longest free-text string (goal rejection reason, last error), in characters."""
+
+MAX_INT = (1 << 63) - 1
+"""Largest integer field value (fits a signed 64-bit integer in every language)."""
+
+MAX_ABS_POSITION_M = 1e6
+"""Largest accepted ``|x|`` / ``|y|`` of a position (``Pose``, ``Goal``), metres.
+
+1000 km is far beyond any arena; larger values are absurd and overflow squared
+distances (``(1e200) ** 2`` is ``inf``), so decoders reject them."""
+
+MAX_CONTAINERS = 8
+"""Most msgpack maps + arrays accepted in one payload (every message but a ``SimTick``,
+which may hold one more per pose). Bounds the memory and time a hostile payload costs:
+1 MiB of empty maps would otherwise become a million Python dicts."""
+
+MAX_FUTURE_STAMP_S = 2.0
+"""Receiver rule: an agent drops a message stamped more than this many seconds ahead
+of its own wall clock (clocks of one swarm must agree to better than that, e.g. NTP).
+A pose from the future would otherwise shadow every genuine later pose of its robot
+(receivers keep the newest stamp). Sim-time stamps are always in the past."""
+
+DEFAULT_ARENA_HALF_SIZE_M = 100.0
+"""Default arena of an agent: it rejects goals with ``|x|`` or ``|y|`` beyond this (m)."""
+
+TOKEN_PATTERN = r"[A-Za-z0-9_./-]{1,64}"
+"""Regular expression a token (frame name, filter status) must match in full."""
+
+_token_match = re.compile(TOKEN_PATTERN).fullmatch
+
+
+# --------------------------------------------------------------------------------------
+# Field checks: each returns the normalized value or raises FieldError(reason). They are
+# shared by construction (__post_init__) and decoding, so both accept the same values.
+# --------------------------------------------------------------------------------------
+
+
+class FieldError(Exception):
+    """A field value is not acceptable (``reason`` says why)."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+Check: TypeAlias = Callable[[Any], Any]
+
+
+def type_name(value: object) -> str:
+    return type(value).__name__
+
+
+def _as_float(value: object) -> float:
+    """Coerce a number (not bool) to a finite float, else raise FieldError."""
+    if type(value) is float:
+        if math.isfinite(value):
+            return value
+        raise FieldError(f"must be finite, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise FieldError(f"must be a number, got {type_name(value)}")
+    try:
+        value_f = float(value)
+    except (OverflowError, TypeError, ValueError):
+        raise FieldError(f"must be a finite number, got {ShortRepr(value)!r}") from None
+    if not math.isfinite(value_f):
+        raise FieldError(f"must be finite, got {ShortRepr(value)!r}")
+    return value_f
+
+
+def float_check(lo: float | None = None, hi: float | None = None) -> Check:
+    """A finite float, optionally within ``[lo, hi]``."""
+    if lo is None and hi is None:
+        return _as_float
+
+    lo_v = -math.inf if lo is None else lo
+    hi_v = math.inf if hi is None else hi
+    if hi is None:
+        bounds = f">= {lo_v}"
+    elif lo is None:
+        bounds = f"<= {hi_v}"
+    else:
+        bounds = f"in [{lo_v}, {hi_v}]"
+
+    def check(value: object) -> float:
+        value_f = _as_float(value)
+        if not lo_v <= value_f <= hi_v:
+            raise FieldError(f"must be {bounds}, got {value_f!r}")
+        return value_f
+
+    return check
+
+
+def int_check(value: object) -> int:
+    """A non-negative integer (not bool, not float) <= MAX_INT."""
+    if type(value) is not int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise FieldError(f"must be an int, got {type_name(value)}")
+        value = int(value)
+    if not 0 <= value <= MAX_INT:
+        raise FieldError(f"must be in [0, 2**63 - 1], got {ShortRepr(value)!r}")
+    return value
+
+
+def bool_check(value: object) -> bool:
+    if type(value) is not bool:
+        raise FieldError(f"must be a bool, got {type_name(value)}")
+    return value
+
+
+def optional(check: Check) -> Check:
+    """``check``, or nil."""
+
+    def optional_check(value: object) -> object:
+        return None if value is None else check(value)
+
+    return optional_check
+
+
+def identifier(*, robot: bool) -> Check:
+    """A swarm / robot / issuer id (a robot id may not be reserved)."""
+
+    def check(value: object) -> str:
+        if not isinstance(value, str):
+            raise FieldError(f"must be a str, got {type_name(value)}")
+        if id_match(value) is None:
+            raise FieldError(f"{value[:80]!r} does not match {ID_PATTERN}")
+        if robot and value in RESERVED_ROBOT_IDS:
+            raise FieldError(f"{value!r} is reserved")
+        return str(value)
+
+    return check
+
+
+def token(value: object) -> str:
+    if not isinstance(value, str):
+        raise FieldError(f"must be a str, got {type_name(value)}")
+    if _token_match(value) is None:
+        raise FieldError(f"{value[:80]!r} does not match {TOKEN_PATTERN}")
+    return str(value)
+
+
+def text(value: object) -> str:
+    if not isinstance(value, str):
+        raise FieldError(f"must be a str, got {type_name(value)}")
+    if len(value) > MAX_TEXT_LEN:
+        raise FieldError(f"must be at most {MAX_TEXT_LEN} characters, got {len(value)}")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        raise FieldError("must be encodable as UTF-8") from None
+    return str(value)
+
+
+def choice(options: frozenset[str]) -> Check:
+    def check(value: object) -> str:
+        if not isinstance(value, str) or value not in options:
+            raise FieldError(f"must be one of {sorted(options)}, got {value!r}"[:200])
+        return str(value)
+
+    return check
+
+
+ROBOT = identifier(robot=True)
+ISSUER = identifier(robot=False)
+FINITE = float_check()
+NON_NEGATIVE = float_check(0.0)
+DUTY = float_check(-1.0, 1.0)
+POSITION = float_check(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
+
+
+def _identity(value: object) -> object:
+    return value
+
+
+# --------------------------------------------------------------------------------------
+# Fields and messages
+# --------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True, slots=True)
+class WireField:
+    """How one dataclass field travels: its wire name and its check.
+
+    Attributes:
+        attr: Python attribute name (filled in by :func:`message`).
+        wire: Key of the field in the msgpack map.
+        check: Validates and normalizes a value (construction and decoding).
+        from_wire: Decodes a wire value (default ``check``); nested messages only.
+        to_wire: Encodes an attribute (default identity); nested messages only.
+    """
+
+    attr: str
+    wire: str
+    check: Check
+    from_wire: Check | None = None
+    to_wire: Check = _identity
+
+
+_WIRE = "cbfswarm.wire"  # key of a WireField in a dataclass field's metadata
+
+
+def wire_field(
+    wire: str,
+    check: Check,
+    *,
+    default: Any = dataclasses.MISSING,
+    from_wire: Check | None = None,
+    to_wire: Check = _identity,
+) -> Any:
+    """Declare a message field: wire name ``wire``, validated by ``check``."""
+    spec = WireField("", wire, check, from_wire, to_wire)
+    return dataclasses.field(default=default, metadata={_WIRE: spec})
+
+
+_HEADER_KEYS = frozenset({"v", "t"})
+
+M = TypeVar("M", bound="MessageBase")
+
+
+@dataclass_transform(frozen_default=True, field_specifiers=(wire_field,))
+def message(
+    tag: str,
+    *,
+    kw_only: bool = False,
+    max_payload_bytes: int = MAX_PAYLOAD_BYTES,
+    max_containers: int = MAX_CONTAINERS,
+) -> Callable[[type[M]], type[M]]:
+    """Class decorator: a frozen, slotted dataclass that is the message ``tag``."""
+
+    def build(cls: type[M]) -> type[M]:
+        made = dataclasses.dataclass(frozen=True, slots=True, kw_only=kw_only)(cls)
+        specs = []
+        for f in dataclasses.fields(made):  # type: ignore[arg-type]
+            spec = f.metadata.get(_WIRE)
+            if spec is None:
+                raise TypeError(f"{cls.__name__}.{f.name}: declare it with wire_field()")
+            specs.append(dataclasses.replace(spec, attr=f.name))
+        wire_keys = [spec.wire for spec in specs]
+        if len(set(wire_keys)) != len(wire_keys) or _HEADER_KEYS & set(wire_keys):
+            raise TypeError(f"{cls.__name__}: wire field names collide: {wire_keys}")
+        made.TYPE_TAG = tag
+        made.MAX_PAYLOAD_BYTES = max_payload_bytes
+        made.MAX_CONTAINERS = max_containers
+        made.FIELDS = tuple(specs)
+        made._WIRE_KEYS = frozenset(wire_keys)
+        return made
+
+    return build
+
+
+def _nbytes(payload: bytes | bytearray | memoryview) -> int:
+    return payload.nbytes if isinstance(payload, memoryview) else len(payload)
+
+
+class _TooManyContainersError(Exception):
+    pass
+
+
+def unpack(
+    kind: str, payload: object, limit: int, max_containers: int = MAX_CONTAINERS
+) -> dict[Any, Any]:
+    """Bytes -> top-level msgpack map, or DecodeError.
+
+    At most ``max_containers`` maps + arrays are built: the hooks run as each one is
+    completed, so a payload packed with empty maps fails after that many, not after a
+    million allocations.
+    """
+    if not isinstance(payload, bytes | bytearray | memoryview):
+        hint = " (use sample.payload.to_bytes())" if type_name(payload) == "ZBytes" else ""
+        raise DecodeError(kind, f"payload must be bytes, got {type_name(payload)}{hint}")
+    size = _nbytes(payload)
+    if size == 0:
+        raise DecodeError(kind, "empty payload")
+    if size > limit:
+        raise DecodeError(kind, f"payload is {size} bytes, limit is {limit}")
+    budget = max_containers
+
+    def count(container: Any) -> Any:
+        nonlocal budget
+        budget -= 1
+        if budget < 0:
+            raise _TooManyContainersError
+        return container
+
+    try:
+        data = msgpack.unpackb(
+            payload,
+            raw=False,
+            strict_map_key=True,
+            timestamp=0,
+            object_hook=count,
+            list_hook=count,
+        )
+    except _TooManyContainersError:
+        raise DecodeError(kind, f"more than {max_containers} maps / arrays") from None
+    except Exception as exc:  # msgpack raises many types (ExtraData, FormatError, ...)
+        detail = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+        raise DecodeError(kind, f"not valid msgpack ({detail})"[:300]) from None
+    if type(data) is not dict:
+        raise DecodeError(kind, f"top level must be a map, got {type_name(data)}")
+    return data
+
+
+def check_version(kind: str, data: dict[Any, Any]) -> str:
+    """Check ``"v"`` and return the ``"t"`` type tag."""
+    version = data.get("v")
+    if type(version) is not int:
+        if "v" not in data:
+            raise DecodeError(kind, "missing protocol version field 'v'")
+        raise DecodeError(kind, f"protocol version 'v' must be an int, got {type_name(version)}")
+    if version != PROTOCOL_VERSION:
+        raise DecodeError(
+            kind, f"unsupported protocol version {version}, expected {PROTOCOL_VERSION}"
+        )
+    tag = data.get("t")
+    if type(tag) is not str:
+        if "t" not in data:
+            raise DecodeError(kind, "missing type tag field 't'")
+        raise DecodeError(kind, f"type tag 't' must be a str, got {type_name(tag)}")
+    return tag
+
+
+class MessageBase:
+    """Shared encode / decode / validation of the message dataclasses (see
+    :func:`message`)."""
+
+    __slots__ = ()
+
+    version: ClassVar[int] = PROTOCOL_VERSION
+    """Protocol version this class encodes (:data:`PROTOCOL_VERSION`)."""
+    TYPE_TAG: ClassVar[str]
+    """Value of the ``"t"`` field."""
+    MAX_PAYLOAD_BYTES: ClassVar[int] = MAX_PAYLOAD_BYTES
+    """Largest payload :meth:`decode` accepts."""
+    MAX_CONTAINERS: ClassVar[int] = MAX_CONTAINERS
+    """Most msgpack maps + arrays :meth:`decode` accepts in one payload."""
+    FIELDS: ClassVar[tuple[WireField, ...]]
+    """The fields, in declaration order (wire name and check of each)."""
+    _WIRE_KEYS: ClassVar[frozenset[str]]
+
+    def __post_init__(self) -> None:
+        for f in self.FIELDS:
+            value = getattr(self, f.attr)
+            try:
+                checked = f.check(value)
+            except FieldError as exc:
+                raise invalid_parameter(f.attr, value, exc.reason) from None
+            if checked is not value:
+                object.__setattr__(self, f.attr, checked)
+
+    def to_wire(self) -> dict[str, Any]:
+        """The field map (without ``"v"`` / ``"t"``)."""
+        return {f.wire: f.to_wire(getattr(self, f.attr)) for f in self.FIELDS}
+
+    @classmethod
+    def from_wire(cls, data: dict[Any, Any], n_header: int) -> Self:
+        """Build from a wire map (header already checked); raises FieldError."""
+        fields = cls.FIELDS
+        if len(data) != len(fields) + n_header:
+            wire_keys = cls._WIRE_KEYS
+            missing = sorted(wire_keys - data.keys())
+            if missing:
+                raise FieldError(f"missing field(s) {missing}")
+            header = _HEADER_KEYS if n_header else frozenset()
+            unknown = sorted(repr(k) for k in data.keys() - wire_keys - header)
+            raise FieldError(f"unknown field(s) {', '.join(unknown)}"[:300])
+        obj = object.__new__(cls)
+        for f in fields:
+            try:
+                raw = data[f.wire]
+            except KeyError:
+                raise FieldError(f"missing field {f.wire!r} ({f.attr})") from None
+            try:
+                value = (f.from_wire or f.check)(raw)
+            except FieldError as exc:
+                raise FieldError(f"field {f.wire!r} ({f.attr}): {exc.reason}") from None
+            object.__setattr__(obj, f.attr, value)
+        return obj
+
+    def encode(self) -> bytes:
+        """Serialize to a msgpack payload (``{"v": 1, "t": TYPE_TAG, ...fields}``)."""
+        data: dict[str, Any] = {"v": PROTOCOL_VERSION, "t": self.TYPE_TAG}
+        data.update(self.to_wire())
+        payload: bytes = msgpack.packb(data)
+        return payload
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Self:
+        """Parse and validate a payload produced by :meth:`encode` (or any other client).
+
+        Raises:
+            DecodeError: anything wrong with the payload (and no other exception).
+        """
+        kind = cls.TYPE_TAG
+        data = unpack(kind, payload, cls.MAX_PAYLOAD_BYTES, cls.MAX_CONTAINERS)
+        tag = check_version(kind, data)
+        if tag != kind:
+            raise DecodeError(kind, f"type tag mismatch: expected {kind!r}, got {tag[:80]!r}")
+        try:
+            return cls.from_wire(data, 2)
+        except FieldError as exc:
+            raise DecodeError(kind, exc.reason) from None
+
+
+def payload_size(payload: bytes | bytearray | memoryview) -> int:
+    """Size of a payload in bytes."""
+    return _nbytes(payload)

@@ -1,0 +1,202 @@
+"""`cbfswarm suite`: valid seeded scenarios, a CI-sized subset that all finishes, the
+records and outputs, and the CLI."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cbfswarm.cli import main
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.experiments import suite
+from cbfswarm.experiments.suite import KINDS, SuiteCase, draw_case, draw_suite, run_case, run_suite
+
+DS = 0.17
+CI_CASES = 24
+
+
+def _min_pair_distance(points: np.ndarray) -> float:
+    if len(points) < 2:
+        return np.inf
+    first, second = np.triu_indices(len(points), k=1)
+    return float(np.linalg.norm(points[first] - points[second], axis=1).min())
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(
+    suite_seed=st.integers(0, 2**31 - 1),
+    index=st.integers(0, 10_000),
+    goal_spacing=st.sampled_from([1.05, 1.5, suite.GOAL_SPACING_FACTOR]),
+)
+def test_drawn_scenarios_are_valid(suite_seed: int, index: int, goal_spacing: float) -> None:
+    case = draw_case(suite_seed, index, goal_spacing)
+    scenario = case.build()
+    assert case.kind in KINDS and case.name.startswith(f"{index:03d}-{case.kind}")
+    assert scenario.count == case.agents
+    assert 2 <= scenario.count <= suite.MAX_AGENTS
+    assert np.all(np.isfinite(scenario.start_positions)) and np.all(np.isfinite(scenario.goals))
+    # Starts pairwise, and goals pairwise, at least Ds apart.
+    assert _min_pair_distance(scenario.start_positions) >= DS
+    assert _min_pair_distance(scenario.goals) >= DS
+    if case.kind == "random":
+        assert _min_pair_distance(scenario.goals) >= goal_spacing * DS - 1e-9
+        half = case.arena_m / 2.0
+        assert np.all(np.abs(scenario.start_positions) <= half)
+        assert np.all(np.abs(scenario.goals) <= half)
+    if case.kind in ("head_on", "antipodal") and case.noise_m == 0.0:
+        # Exactly point-symmetric goals: the seed's trap, to the last bit.
+        if case.kind == "head_on":
+            assert np.array_equal(scenario.goals, scenario.start_positions[::-1])
+        assert np.array_equal(scenario.goals, -scenario.start_positions)
+    # The step budget covers the longest trip at full speed, many times over.
+    longest = np.linalg.norm(scenario.goals - scenario.start_positions, axis=1).max()
+    assert case.max_steps * 0.033 >= suite.BUDGET_FACTOR * longest / 0.2
+    # Deterministic: the same draw rebuilds the same scenario.
+    again = draw_case(suite_seed, index, goal_spacing).build()
+    assert np.array_equal(again.start_positions, scenario.start_positions)
+    assert np.array_equal(again.goals, scenario.goals)
+
+
+def test_suites_are_prefixes_of_each_other_and_mix_every_kind() -> None:
+    full = draw_suite(200, seed=0)
+    assert draw_suite(20, seed=0) == full[:20]
+    assert draw_suite(20, seed=1) != full[:20]
+    kinds = Counter(case.kind for case in full)
+    assert set(kinds) == set(KINDS)
+    assert kinds["random"] > kinds["crossing"]
+    assert any(c.kind == "circle" and c.noise_m == 0.0 for c in full)
+    assert any(c.kind == "head_on" and c.noise_m == 0.0 for c in full)
+    assert any(c.dynamics == "unicycle" for c in full)
+    assert sum(c.dynamics == "single" for c in full) > 150
+    assert len({c.name for c in full}) == len(full)
+
+
+def test_ci_subset_all_finish_safely() -> None:
+    cases = draw_suite(CI_CASES, seed=0)
+    done: list[int] = []
+    records = run_suite(cases, jobs=1, progress=done.append)
+    assert done == list(range(1, CI_CASES + 1))
+    assert [r["name"] for r in records] == [c.name for c in cases]
+    for record in records:
+        assert record["finished"], record["name"]
+        assert record["agents_at_goal"] == record["agents"]
+        assert record["makespan_s"] is not None and record["makespan_s"] > 0
+        if record["dynamics"] == "single":
+            assert record["collision_steps"] == 0
+            assert record["min_distance_m"] >= DS - 1e-9
+        # Every episode the rule opened was resolved by the end of a finished run.
+        assert record["deadlock_unresolved"] == 0
+        assert record["deadlock_resolved"] == record["deadlock_episodes"]
+        assert record["deadlock_episodes"] <= record["deadlock_events"]
+    summary = suite.summarize(records)
+    assert summary["overall"]["completion_rate"] == 1.0
+    assert summary["unfinished"] == []
+    assert summary["overall"]["deadlock_events"] == sum(r["deadlock_events"] for r in records)
+
+
+def test_exact_head_on_case_needs_the_rule() -> None:
+    case = next(c for c in suite.named_cases() if c.name == "head_on-exact")
+    plain = run_case(case, deadlock="none")
+    assert not plain["finished"] and plain["deadlock_events"] == 0
+    ruled = run_case(case)
+    assert ruled["finished"] and ruled["deadlock_resolved"] >= 2
+    assert ruled["deadlock_unresolved"] == 0
+
+
+def test_cli_writes_json_and_summary(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "suite"
+    code = main(
+        ["suite", "--count", "3", "--no-named", "--jobs", "1", "--out", str(out), "--quiet"]
+    )
+    assert code == 0
+    document = json.loads((out / "suite.json").read_text())
+    overall = document["summary"]["overall"]
+    assert overall["cases"] == 3 == len(document["cases"])
+    assert overall["completion_rate"] == overall["finished"] / 3
+    assert document["command"].startswith("cbfswarm suite --count 3 --seed 0")
+    for key in (
+        "finished",
+        "makespan_s",
+        "min_distance_m",
+        "collision_steps",
+        "deadlock_events",
+        "deadlock_episodes",
+        "deadlock_resolved",
+        "deadlock_unresolved",
+        "deadlock_blocked_s",
+    ):
+        assert all(key in record for record in document["cases"]), key
+    summary = (out / "summary.md").read_text()
+    assert "Completion:" in summary and "| all | 3 |" in summary
+    # Re-running one case by name, and a CI gate that cannot be met.
+    only = draw_suite(3)[1].name
+    code = main(
+        [
+            "suite",
+            "--count",
+            "3",
+            "--only",
+            only,
+            "--out",
+            str(out),
+            "--quiet",
+            "--jobs",
+            "1",
+            "--fail-below",
+            "1.01",
+        ]
+    )
+    assert code == 2  # --fail-below outside [0, 1] is a bad argument
+    code = main(
+        [
+            "suite",
+            "--count",
+            "3",
+            "--only",
+            only,
+            "--out",
+            str(out),
+            "--quiet",
+            "--jobs",
+            "1",
+            "--fail-below",
+            "1.0",
+        ]
+    )
+    rerun = json.loads((out / "suite.json").read_text())
+    assert [r["name"] for r in rerun["cases"]] == [only]
+    assert code == (0 if rerun["cases"][0]["finished"] else 1)
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--count", "0"],
+        ["--jobs", "0"],
+        ["--only", "no-such-case"],
+        ["--goal-spacing", "0.5"],
+    ],
+)
+def test_cli_rejects_bad_arguments(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["suite", "--count", "2", "--no-named", "--out", str(tmp_path), "--quiet", *argv])
+    assert code == 2
+    assert "cbfswarm suite: error:" in capsys.readouterr().err
+
+
+def test_bad_cases_are_rejected() -> None:
+    with pytest.raises(InvalidParameterError):
+        SuiteCase("x", "spiral", 2, 0)  # type: ignore[arg-type]
+    with pytest.raises(InvalidParameterError):
+        SuiteCase("x", "circle", 2, 0, max_steps=0)
+    with pytest.raises(InvalidParameterError):
+        draw_suite(0)
+    with pytest.raises(InvalidParameterError):
+        run_suite(draw_suite(1), jobs=0)
