@@ -5,17 +5,14 @@ ranges, sizes, version). A decoded message can still be wrong *for this receiver
 pose published on robot X's key that names robot Y, a stamp from the future, a safe
 velocity for another robot or faster than any filter answer can be, a tick whose nested
 poses disagree with it. The functions here return the reason such a message must be
-dropped (``None`` if it is fine); :class:`DropLog` counts drops per kind and logs them
-without flooding the log.
+dropped (``None`` if it is fine); :class:`~cbfswarm.wire.receive.Receiver` counts the
+drops per kind and logs them without flooding the log.
 """
 
 from __future__ import annotations
 
-import logging
-import threading
 import time
-from collections.abc import Callable
-from typing import Any, ClassVar, TypeAlias
+from typing import ClassVar
 
 from cbfswarm import wire
 from cbfswarm.cbf import FilterStatus
@@ -24,7 +21,6 @@ __all__ = [
     "MAX_SAFE_VELOCITY_TICKS_AHEAD",
     "SPEED_TOLERANCE",
     "Check",
-    "DropLog",
     "GoalPayload",
     "pose_problem",
     "safe_velocity_problem",
@@ -39,8 +35,7 @@ the genuine answers (the agent keeps only the newest ones)."""
 SPEED_TOLERANCE = 1e-3
 """Relative slack on the speed bound of a safe velocity (solver tolerances)."""
 
-Check: TypeAlias = Callable[[Any], str | None]
-"""A receiver check: the reason a decoded message must be dropped, or ``None``."""
+from cbfswarm.wire.receive import Check  # noqa: E402 - the receivers' check type
 
 
 class GoalPayload:
@@ -131,55 +126,3 @@ def safe_velocity_problem(
     if answer.tick > last_tick + MAX_SAFE_VELOCITY_TICKS_AHEAD:
         return f"safe velocity for tick {answer.tick}, but the last step was tick {last_tick}"
     return _stamp_problem("safe velocity", answer.stamp_s, time.time() if now_s is None else now_s)
-
-
-class DropLog:
-    """Counts dropped messages per kind and logs them, rate-limited.
-
-    At most one warning per ``period_s`` per kind; a warning says how many drops of that
-    kind were not logged since the previous one. Thread-safe (Zenoh callbacks).
-
-    Attributes:
-        counts: Drops per kind (``"pose"``, ``"goal"``, ``"sim_tick"``, ...).
-        warnings: Warnings logged so far.
-    """
-
-    def __init__(
-        self,
-        logger: logging.Logger | None = None,
-        period_s: float = 1.0,
-        clock: Callable[[], float] = time.monotonic,
-    ) -> None:
-        self.logger = logger or logging.getLogger("cbfswarm.agent")
-        self.period_s = period_s
-        self.clock = clock
-        self.counts: dict[str, int] = {}
-        self.warnings = 0
-        self._lock = threading.Lock()
-        self._last_log_s: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-
-    @property
-    def total(self) -> int:
-        """Drops of every kind."""
-        with self._lock:
-            return sum(self.counts.values())
-
-    def drop(self, robot: str, kind: str, reason: str) -> None:
-        """Count a dropped ``kind`` message and log it unless one was logged recently."""
-        now_s = self.clock()
-        with self._lock:
-            self.counts[kind] = self.counts.get(kind, 0) + 1
-            last = self._last_log_s.get(kind)
-            if last is not None and now_s - last < self.period_s:
-                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-                return
-            suppressed = self._suppressed.pop(kind, 0)
-            self._last_log_s[kind] = now_s
-            self.warnings += 1
-        since = (
-            f" (+{suppressed} more {kind} drops not logged since the last warning)"
-            if suppressed
-            else ""
-        )
-        self.logger.warning("%s: dropped a %s message: %s%s", robot, kind, reason[:300], since)

@@ -42,6 +42,18 @@ class NeighborPose:
     received_s: float
     tick: int | None
 
+    @classmethod
+    def of(cls, pose: Pose, received_s: float) -> NeighborPose:
+        """The table entry of a received pose."""
+        return cls(
+            pose.robot,
+            np.array([pose.x_m, pose.y_m]),
+            pose.theta_rad,
+            pose.stamp_s,
+            received_s,
+            pose.tick,
+        )
+
     def age_s(self, now_s: float, now_wall_s: float | None = None) -> float:
         """Age of the pose (s): time since reception (``now_s`` on the clock of
         ``received_s``), or, given the wall clock ``now_wall_s``, time since the pose was
@@ -127,14 +139,7 @@ class NeighborTable:
 
     def update(self, pose: Pose, received_s: float) -> bool:
         """Store ``pose`` unless a newer pose of that robot is already known."""
-        entry = NeighborPose(
-            pose.robot,
-            np.array([pose.x_m, pose.y_m]),
-            pose.theta_rad,
-            pose.stamp_s,
-            received_s,
-            pose.tick,
-        )
+        entry = NeighborPose.of(pose, received_s)
         with self._lock:
             known = self._poses.get(pose.robot)
             if known is not None and pose.stamp_s < known.stamp_s:

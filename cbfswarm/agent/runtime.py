@@ -1,12 +1,14 @@
 """The agent process: one robot's control loop over Zenoh.
 
-Each step: the robot's own pose and its neighbours' poses -> P commander -> deadlock
-rule -> local CBF filter (half-shared rows) -> motion mapper -> wheel driver, then a
-status report. Two clocks:
+Each step: the robot's own pose and its neighbours' poses -> commander -> deadlock rule
+-> local CBF filter (or the coordinator's centralized one, :mod:`cbfswarm.agent.central_client`)
+-> motion mapper -> wheel driver, then a status report (:mod:`cbfswarm.agent.status`).
+Two clocks:
 
 - ``lockstep``: the simulator publishes tick k with every pose; the agent answers with
   the command for tick k, computed from exactly those poses.
-- ``realtime``: the agent runs its own timer and uses the latest pose of each robot.
+- ``realtime``: poses arrive from a pose source (:mod:`cbfswarm.agent.pose_sources`);
+  the agent steps on each new one (or on its own timer) from the latest of each robot.
 
 Zenoh callbacks only decode, validate and hand data over (under a lock or through the
 event loop); every decision is taken on the asyncio loop.
@@ -16,11 +18,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import logging
 import math
 import threading
 import time
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -30,16 +32,20 @@ from numpy.typing import NDArray
 
 from cbfswarm import wire
 from cbfswarm.agent import bad_input
+from cbfswarm.agent.central_client import CentralClient
 from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.agent.drivers.sim import SimWheelDriver
-from cbfswarm.agent.neighbors import NeighborTable, NeighborView
+from cbfswarm.agent.neighbors import NeighborPose, NeighborTable
 from cbfswarm.agent.pipeline import RobotController, StepCommand
+from cbfswarm.agent.pose_sources import PoseSource, SourceLink, make_pose_source
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
+from cbfswarm.agent.status import StatusInputs, agent_status
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
-from cbfswarm.errors import DecodeError, InvalidParameterError
-from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, cell_distance_m, cell_of, default_cell_size_m
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, default_cell_size_m
 from cbfswarm.wire.faults import FaultConfig
+from cbfswarm.wire.receive import DropLog, Receiver
 
 __all__ = ["Agent", "AgentOptions", "AgentReport"]
 
@@ -97,7 +103,7 @@ class AgentOptions:
     swarm: str
     clock: Clock = "realtime"
     rate_hz: float | None = None
-    arena_half_size_m: float = 100.0
+    arena_half_size_m: float = wire.DEFAULT_ARENA_HALF_SIZE_M
     central_timeout_s: float = 2.0
     pose_source: Literal["poses", "frames", "cells"] = "poses"
     stale_after_s: float = 0.1
@@ -119,9 +125,6 @@ class AgentReport:
 
     steps: int = 0
     infeasible: int = 0
-    decode_errors: int = 0
-    """Messages dropped as bad input: rejected by the decoder or by the receiver's checks
-    (:mod:`cbfswarm.agent.bad_input`); per kind and rate-limited in the log: ``drops``."""
     goals_accepted: int = 0
     goals_rejected: int = 0
     central_timeouts: int = 0
@@ -137,6 +140,20 @@ class AgentReport:
     """``time.monotonic()`` of the first own pose with a tick (counting starts)."""
     last_pose_message_s: float | None = None
     """``time.monotonic()`` of the last message counted."""
+    step_errors: int = 0
+    """Steps that raised unexpectedly: the robot braked, the loop went on."""
+    stale_pose_steps: int = 0
+    """Realtime steps braked because the robot's own pose was missing or too old."""
+    agents_lost: dict[str, float] = field(default_factory=dict)
+    """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
+    drops: DropLog = field(default_factory=lambda: DropLog(log), repr=False, compare=False)
+    """Dropped bad messages per kind (``drops.counts``), logged at most once a second."""
+
+    @property
+    def decode_errors(self) -> int:
+        """Messages dropped as bad input: rejected by the decoder or by the receiver's
+        checks (:mod:`cbfswarm.wire.receive`, :mod:`cbfswarm.agent.bad_input`)."""
+        return self.drops.total
 
     def pose_message_rate_per_s(self) -> tuple[float, float]:
         """(messages, bytes) per second over the counted window (NaN without one)."""
@@ -144,17 +161,6 @@ class AgentReport:
             return math.nan, math.nan
         window = max(self.last_pose_message_s - self.run_started_s, 1e-9)
         return self.pose_messages / window, self.pose_bytes / window
-
-    step_errors: int = 0
-    """Steps that raised unexpectedly: the robot braked, the loop went on."""
-    stale_pose_steps: int = 0
-    """Realtime steps braked because the robot's own pose was missing or too old."""
-    agents_lost: dict[str, float] = field(default_factory=dict)
-    """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
-    drops: bad_input.DropLog = field(
-        default_factory=lambda: bad_input.DropLog(log), repr=False, compare=False
-    )
-    """Dropped bad messages per kind (``drops.counts``), logged at most once a second."""
 
 
 class Agent:
@@ -172,6 +178,19 @@ class Agent:
         self.session = session
         self.robot = wire.validate_id("robot", options.robot)
         self.swarm = wire.validate_id("swarm", options.swarm)
+        sensing = config.effective_sensing_radius_m()
+        cell_size_m = options.cell_size_m or (
+            default_cell_size_m(sensing) if math.isfinite(sensing) else math.inf
+        )
+        if options.pose_source == "cells" and (
+            options.clock != "realtime" or sensing + CELL_SWITCH_MARGIN_M > cell_size_m
+        ):
+            raise InvalidParameterError(
+                "pose_source",
+                "cells",
+                f"needs the realtime clock and a finite sensing radius ({sensing} m) at most "
+                f"the cell size ({cell_size_m} m) - {CELL_SWITCH_MARGIN_M} m",
+            )
         self.driver = driver or SimWheelDriver(
             session, self.swarm, self.robot, faults=options.faults
         )
@@ -182,31 +201,45 @@ class Agent:
             options.static_after_s,
             options.motion_horizon_s,
         )
-        self._trust: NeighborTrust | None = None
-        self._trigger = options.trigger or ("timer" if options.pose_source == "poses" else "pose")
-        self._woken: asyncio.Event | None = None
-        sensing = config.effective_sensing_radius_m()
-        self._cell_size_m = options.cell_size_m or (
-            default_cell_size_m(sensing) if math.isfinite(sensing) else math.inf
-        )
-        if options.pose_source == "cells" and (
-            options.clock != "realtime" or sensing + CELL_SWITCH_MARGIN_M > self._cell_size_m
-        ):
-            raise InvalidParameterError(
-                "pose_source",
-                "cells",
-                f"needs the realtime clock and a finite sensing radius ({sensing} m) at most "
-                f"the cell size ({self._cell_size_m} m) - {CELL_SWITCH_MARGIN_M} m",
-            )
-        self._cell_subscribers: dict[tuple[int, int], Any] = {}
-        self._own_pose_subscriber: Any = None
-        self._cell_frames: dict[tuple[int, int], wire.SimTick] = {}
-        self._stale_pose_logged_s = -math.inf
-        self._next_status_s = -math.inf
         self.controller = RobotController(config, self.robot, compiled=options.compiled_kernels)
         self.neighbors = NeighborTable()
         self.report = AgentReport()
         self._lock = threading.Lock()
+        self.receiver = Receiver(self.robot, log, options.known_robots, self._note_drop)
+        self.report.drops = self.receiver.drops
+        self.source: PoseSource | None = None
+        # Lockstep steps on the simulator's ticks; per-robot poses still feed the table
+        # there (what a mocap relay publishes beside the simulator).
+        if options.clock == "realtime" or options.pose_source == "poses":
+            link = SourceLink(
+                session,
+                self.swarm,
+                self.robot,
+                self.neighbors,
+                self.receiver,
+                self._wake,
+                self._counted,
+            )
+            self.source = make_pose_source(options.pose_source, link, cell_size_m)
+        wakes = self.source is not None and self.source.wakes_on_arrival
+        self._trigger = options.trigger or ("pose" if wakes else "timer")
+        self.central = (
+            CentralClient(
+                session,
+                self.swarm,
+                self.robot,
+                self.receiver,
+                config.max_speed_mps,
+                options.clock == "lockstep",
+                options.central_timeout_s,
+            )
+            if config.filter == "central"
+            else None
+        )
+        self._trust: NeighborTrust | None = None
+        self._woken: asyncio.Event | None = None
+        self._stale_pose_logged_s = -math.inf
+        self._next_status_s = -math.inf
         self._goal: FloatArray | None = None
         self._new_goal = False
         self._started = time.monotonic()
@@ -214,65 +247,25 @@ class Agent:
         self._tick = 0
         self._loop: asyncio.AbstractEventLoop | None = None
         self._ticks: asyncio.Queue[wire.SimTick] | None = None
-        self._safe: dict[int, wire.SafeVelocity] = {}
-        self._safe_arrived: asyncio.Event | None = None
-        self._desired_publisher: Any = None
         self._declared: list[Any] = []
+        self._status_publisher: Any = None
 
     # ----------------------------------------------------------------- callbacks
-    def _decode(
-        self,
-        kind: type[Any],
-        sample: zenoh.Sample,
-        check: bad_input.Check | None = None,
-    ) -> Any | None:
-        """The decoded message, or None: a payload the decoder rejects, or whose message
-        ``check`` finds a problem with (it returns the reason), is dropped and counted
-        (``report.decode_errors``, ``report.drops``) with a rate-limited warning."""
-        try:
-            message = kind.decode(sample.payload.to_bytes())
-            problem = None if check is None else check(message)
-            if problem is not None:
-                raise DecodeError(kind.TYPE_TAG, problem)
-            return message
-        except DecodeError as error:
-            with self._lock:
-                self.report.decode_errors += 1
-                self.report.last_error = str(error)[: wire.MAX_TEXT_LEN]
-            self.report.drops.drop(self.robot, error.kind, f"{error.reason} (on {sample.key_expr})")
-            return None
-
-    def _on_pose(self, sample: zenoh.Sample) -> None:
-        try:
-            key_robot: str | None = wire.parse_robot_key(str(sample.key_expr)).robot
-        except DecodeError:
-            key_robot = None
-        pose = self._decode(
-            wire.Pose,
-            sample,
-            lambda p: (
-                bad_input.pose_problem(p, key_robot, time.time()) or self._stranger((p.robot,))
-            ),
-        )
-        if pose is None:
-            return
-        self.neighbors.update(pose, time.monotonic())
-        if pose.robot == self.robot and self.options.pose_source == "poses":
-            self._wake()
+    def _note_drop(self, reason: str) -> None:
+        with self._lock:
+            self.report.last_error = reason[: wire.MAX_TEXT_LEN]
 
     def _on_goal(self, sample: zenoh.Sample) -> None:
         # A goal that fails strict validation is still answered (rejected, with the
         # decoder's reason) when its issuer can be read; otherwise it is only dropped.
-        reply = self._decode(bad_input.GoalPayload, sample)
+        reply = self.receiver.decode(sample, bad_input.GoalPayload)
         if reply is None:
             return
         goal = reply.goal
         limit = self.options.arena_half_size_m
         if goal is None:
             accepted, reason = False, f"invalid goal: {reply.reason}"
-            with self._lock:
-                self.report.decode_errors += 1
-            self.report.drops.drop(self.robot, "goal", reason)
+            self.receiver.drop("goal", reason)
         elif goal.robot != self.robot:
             accepted, reason = False, f"goal is for {goal.robot!r}, this is {self.robot!r}"
         elif abs(goal.x_m) > limit or abs(goal.y_m) > limit:
@@ -302,65 +295,23 @@ class Agent:
         )
         self.session.put(wire.goal_ack_key(self.swarm, self.robot), ack.encode())
 
-    def _on_safe(self, sample: zenoh.Sample) -> None:
-        answer = self._decode(
-            wire.SafeVelocity,
-            sample,
-            lambda a: bad_input.safe_velocity_problem(
-                a, self.robot, self.config.max_speed_mps, self._tick
-            ),
-        )
-        if answer is None or self._loop is None:
-            return
-        self._loop.call_soon_threadsafe(self._store_safe, answer)
-
-    def _store_safe(self, answer: wire.SafeVelocity) -> None:
-        self._safe[answer.tick] = answer
-        for old in [k for k in self._safe if k < answer.tick - 2]:
-            del self._safe[old]
-        if self._safe_arrived is not None:
-            self._safe_arrived.set()
-
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        tick = self._decode(wire.SimTick, sample, self._tick_problem)
+        tick = self.receiver.decode(sample, wire.SimTick, self._frame_problem)
         if tick is None or self._loop is None or self._ticks is None:
             return
         self._loop.call_soon_threadsafe(self._ticks.put_nowait, tick)
 
-    def _stranger(self, robots: Any) -> str | None:
-        """Why poses of ``robots`` are unacceptable (a robot outside the known roster),
-        or None."""
-        known = self.options.known_robots
-        if known is None:
-            return None
-        unknown = sorted(set(robots) - known)
-        return f"unknown robot id(s) {unknown[:5]}" if unknown else None
-
-    def _tick_problem(self, tick: wire.SimTick) -> str | None:
-        return bad_input.tick_problem(tick, time.time()) or self._stranger(
-            p.robot for p in tick.poses
+    def _frame_problem(self, frame: wire.SimTick) -> str | None:
+        return bad_input.tick_problem(frame, time.time()) or self.receiver.stranger(
+            [p.robot for p in frame.poses]
         )
-
-    def _take_frame(self, sample: zenoh.Sample) -> wire.SimTick | None:
-        """Decode and check a frame (whole-swarm or one cell's) and store its poses."""
-        frame = self._decode(wire.SimTick, sample, self._tick_problem)
-        if frame is None:
-            return None
-        now = time.monotonic()
-        for pose in frame.poses:
-            self.neighbors.update(pose, now)
-        return frame
-
-    def _on_frame(self, sample: zenoh.Sample) -> None:
-        if self._take_frame(sample) is not None:
-            self._wake()
 
     def _wake(self) -> None:
         """A new pose or frame is in (Zenoh thread): wake a pose-triggered loop."""
         if self._trigger == "pose" and self._loop is not None and self._woken is not None:
             self._loop.call_soon_threadsafe(self._woken.set)
 
-    def _counted(self, callback: Any) -> Any:
+    def _counted(self, callback: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
         """``callback`` counting every sample it gets in ``report.pose_messages`` once the
         run is on (from the first pose carrying a simulator tick: the simulator's startup
         chatter is not the steady state)."""
@@ -377,72 +328,9 @@ class Agent:
 
         return counting
 
-    # ---------------------------------------------------------------- grid cells
-    def _on_cell(self, cell: tuple[int, int], sample: zenoh.Sample) -> None:
-        frame = self._take_frame(sample)
-        if frame is None:
-            return
-        with self._lock:
-            # A late delivery for a cell already left must not come back as a member list.
-            if cell not in self._cell_subscribers:
-                return
-            latest = self._cell_frames.get(cell)
-            if latest is None or frame.tick > latest.tick:
-                self._cell_frames[cell] = frame
-        self._wake()
-
-    def _cell_members(self, position_in_world: FloatArray) -> frozenset[str] | None:
-        """Robots in the frame of the cell this robot is in, subscribing to it when the
-        robot has just moved in. Until that frame arrives: the newest frame of a cell it
-        came from, if it is still within :data:`~cbfswarm.wire.cells.CELL_SWITCH_MARGIN_M` of
-        that cell (the frame then still covers the sensing radius, see
-        :mod:`cbfswarm.wire.cells`). ``None`` when no frame covers it: the robot must not move.
-        """
-        cell = cell_of(position_in_world, self._cell_size_m)
-        new_subscriber = None
-        if cell not in self._cell_subscribers:
-            key = wire.sim_cell_key(self.swarm, self._cell_size_m, *cell)
-            new_subscriber = self.session.declare_subscriber(
-                key, self._counted(functools.partial(self._on_cell, cell))
-            )
-        with self._lock:
-            if new_subscriber is not None:
-                self._cell_subscribers[cell] = new_subscriber
-            frame = self._cell_frames.get(cell)
-            if frame is None:
-                near = [
-                    f
-                    for c, f in self._cell_frames.items()
-                    if cell_distance_m(position_in_world, c, self._cell_size_m)
-                    <= CELL_SWITCH_MARGIN_M
-                ]
-                frame = max(near, key=lambda f: f.tick, default=None)
-                left: list[Any] = []
-            else:
-                left = [
-                    self._cell_subscribers.pop(c) for c in list(self._cell_subscribers) if c != cell
-                ]
-                for old in [c for c in self._cell_frames if c != cell]:
-                    del self._cell_frames[old]
-        for subscriber in left:
-            with contextlib.suppress(Exception):
-                subscriber.undeclare()
-        if frame is None:
-            return None
-        if self._own_pose_subscriber is not None and cell in self._cell_frames:
-            with contextlib.suppress(Exception):
-                self._own_pose_subscriber.undeclare()
-            self._own_pose_subscriber = None
-        return frozenset(p.robot for p in frame.poses)
-
     def _on_alive(self, sample: zenoh.Sample) -> None:
-        try:
-            robot = wire.parse_robot_key(str(sample.key_expr)).robot
-        except DecodeError:
-            with self._lock:
-                self.report.decode_errors += 1
-            return
-        if robot == self.robot:
+        robot = self.receiver.key_robot(sample, wire.ALIVE_TOPIC)
+        if robot is None or robot == self.robot:
             return
         alive = sample.kind == zenoh.SampleKind.PUT
         self.neighbors.set_alive(robot, alive, time.monotonic())
@@ -468,30 +356,14 @@ class Agent:
         self._declared = [
             self.session.declare_subscriber(wire.goal_key(swarm, self.robot), self._on_goal),
         ]
-        if self.options.pose_source == "poses":
-            self._declared.append(
-                self.session.declare_subscriber(
-                    wire.pose_key(swarm, "*"), self._counted(self._on_pose)
-                )
-            )
-        elif self.options.pose_source == "cells":
-            # Its own pose locates it (and its cell) at first; from then on the cell's
-            # frame carries it too, and this subscription is dropped (_cell_members).
-            self._own_pose_subscriber = self.session.declare_subscriber(
-                wire.pose_key(swarm, self.robot), self._counted(self._on_pose)
-            )
         if self.options.clock == "lockstep":
             self._declared.append(
                 self.session.declare_subscriber(
                     wire.sim_tick_key(swarm), self._counted(self._on_tick)
                 )
             )
-        elif self.options.pose_source == "frames":
-            self._declared.append(
-                self.session.declare_subscriber(
-                    wire.sim_tick_key(swarm), self._counted(self._on_frame)
-                )
-            )
+        if self.source is not None:
+            self.source.declare()
         # Who is alive: a withdrawn token (crash, lease expiry) makes that robot a
         # static obstacle this agent avoids alone. history=True: tokens already there.
         self._declared.append(
@@ -499,18 +371,8 @@ class Agent:
                 wire.alive_key(swarm, "*"), self._on_alive, history=True
             )
         )
-        self._safe_arrived = asyncio.Event()
-        if self.config.filter == "central":
-            self._declared.append(
-                self.session.declare_subscriber(
-                    wire.safe_velocity_key(swarm, self.robot), self._on_safe
-                )
-            )
-            self._desired_publisher = self.session.declare_publisher(
-                wire.desired_key(swarm, self.robot),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-            )
-            self._declared.append(self._desired_publisher)
+        if self.central is not None:
+            self.central.declare(self._loop)
         # Lockstep: a dropped status or command stalls a tick; block instead of dropping.
         self._status_publisher = self.session.declare_publisher(
             wire.status_key(swarm, self.robot),
@@ -551,13 +413,13 @@ class Agent:
 
     async def _step_from_tick(self, tick: wire.SimTick) -> None:
         now = time.monotonic()
-        own: wire.Pose | None = None
+        own: NeighborPose | None = None
         others = []
         ids = []
         for pose in tick.poses:
             self.neighbors.update(pose, now)
             if pose.robot == self.robot:
-                own = pose
+                own = NeighborPose.of(pose, now)
             else:
                 others.append((pose.x_m, pose.y_m))
                 ids.append(pose.robot)
@@ -607,13 +469,10 @@ class Agent:
                 await self._guarded(self._realtime_step())
         finally:
             stopping.cancel()
-            for subscriber in (*self._cell_subscribers.values(), self._own_pose_subscriber):
-                if subscriber is not None:
-                    with contextlib.suppress(Exception):
-                        subscriber.undeclare()
 
     async def _realtime_step(self) -> None:
         """One realtime step from the latest poses (or a brake without a fresh own pose)."""
+        assert self.source is not None
         own = self.neighbors.get(self.robot)
         now, now_wall = time.monotonic(), time.time()
         if own is not None and own.tick is not None and self.report.run_started_s is None:
@@ -622,42 +481,25 @@ class Agent:
         if own is None or own_age is None or own_age > self.options.own_pose_timeout_s:
             self._brake_without_pose(own_age)
             return
-        view = self.neighbors.within(
+        view = self.source.narrow(
             own.position_in_world,
-            self.controller.filter.sensing_radius_m,
-            now,
-            exclude=self.robot,
-            now_wall_s=now_wall,
+            self.neighbors.within(
+                own.position_in_world,
+                self.controller.filter.sensing_radius_m,
+                now,
+                exclude=self.robot,
+                now_wall_s=now_wall,
+            ),
         )
-        if self.options.pose_source == "cells":
-            # Only robots the current cell frame has: one that left it is beyond the
-            # sensing radius, and its last pose must not linger as a ghost.
-            members = self._cell_members(own.position_in_world)
-            if members is None:
-                # No cell frame yet: its neighbours are unknown, so it must not move.
-                self.driver.stop()
-                self._publish_status(None, filter_status="awaiting_cell")
-                return
-            keep = np.array([r in members for r in view.robots], dtype=bool)
-            view = NeighborView(
-                tuple(r for r, k in zip(view.robots, keep, strict=True) if k),
-                view.positions[keep],
-                view.ages_s[keep],
-            )
+        if view is None:
+            # Its neighbours are unknown (no cell frame yet): it must not move.
+            self.driver.stop()
+            self._publish_status(None, filter_status="awaiting_cell")
+            return
         trust = self._trust_in(view.robots, view.ages_s, own_age, now)
-        pose = wire.Pose(
-            robot=self.robot,
-            stamp_s=own.stamp_s,
-            frame="world",
-            x_m=float(own.position_in_world[0]),
-            y_m=float(own.position_in_world[1]),
-            theta_rad=own.heading_rad,
-            source="sim",
-            tick=own.tick,
-        )
-        await self._step(pose, view.positions, own.tick, trust)
+        await self._step(own, view.positions, own.tick, trust)
 
-    async def _guarded(self, step: Any) -> None:
+    async def _guarded(self, step: Coroutine[Any, Any, None]) -> None:
         """Run one step; an unexpected exception brakes the robot and is reported, and
         the loop goes on: nothing escapes the control loop."""
         try:
@@ -693,12 +535,12 @@ class Agent:
 
     async def _step(
         self,
-        own: wire.Pose,
+        own: NeighborPose,
         neighbor_positions: FloatArray,
         tick: int | None,
         trust: NeighborTrust | None = None,
     ) -> None:
-        position = np.array([own.x_m, own.y_m])
+        position = own.position_in_world
         with self._lock:
             goal = self._goal
             fresh_goal, self._new_goal = self._new_goal, False
@@ -710,7 +552,7 @@ class Agent:
         if self.config.filter == "local":
             command = self.controller.step(
                 position,
-                own.theta_rad,
+                own.heading_rad,
                 goal,
                 neighbor_positions,
                 None if trust is None else trust.responsibility,
@@ -718,7 +560,7 @@ class Agent:
                 None if trust is None else trust.neighbor_speed_mps,
             )
         else:
-            command = await self._step_without_local_filter(position, own.theta_rad, goal, tick)
+            command = await self._step_without_local_filter(position, own.heading_rad, goal, tick)
         self._last = command
         self.report.steps += 1
         self.report.solve_times_s.append(command.solve_time_s)
@@ -735,6 +577,8 @@ class Agent:
             )
         )
         self._tick = tick if tick is not None else self._tick + 1
+        if self.central is not None:
+            self.central.last_tick = self._tick
         now = time.monotonic()
         period = self.options.status_period_s
         # Lockstep statuses are the simulator's record of each tick: never skipped.
@@ -747,20 +591,12 @@ class Agent:
     ) -> StepCommand:
         """Filter ``none`` (desired passes) or ``central`` (ask the coordinator's QP)."""
         desired, perturbed = self.controller.desired(position, goal)
-        if self.config.filter == "none":
+        if self.central is None:
             return self.controller.finish(
                 desired, desired, heading_rad, FilterStatus.OPTIMAL, 0, 0.0, perturbed
             )
         step_tick = self._tick + 1 if tick is None else tick
-        request = wire.DesiredVelocity(
-            robot=self.robot,
-            stamp_s=time.time(),
-            tick=step_tick,
-            vx_mps=float(desired[0]),
-            vy_mps=float(desired[1]),
-        )
-        self._desired_publisher.put(request.encode())
-        answer = await self._central_answer(step_tick)
+        answer = await self.central.ask(step_tick, float(desired[0]), float(desired[1]))
         if answer is None:
             self.report.central_timeouts += 1
             self._note_error(f"no safe velocity for tick {step_tick}: braking")
@@ -777,77 +613,42 @@ class Agent:
             perturbed,
         )
 
-    async def _central_answer(self, tick: int) -> wire.SafeVelocity | None:
-        """Lockstep: wait for the answer to ``tick``. Realtime: the newest answer, if it
-        is at most two ticks old (the service runs on its own timer)."""
-        assert self._safe_arrived is not None
-        if self.options.clock == "realtime":
-            recent = [k for k in self._safe if k >= tick - 2]
-            return self._safe[max(recent)] if recent else None
-        deadline = time.monotonic() + self.options.central_timeout_s
-        while tick not in self._safe:
-            left = deadline - time.monotonic()
-            if left <= 0:
-                return None
-            self._safe_arrived.clear()
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._safe_arrived.wait(), timeout=left)
-        return self._safe.pop(tick)
-
     def _publish_status(
         self,
-        own: wire.Pose | None,
+        own: NeighborPose | None,
         neighbor_positions: FloatArray | None = None,
         *,
         filter_status: str | None = None,
         pose_age_s: float | None = None,
     ) -> None:
-        command = self._last
-        trust = self._trust
         with self._lock:
             goal = self._goal
-            report = self.report
-            last_error = report.last_error or self.driver.last_error
-            decode_errors = report.decode_errors
-        min_distance = min_barrier = None
-        if own is not None and neighbor_positions is not None and len(neighbor_positions):
-            gaps = neighbor_positions - np.array([own.x_m, own.y_m])
-            distance = float(np.sqrt((gaps**2).sum(axis=1)).min())
-            min_distance = distance
-            min_barrier = distance**2 - self.config.safety_distance_m**2
+            last_error = self.report.last_error or self.driver.last_error
         own_entry = self.neighbors.get(self.robot)
-        status = wire.AgentStatus(
+        if pose_age_s is None and own_entry is not None:
+            pose_age_s = own_entry.age_s(time.monotonic(), time.time())
+        inputs = StatusInputs(
             robot=self.robot,
-            stamp_s=time.time(),
             tick=self._tick,
-            filter_status=filter_status or (command.status.value if command else "idle"),
-            active_constraints=command.active_rows if command else 0,
-            solve_time_s=command.solve_time_s if command else 0.0,
+            filter_status=filter_status,
+            command=self._last,
+            trust=self._trust,
+            own=own,
+            neighbor_positions=neighbor_positions,
+            goal_in_world=goal,
+            duty=self.driver.last_duty,
+            pose_age_s=pose_age_s,
+        )
+        status = agent_status(
+            inputs,
+            safety_distance_m=self.config.safety_distance_m,
             neighbors_seen=max(0, len(self.neighbors.robots()) - (own_entry is not None)),
-            last_error=last_error[: wire.MAX_TEXT_LEN] if last_error else None,
-            desired_vx_mps=float(command.desired[0]) if command else 0.0,
-            desired_vy_mps=float(command.desired[1]) if command else 0.0,
-            safe_vx_mps=float(command.safe[0]) if command else 0.0,
-            safe_vy_mps=float(command.safe[1]) if command else 0.0,
-            wheel_left=self.driver.last_duty[0],
-            wheel_right=self.driver.last_duty[1],
-            infeasible_count=report.infeasible,
+            infeasible_count=self.report.infeasible,
             dropped_messages=self.neighbors.out_of_order,
-            decode_errors=decode_errors,
-            pose_age_s=pose_age_s
-            if pose_age_s is not None
-            else (own_entry.age_s(time.monotonic(), time.time()) if own_entry else None),
-            x_m=own.x_m if own else None,
-            y_m=own.y_m if own else None,
-            theta_rad=own.theta_rad if own else None,
-            goal_x_m=float(goal[0]) if goal is not None else None,
-            goal_y_m=float(goal[1]) if goal is not None else None,
-            min_neighbor_distance_m=min_distance,
-            min_barrier=min_barrier,
+            decode_errors=self.report.decode_errors,
+            last_error=last_error,
             uptime_s=time.monotonic() - self._started,
             deadlock_events=self.controller.deadlock_events,
-            stale_neighbors=int(trust.stale.sum()) if trust is not None else 0,
-            uncooperative_neighbors=int(trust.uncooperative.sum()) if trust is not None else 0,
         )
         self._status_publisher.put(status.encode())
 
@@ -864,6 +665,11 @@ class Agent:
             for declared in reversed(self._declared):
                 with contextlib.suppress(Exception):
                     declared.undeclare()
-            with contextlib.suppress(Exception):
-                self._status_publisher.undeclare()
+            if self.source is not None:
+                self.source.close()
+            if self.central is not None:
+                self.central.close()
+            if self._status_publisher is not None:
+                with contextlib.suppress(Exception):
+                    self._status_publisher.undeclare()
             self.driver.close()

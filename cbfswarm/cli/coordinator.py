@@ -76,7 +76,7 @@ def plan_from_scenario(scenario: Scenario) -> dict[str, list[tuple[float, float]
     }
 
 
-def _tolerance(args: argparse.Namespace, file_tolerance: float | None) -> float:
+def tolerance_of(args: argparse.Namespace, file_tolerance: float | None) -> float:
     """--tolerance, else --goal-tolerance (the agents stop within it, so a tighter one here
     would never be met), else the file's, else the default."""
     from cbfswarm.coordinator.process import DEFAULT_TOLERANCE_M
@@ -141,9 +141,9 @@ def coordinate(args: argparse.Namespace, scenario: Scenario | None, session: Any
     plan: Plan
     if args.waypoints is not None:
         waypoints = load_waypoints(args.waypoints)
-        plan, tolerance_m = waypoints.plan, _tolerance(args, waypoints.tolerance_m)
+        plan, tolerance_m = waypoints.plan, tolerance_of(args, waypoints.tolerance_m)
     elif scenario is not None:
-        plan, tolerance_m = plan_from_scenario(scenario), _tolerance(args, None)
+        plan, tolerance_m = plan_from_scenario(scenario), tolerance_of(args, None)
     else:
         raise ConfigError("the coordinator needs a scenario or a --waypoints file")
     quiet = bool(getattr(args, "quiet", False))

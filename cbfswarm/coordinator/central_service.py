@@ -14,6 +14,7 @@ agents then map and drive as usual. Clocks:
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Sequence
@@ -26,7 +27,7 @@ import zenoh
 from cbfswarm import wire
 from cbfswarm.config import SwarmConfig
 from cbfswarm.coordinator.central_cbf import CentralFilter
-from cbfswarm.errors import DecodeError
+from cbfswarm.wire.receive import Receiver
 
 __all__ = ["CentralService", "CentralServiceReport"]
 
@@ -35,12 +36,11 @@ log = logging.getLogger("cbfswarm.central")
 
 @dataclass
 class CentralServiceReport:
-    """Counters of a centralized-filter service run."""
+    """Counters of a centralized-filter service run (drops: ``CentralService.receiver``)."""
 
     solves: int = 0
     incomplete: int = 0
     """Lockstep solves that went ahead without every robot's desired velocity."""
-    decode_errors: int = 0
     solve_times_s: list[float] = field(default_factory=list)
 
 
@@ -74,6 +74,8 @@ class CentralService:
         self.gather_s = gather_s
         self.filter = CentralFilter.from_config(config)
         self.report = CentralServiceReport()
+        self.receiver = Receiver("central filter", log, self.robots)
+        """Decodes, checks (roster, key) and counts what arrives."""
         self._cond = threading.Condition()
         self._desired: dict[int, dict[str, wire.DesiredVelocity]] = {}
         self._latest_desired: dict[str, wire.DesiredVelocity] = {}
@@ -82,36 +84,38 @@ class CentralService:
 
     # Zenoh threads: decode, store, notify; never raise.
     def _on_desired(self, sample: zenoh.Sample) -> None:
-        try:
-            message = wire.DesiredVelocity.decode(sample.payload.to_bytes())
-        except DecodeError:
-            with self._cond:
-                self.report.decode_errors += 1
-            return
-        if message.robot not in self.index:
+        message = self.receiver.decode(
+            sample, wire.DesiredVelocity, self._desired_problem, robot_key=True
+        )
+        if message is None:
             return
         with self._cond:
             self._desired.setdefault(message.tick, {})[message.robot] = message
             self._latest_desired[message.robot] = message
             self._cond.notify_all()
 
+    def _desired_problem(self, message: wire.DesiredVelocity) -> str | None:
+        """A desired velocity beyond any commander's output is bad input (it would only
+        distort the QP): commanders saturate to the speed bound."""
+        limit = self.config.max_speed_mps * (1.0 + 1e-6)
+        if math.hypot(message.vx_mps, message.vy_mps) > limit:
+            return (
+                f"desired velocity ({message.vx_mps:.3g}, {message.vy_mps:.3g}) m/s exceeds "
+                f"the speed bound {self.config.max_speed_mps} m/s"
+            )
+        return None
+
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        try:
-            tick = wire.SimTick.decode(sample.payload.to_bytes())
-        except DecodeError:
-            with self._cond:
-                self.report.decode_errors += 1
+        tick = self.receiver.decode(sample, wire.SimTick)
+        if tick is None:
             return
         with self._cond:
             self._ticks.append(tick)
             self._cond.notify_all()
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
-        try:
-            pose = wire.Pose.decode(sample.payload.to_bytes())
-        except DecodeError:
-            with self._cond:
-                self.report.decode_errors += 1
+        pose = self.receiver.decode(sample, wire.Pose, robot_key=True)
+        if pose is None:
             return
         with self._cond:
             self._poses[pose.robot] = pose

@@ -17,26 +17,25 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, Self
+from typing import Self
 
 import zenoh
 
-from cbfswarm.errors import DecodeError, InvalidParameterError
+from cbfswarm.errors import InvalidParameterError
 from cbfswarm.wire import (
     RESERVED_ROBOT_IDS,
     Goal,
     GoalAck,
     goal_ack_key,
     goal_key,
-    parse_robot_key,
     validate_id,
 )
+from cbfswarm.wire.receive import Receiver
 
 __all__ = [
     "DEFAULT_GOTO_TIMEOUT_S",
     "DEFAULT_RETRY_S",
     "GoalIssuer",
-    "decode_robot_sample",
     "positive",
     "robot_id",
 ]
@@ -48,26 +47,6 @@ DEFAULT_RETRY_S = 0.5
 
 DEFAULT_GOTO_TIMEOUT_S = 5.0
 """How long ``cbfswarm goto`` waits for the agent's answer (s)."""
-
-
-def decode_robot_sample(
-    sample: zenoh.Sample, kind: Any, what: str, only: Any = None
-) -> tuple[Any, Any] | None:
-    """(key, message) of a per-robot sample, or None (logged) if it does not decode.
-
-    With ``only``, a sample for a robot not in it is not decoded: ``(None, None)``.
-    Runs on Zenoh threads, so it never raises.
-    """
-    try:
-        key = parse_robot_key(str(sample.key_expr))
-        if only is not None and key.robot not in only:
-            return None, None
-        return key, kind.decode(sample.payload.to_bytes())
-    except DecodeError as error:
-        log.debug("dropping %s on %s: %s", what, sample.key_expr, error.reason)
-    except Exception:
-        log.exception("unexpected error decoding a %s", what)
-    return None
 
 
 @dataclass
@@ -120,7 +99,7 @@ class GoalIssuer:
     (or use it as a context manager) to undeclare it and stop the retry thread.
 
     Attributes:
-        decode_errors: Ack payloads (or keys) the decoder rejected.
+        decode_errors: Acks dropped as bad input (see :attr:`receiver`).
         ignored_acks: Acks for another issuer, an old goal, or already acknowledged.
         publish_errors: Re-publications that raised (the session was closed, ...).
     """
@@ -164,7 +143,8 @@ class GoalIssuer:
         self._publish_lock = threading.RLock()
         self._goals: dict[str, _Pending] = {}
         self._closed = False
-        self.decode_errors = 0
+        self.receiver = Receiver(f"goal issuer {issuer}", log)
+        """Decodes and counts the acks (drops: malformed, or a robot not its key's)."""
         self.ignored_acks = 0
         self.publish_errors = 0
         self._subscriber = session.declare_subscriber(goal_ack_key(self.swarm, "*"), self._on_ack)
@@ -314,23 +294,24 @@ class GoalIssuer:
 
     # -- internals ---------------------------------------------------------------------
 
+    @property
+    def decode_errors(self) -> int:
+        """Acks dropped as bad input (malformed, or naming another robot than the key)."""
+        return self.receiver.dropped
+
     def _check_open(self) -> None:
         if self._closed:
             raise RuntimeError("GoalIssuer is closed")
 
     def _on_ack(self, sample: zenoh.Sample) -> None:
         # Zenoh thread: never raise.
-        decoded = decode_robot_sample(sample, GoalAck, "goal ack")
-        if decoded is None:
-            with self._cond:
-                self.decode_errors += 1
+        ack = self.receiver.decode(sample, GoalAck, robot_key=True)
+        if ack is None:
             return
-        key, ack = decoded
         with self._cond:
-            entry = self._goals.get(key.robot)
+            entry = self._goals.get(ack.robot)
             if (
-                ack.robot != key.robot
-                or ack.issuer != self.issuer
+                ack.issuer != self.issuer
                 or entry is None
                 or entry.ack is not None
                 or ack.goal_stamp_s is None

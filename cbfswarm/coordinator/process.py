@@ -20,13 +20,7 @@ from typing import Literal, Self
 
 import zenoh
 
-from cbfswarm.coordinator.goals import (
-    DEFAULT_RETRY_S,
-    GoalIssuer,
-    decode_robot_sample,
-    positive,
-    robot_id,
-)
+from cbfswarm.coordinator.goals import DEFAULT_RETRY_S, GoalIssuer, positive, robot_id
 from cbfswarm.coordinator.waypoints import Point
 from cbfswarm.errors import DecodeError, InvalidParameterError
 from cbfswarm.wire import (
@@ -36,6 +30,7 @@ from cbfswarm.wire import (
     pose_key,
     validate_id,
 )
+from cbfswarm.wire.receive import Receiver
 
 __all__ = [
     "DEFAULT_TOLERANCE_M",
@@ -209,9 +204,9 @@ class Coordinator:
         self._cond = threading.Condition()
         self._poses: dict[str, Pose] = {}
         self._dirty = False
-        self._decode_errors = 0
+        self._receiver = Receiver("coordinator", log)
         self.dropped_poses = 0
-        """Poses dropped as out of order or with a robot id that differs from the key."""
+        """Poses dropped as out of order."""
         self._index = dict.fromkeys(self.plan, 0)
         self._finished: set[str] = set()
         self._rejected: dict[str, RejectedGoal] = {}
@@ -240,10 +235,9 @@ class Coordinator:
 
     @property
     def decode_errors(self) -> int:
-        """Pose and ack payloads dropped because they did not decode."""
-        with self._cond:
-            own = self._decode_errors
-        return own + self._issuer.decode_errors
+        """Pose and ack messages dropped as bad input (malformed, or naming another robot
+        than their key)."""
+        return self._receiver.dropped + self._issuer.decode_errors
 
     def run(
         self,
@@ -346,22 +340,15 @@ class Coordinator:
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
         # Zenoh thread: never raise.
-        decoded = decode_robot_sample(sample, Pose, "pose", only=self.plan)
-        if decoded is None:
-            with self._cond:
-                self._decode_errors += 1
-            return
-        key, pose = decoded
-        if key is None:  # a robot outside the plan
+        pose = self._receiver.decode(sample, Pose, robot_key=True)
+        if pose is None or pose.robot not in self.plan:  # not a robot this run moves
             return
         with self._cond:
-            previous = self._poses.get(key.robot)
-            if pose.robot != key.robot or (
-                previous is not None and pose.stamp_s < previous.stamp_s
-            ):
+            previous = self._poses.get(pose.robot)
+            if previous is not None and pose.stamp_s < previous.stamp_s:
                 self.dropped_poses += 1
                 return
-            self._poses[key.robot] = pose
+            self._poses[pose.robot] = pose
             self._dirty = True
             self._cond.notify_all()
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import logging
 import os
 import signal
 import subprocess
@@ -25,11 +26,12 @@ from typing import Any
 import numpy as np
 
 from cbfswarm import wire
-from cbfswarm.errors import CbfSwarmError, DecodeError
+from cbfswarm.errors import CbfSwarmError
 from cbfswarm.experiments.reporting import print_summary, progress_bar, write_run_outputs
 from cbfswarm.sim.runner import SimConfig, metrics_from_trajectory
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
+from cbfswarm.wire.receive import Receiver
 from cbfswarm.wire.session import free_tcp_port, open_session
 
 __all__ = ["ChildFlags", "ChildProcess", "LaunchError", "launch"]
@@ -95,17 +97,22 @@ class ChildProcess:
 class _Telemetry:
     """Agents' status reports, gathered by the launcher's session."""
 
+    roster: tuple[str, ...]
     lock: threading.Lock = field(default_factory=threading.Lock)
     latest: dict[str, wire.AgentStatus] = field(default_factory=dict)
     solve_times_s: list[float] = field(default_factory=list)
-    decode_errors: int = 0
+    receiver: Receiver = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.receiver = Receiver("launcher", logging.getLogger("cbfswarm.launch"), self.roster)
+
+    @property
+    def decode_errors(self) -> int:
+        return self.receiver.dropped
 
     def on_status(self, sample: Any) -> None:
-        try:
-            status = wire.AgentStatus.decode(sample.payload.to_bytes())
-        except DecodeError:
-            with self.lock:
-                self.decode_errors += 1
+        status = self.receiver.decode(sample, wire.AgentStatus, robot_key=True)
+        if status is None:
             return
         with self.lock:
             self.latest[status.robot] = status
@@ -186,7 +193,7 @@ def launch(
         )
         for robot in scenario.robot_ids
     ]
-    telemetry = _Telemetry()
+    telemetry = _Telemetry(scenario.robot_ids)
     # Mesh: the launcher is one more peer (the others find each other through it);
     # router: it routes for every child, each a client with one link.
     router = getattr(args, "topology", "mesh") == "router"

@@ -34,6 +34,7 @@ from cbfswarm.cli import goto
 from cbfswarm.coordinator.goals import GoalIssuer
 from cbfswarm.errors import DecodeError, InvalidParameterError
 from cbfswarm.sim.runner import SimConfig
+from cbfswarm.wire.receive import DropLog
 from tests.support.messages import msgpack_values, pose
 from tests.support.zenoh import Inbox, session_pair
 
@@ -92,7 +93,7 @@ def test_safe_velocity_problem() -> None:
 
 def test_drop_log_rate_limits_per_kind(caplog: pytest.LogCaptureFixture) -> None:
     now = [0.0]
-    drops = bad_input.DropLog(logging.getLogger("test.drops"), 1.0, lambda: now[0])
+    drops = DropLog(logging.getLogger("test.drops"), 1.0, lambda: now[0])
     with caplog.at_level(logging.WARNING, logger="test.drops"):
         for _ in range(50):
             drops.drop("r0", "pose", "bad")

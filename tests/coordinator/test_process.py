@@ -527,13 +527,12 @@ def test_goto_arguments() -> None:
 
 
 def test_tolerance_precedence(session, swarm, tmp_path: Path) -> None:
-    from cbfswarm.coordinator import process
-
+    tolerance_of = coordinator_cli.tolerance_of
     args = coordinator_args()
-    assert process._tolerance_for(args, None) == 0.05
-    assert process._tolerance_for(args, 0.2) == 0.2
+    assert tolerance_of(args, None) == 0.05
+    assert tolerance_of(args, 0.2) == 0.2
     args.goal_tolerance_m = 0.1
-    assert process._tolerance_for(args, 0.2) == 0.1
+    assert tolerance_of(args, 0.2) == 0.1
     args = coordinator_args("--tolerance", "0.3")
     args.goal_tolerance_m = 0.1
-    assert process._tolerance_for(args, 0.2) == 0.3
+    assert tolerance_of(args, 0.2) == 0.3
