@@ -92,18 +92,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(signal.SIGINT, signal.default_int_handler)
     arguments = list(sys.argv[1:] if argv is None else argv)
     command = _command_of(arguments)
-    parser = build_parser(only=command)
-    if not arguments:
-        parser.print_help()
-        return 0
     try:
-        args = parser.parse_args(arguments)
-    except SystemExit as done:  # --help, --version, or a usage error argparse printed
-        return done.code if isinstance(done.code, int) else 2
-    if getattr(args, "handler", None) is None:
-        parser.print_help()
-        return 0
-    return run_command(args.command, args.handler, args)
+        parser = build_parser(only=command)
+        if not arguments:
+            parser.print_help()
+            return 0
+        try:
+            args = parser.parse_args(arguments)
+        except SystemExit as done:  # --help, --version, or a usage error argparse printed
+            return done.code if isinstance(done.code, int) else 2
+        if getattr(args, "handler", None) is None:
+            parser.print_help()
+            return 0
+        return run_command(args.command, args.handler, args)
+    except KeyboardInterrupt:  # Ctrl-C while loading, before the command runs
+        print(f"cbfswarm {command or ''}: interrupted".replace("  ", " "), file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -202,18 +202,19 @@ def launch(
         lease_ms=getattr(args, "lease_ms", None),
         mode="router" if router else "peer",
     )
-    subscriber = session.declare_subscriber(wire.status_key(swarm, "*"), telemetry.on_status)
-    print(
-        f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock {args.clock}; "
-        f"Zenoh endpoint {endpoint} (attach with --connect {endpoint})",
-        flush=True,
-    )
     interrupted = False
     terminated: list[bool] = []
     previous_sigterm = _sigterm_interrupts(terminated)
     failure: str | None = None
     started = time.monotonic()
+    subscriber = None
     try:
+        subscriber = session.declare_subscriber(wire.status_key(swarm, "*"), telemetry.on_status)
+        print(
+            f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock {args.clock}; "
+            f"Zenoh endpoint {endpoint} (attach with --connect {endpoint})",
+            flush=True,
+        )
         for child in children:
             child.start()
         _write_pids(out, children)
@@ -221,8 +222,10 @@ def launch(
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        _write_pids(out, children)  # also when interrupted while starting them
         _stop_all(children)
-        subscriber.undeclare()
+        if subscriber is not None:
+            subscriber.undeclare()
         session.close()
         if previous_sigterm is not None:
             signal.signal(signal.SIGTERM, previous_sigterm)
@@ -295,7 +298,7 @@ def _write_pids(out: Path, children: list[ChildProcess]) -> None:
     (out / "processes.json").write_text(
         json.dumps(
             {
-                "current": {c.name: c.pid for c in children},
+                "current": {c.name: c.pid for c in children if c.process is not None},
                 "all": [pid for c in children for pid in c.pids],
             },
             indent=2,

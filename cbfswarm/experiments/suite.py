@@ -34,9 +34,10 @@ and the time robots spent blocked. Outputs in ``--out``: ``suite.json`` and
 from __future__ import annotations
 
 import math
+import multiprocessing
+import signal
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
@@ -403,12 +404,25 @@ def run_suite(
             if progress is not None:
                 progress(len(records))
         return records
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        for record in pool.map(_run_one, work, chunksize=1):
+    # Workers ignore SIGINT: Ctrl-C reaches the whole process group, and only this
+    # process should react (stop the workers, no tracebacks from each of them).
+    pool = multiprocessing.Pool(jobs, initializer=signal.signal, initargs=_IGNORE_SIGINT)
+    try:
+        for record in pool.imap(_run_one, work, chunksize=1):
             records.append(record)
             if progress is not None:
                 progress(len(records))
+    except BaseException:
+        pool.terminate()
+        raise
+    else:
+        pool.close()
+    finally:
+        pool.join()
     return records
+
+
+_IGNORE_SIGINT = (signal.SIGINT, signal.SIG_IGN)
 
 
 def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:

@@ -337,7 +337,8 @@ async def test_agent_drives_the_dtps_robot_and_survives_losing_it(robot: DtpsRob
             assert expected.v_mps > 0 and expected.omega_radps != 0
             left, right = driver.duty_cycles(expected.v_mps, expected.omega_radps)
             await asyncio.to_thread(robot.wait_for, last_is(left, right))
-            assert (left, right) != (expected.left, expected.right)  # the robot's calibration
+            default = unicycle_to_wheels(expected.v_mps, expected.omega_radps)
+            assert (left, right) != (default.left, default.right)  # the robot's calibration
 
             # The robot goes away: the agent keeps answering ticks, counts, does not crash.
             await asyncio.to_thread(robot.stop)
