@@ -204,9 +204,10 @@ def test_mocap_without_a_rig_fails_fast_with_a_clear_error(tmp_path: Path) -> No
     bodies.write_text("[[body]]\nname = 'duckie01'\nrobot = 'r0'\n")
     pytest.importorskip("motioncapture")
     started = time.monotonic()
+    host = f"127.0.0.1:{_closed_port()}"
+    argv = ["mocap", "--system", "vicon", "--host", host, "--connect-timeout", "2", "--bodies"]
     done = subprocess.run(
-        [*CLI, "mocap", "--system", "vicon", "--host", f"127.0.0.1:{_closed_port()}"]
-        + ["--bodies", str(bodies), "--connect-timeout", "2"],
+        [*CLI, *argv, str(bodies)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -227,9 +228,9 @@ def test_mocap_stops_on_sigterm_while_a_silent_rig_keeps_it_connecting(tmp_path:
         silent.bind(("127.0.0.1", 0))
         silent.listen(8)
         port = silent.getsockname()[1]
+        argv = ["mocap", "--system", "vicon", "--host", f"127.0.0.1:{port}", "--bodies"]
         process = subprocess.Popen(
-            [*CLI, "mocap", "--system", "vicon", "--host", f"127.0.0.1:{port}"]
-            + ["--bodies", str(bodies)],
+            [*CLI, *argv, str(bodies)],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
