@@ -14,6 +14,7 @@ import pytest
 
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.cbf import FilterParams, no_bind_radius_m
+from cbfswarm.cli import compare as compare_cli
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.experiments import compare
 from cbfswarm.experiments.compare import (
@@ -260,10 +261,10 @@ def test_power_law_fit_recovers_the_exponent() -> None:
 
 def test_command_line_quick(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     parser = argparse.ArgumentParser()
-    compare.add_arguments(parser)
+    compare_cli.add_arguments(parser)
     args = parser.parse_args(["--quick", "--out", str(tmp_path / "q")])
     assert args.seeds is None and not args.no_multiprocess
-    assert compare.run(args) == 0
+    assert compare_cli.run(args) == 0
     shown = capsys.readouterr().out
     assert "circle8-r1-g1-single-s0" in shown and "solve time fit, central" in shown
     assert (tmp_path / "q" / "report.md").exists()

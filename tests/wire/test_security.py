@@ -31,7 +31,7 @@ import zenoh
 from cbfswarm import wire
 from cbfswarm.agent.runtime import Agent, AgentOptions
 from cbfswarm.cli import main
-from cbfswarm.errors import ConfigError
+from cbfswarm.errors import ConfigError, SessionError
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.wire.security import (
     SecurityProfile,
@@ -421,12 +421,12 @@ def test_sessions_without_valid_credentials_cannot_connect(
     }
     for label, edit in bad.items():
         path = _edited(profile, "r0", edit)
-        with pytest.raises(zenoh.ZError):
+        with pytest.raises(SessionError):
             session = open_session((), (), path)
             session.close()
             pytest.fail(f"{label}: the session connected")
     # A session that trusts another CA does not accept the router either.
-    with pytest.raises(zenoh.ZError):
+    with pytest.raises(SessionError):
         open_session((), (), foreign.agent_config("r0")).close()
     # Positive control: the unedited config connects and its wheels get through.
     with clients(profile, "simulator", "r0") as s:
@@ -593,7 +593,7 @@ def test_clients_refuse_a_router_the_ca_did_not_sign(
 
     fake = open_session((), (), _edited(foreign, "router", open_everything))
     try:
-        with pytest.raises(zenoh.ZError):
+        with pytest.raises(SessionError):
             open_session((), (), _edited(profile, "r0", to_fake)).close()
         # Positive control: a client that trusts the fake router's CA gets in.
         open_session((), (), _edited(foreign, "r0", to_fake)).close()
