@@ -21,6 +21,10 @@ on its ``alive`` key and has published an :class:`~cbfswarm.wire.AgentStatus` wi
 goal, the initial poses are published every 0.1 s (``tick`` nil), so agents can see their
 own pose and report their goal. The handshake also proves that Zenoh delivers in both
 directions, so tick 0 is not lost.
+
+What the agents send is stored by :class:`cbfswarm.sim.inbox.Inbox` (the Zenoh
+callbacks' state); what the run integrates is kept by
+:class:`cbfswarm.sim.recorder.Recorder`.
 """
 
 from __future__ import annotations
@@ -38,20 +42,19 @@ import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
-from cbfswarm.errors import DecodeError, InvalidParameterError
-from cbfswarm.sim.runner import SimConfig, all_reached
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.sim.inbox import NAN_VELOCITIES, Inbox, status_velocities
+from cbfswarm.sim.recorder import Recorder
+from cbfswarm.sim.runner import SimConfig
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
 from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
 from cbfswarm.wire import (
-    ALIVE_TOPIC,
     DEFAULT_SWARM,
-    AgentStatus,
     Pose,
     SimTick,
     WheelCommand,
     alive_key,
-    parse_robot_key,
     pose_key,
     sim_cell_key,
     sim_tick_key,
@@ -78,8 +81,6 @@ STARTUP_POSE_PERIOD_S = 0.1
 
 STATUS_GRACE_S = 0.3
 """After the last tick, how long to wait for AgentStatus messages still in flight (s)."""
-
-_STOP_POLL_S = 0.05  # how often a blocking wait looks at the stop event (s)
 
 POSE_FRAME = "world"
 POSE_SOURCE = "sim"
@@ -184,116 +185,6 @@ class SimulatorReport:
         }
 
 
-class _Inbox:
-    """State shared by the Zenoh callbacks and the simulation loop (under ``cond``).
-
-    Callbacks only decode and store; the loop does all the work.
-    """
-
-    def __init__(self, robot_ids: tuple[str, ...], *, planar: bool) -> None:
-        self.cond = threading.Condition()
-        self.index = {robot: i for i, robot in enumerate(robot_ids)}
-        self.planar = planar
-        self.alive: set[int] = set()
-        self.has_goal: set[int] = set()
-        self.decode_errors = 0
-        self.running = False  # tick 0 published: measure latencies, keep statuses
-        self.current_tick = -1  # last tick published (lockstep collects its commands)
-        self.tick_commands: dict[int, WheelCommand] = {}
-        self.latest_command: dict[int, WheelCommand] = {}
-        self.latest_received_s: dict[int, float] = {}  # time.monotonic() of arrival
-        self.latest_status: dict[int, AgentStatus] = {}
-        self.statuses: dict[tuple[int, int], tuple[float, float, float, float]] = {}
-        self.latencies: list[float] = []
-
-    def _robot_index(self, sample: zenoh.Sample, topic: str) -> tuple[str, int | None]:
-        """(robot, index or None for a robot outside the scenario); raises DecodeError."""
-        key = parse_robot_key(str(sample.key_expr))
-        if key.topic != topic:
-            raise DecodeError("key", f"unexpected topic {key.topic!r}")
-        return key.robot, self.index.get(key.robot)
-
-    def _count_error(self, error: DecodeError, sample: zenoh.Sample) -> None:
-        with self.cond:
-            self.decode_errors += 1
-        log.debug("dropping payload on %s: %s", sample.key_expr, error)
-
-    def on_wheels(self, sample: zenoh.Sample) -> None:
-        received_s = time.time()
-        try:
-            robot, index = self._robot_index(sample, "wheels")
-            command = WheelCommand.decode(sample.payload.to_bytes())
-            if command.robot != robot:
-                raise DecodeError("wheels", f"robot {command.robot!r} does not match the key")
-            if self.planar and (command.vx_mps is None or command.vy_mps is None):
-                raise DecodeError("wheels", "single-integrator robot: vx/vy must be set")
-        except DecodeError as error:
-            self._count_error(error, sample)
-            return
-        if index is None:
-            return
-        with self.cond:
-            if self.running and command.pose_stamp_s is not None:
-                self.latencies.append(received_s - command.pose_stamp_s)
-            self.latest_command[index] = command
-            self.latest_received_s[index] = time.monotonic()
-            if command.tick is not None and command.tick == self.current_tick:
-                self.tick_commands[index] = command
-                self.cond.notify_all()
-
-    def on_status(self, sample: zenoh.Sample) -> None:
-        try:
-            robot, index = self._robot_index(sample, "status")
-            status = AgentStatus.decode(sample.payload.to_bytes())
-            if status.robot != robot:
-                raise DecodeError("status", f"robot {status.robot!r} does not match the key")
-        except DecodeError as error:
-            self._count_error(error, sample)
-            return
-        if index is None:
-            return
-        with self.cond:
-            if status.goal_x_m is not None and index not in self.has_goal:
-                self.has_goal.add(index)
-                self.cond.notify_all()
-            if self.running:
-                self.latest_status[index] = status
-            # A status of tick k counts only once SimTick k is out (not a startup one).
-            if status.tick <= self.current_tick:
-                self.statuses[(index, status.tick)] = (
-                    status.desired_vx_mps,
-                    status.desired_vy_mps,
-                    status.safe_vx_mps,
-                    status.safe_vy_mps,
-                )
-                self.cond.notify_all()
-
-    def on_alive(self, sample: zenoh.Sample) -> None:
-        try:
-            _, index = self._robot_index(sample, ALIVE_TOPIC)
-        except DecodeError as error:
-            self._count_error(error, sample)
-            return
-        if index is None:
-            return
-        with self.cond:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self.alive.add(index)
-            else:
-                self.alive.discard(index)
-            self.cond.notify_all()
-
-
-@dataclass
-class _Recorder:
-    """Per-step logs, shaped like :func:`cbfswarm.sim.runner.simulate`'s."""
-
-    positions: list[FloatArray]
-    headings: list[FloatArray]
-    desired: list[FloatArray]
-    safe: list[FloatArray]
-
-
 class SimulatorProcess:
     """The world of a multi-process swarm, stepped over Zenoh (see the module doc).
 
@@ -353,7 +244,7 @@ class SimulatorProcess:
         stop = stop if stop is not None else threading.Event()
         started_at = time.monotonic()
         swarm = self.options.swarm
-        inbox = _Inbox(self.scenario.robot_ids, planar=self.config.dynamics == "single")
+        inbox = Inbox(self.scenario.robot_ids, planar=self.config.dynamics == "single")
         subscribers: list[Any] = []
         publishers: list[zenoh.Publisher] = []
         try:
@@ -392,7 +283,7 @@ class SimulatorProcess:
 
     def _run(
         self,
-        inbox: _Inbox,
+        inbox: Inbox,
         tick_publisher: zenoh.Publisher,
         pose_publishers: list[zenoh.Publisher],
         stop: threading.Event,
@@ -414,7 +305,7 @@ class SimulatorProcess:
     # ----------------------------------------------------------------------------------
 
     def _await_agents(
-        self, inbox: _Inbox, positions: FloatArray, headings: FloatArray, stop: threading.Event
+        self, inbox: Inbox, positions: FloatArray, headings: FloatArray, stop: threading.Event
     ) -> str | None:
         """Publish the initial poses until every agent is alive with a goal.
 
@@ -469,13 +360,10 @@ class SimulatorProcess:
             self._put(publisher, pose.encode())
 
     def _publish_tick(
-        self, inbox: _Inbox, tick: int, positions: FloatArray, headings: FloatArray
+        self, inbox: Inbox, tick: int, positions: FloatArray, headings: FloatArray
     ) -> float:
         """Open tick ``tick`` for commands, publish SimTick and poses; returns the stamp."""
-        with inbox.cond:
-            inbox.current_tick = tick
-            inbox.tick_commands = {}
-            inbox.running = True
+        inbox.open_tick(tick)
         stamp_s = time.time()
         poses = self._poses(positions, headings, tick, stamp_s)
         message = SimTick(tick, tick * self.config.dt_s, stamp_s, tuple(poses))
@@ -528,32 +416,26 @@ class SimulatorProcess:
 
     def _run_lockstep(
         self,
-        inbox: _Inbox,
+        inbox: Inbox,
         positions: FloatArray,
         headings: FloatArray,
         stop: threading.Event,
         started_at: float,
     ) -> SimulatorReport:
-        config = self.config
-        count = self.scenario.count
-        goals = self.scenario.goals.astype(np.float64)
-        record = _Recorder([positions.copy()], [headings.copy()], [], [])
+        record = Recorder(self.scenario, self.config, positions, headings)
         answered: list[set[int]] = []  # per tick: robots whose command arrived
         timeouts = 0
-        reach_step: int | None = 0 if all_reached(positions, goals, config) else None
         end = "max_steps"
         loop_start = time.monotonic()
-        for step in range(config.max_steps):
-            if reach_step is not None and config.stop_when_reached:
+        for step in range(self.config.max_steps):
+            if record.finished():
                 end = "reached"
                 break
-            with inbox.cond:
-                anyone_alive = bool(inbox.alive)
-            if not anyone_alive:
+            if not inbox.anyone_alive():
                 end = "agents_lost"
                 break
             self._publish_tick(inbox, step, positions, headings)
-            commands = self._collect(inbox, stop)
+            commands = inbox.collect(self.options.tick_timeout_s, stop)
             if commands is None:
                 end = "stopped"
                 break
@@ -566,100 +448,45 @@ class SimulatorProcess:
                     log.warning("tick %d: no command from %s in time", step, ", ".join(late))
             answered.append({i for i, command in enumerate(commands) if command is not None})
             positions, headings = self._integrate(positions, headings, commands)
-            record.positions.append(positions.copy())
-            record.headings.append(headings.copy())
-            if reach_step is None and all_reached(positions, goals, config):
-                reach_step = step + 1
-        steps = len(answered)
+            record.add_step(positions, headings)
+        steps = record.steps
         loop_time = time.monotonic() - loop_start
         # Final state for outside tools (poses only: a SimTick would ask for commands).
         self._publish_poses(positions, headings, steps, time.time())
-        self._await_statuses(inbox, answered, stop)
-        with inbox.cond:
-            statuses = dict(inbox.statuses)
-        nan4 = (math.nan,) * 4
+        statuses = inbox.await_statuses(answered, STATUS_GRACE_S, stop)
         for step in range(steps):
-            rows = np.array([statuses.get((i, step), nan4) for i in range(count)])
-            record.desired.append(rows[:, :2].copy())
-            record.safe.append(rows[:, 2:].copy())
-        report = self._report(
-            inbox,
-            steps,
-            timeouts,
-            0,
-            0,
-            steps / loop_time if steps and loop_time > 0 else 0.0,
-            reach_step,
-            started_at,
-            True,
-            end,
-        )
-        self._write(self._trajectory(record), report)
-        return report
-
-    def _collect(self, inbox: _Inbox, stop: threading.Event) -> list[WheelCommand | None] | None:
-        """Commands of the current tick once every live agent answered or time is up.
-
-        None when ``stop`` was set meanwhile.
-        """
-        deadline = time.monotonic() + self.options.tick_timeout_s
-        with inbox.cond:
-            while True:
-                if stop.is_set():
-                    return None
-                if inbox.alive <= inbox.tick_commands.keys():
-                    break
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                inbox.cond.wait(min(remaining, _STOP_POLL_S))
-            commands = dict(inbox.tick_commands)
-        return [commands.get(i) for i in range(self.scenario.count)]
-
-    def _await_statuses(
-        self, inbox: _Inbox, answered: list[set[int]], stop: threading.Event
-    ) -> None:
-        """Give in-flight AgentStatus messages of answered ticks a moment to arrive."""
-        wanted = {(i, step) for step, robots in enumerate(answered) for i in robots}
-        deadline = time.monotonic() + STATUS_GRACE_S
-        with inbox.cond:
-            while not wanted <= inbox.statuses.keys() and not stop.is_set():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    break
-                inbox.cond.wait(min(remaining, _STOP_POLL_S))
+            record.add_velocities(
+                [statuses.get((i, step), NAN_VELOCITIES) for i in range(self.scenario.count)]
+            )
+        rate_hz = steps / loop_time if steps and loop_time > 0 else 0.0
+        return self._finish(inbox, record, started_at, end, rate_hz, timeouts=timeouts)
 
     # ----------------------------------------------------------------------------------
 
     def _run_realtime(
         self,
-        inbox: _Inbox,
+        inbox: Inbox,
         positions: FloatArray,
         headings: FloatArray,
         stop: threading.Event,
         started_at: float,
     ) -> SimulatorReport:
-        config = self.config
-        dt = config.dt_s
-        count = self.scenario.count
-        goals = self.scenario.goals.astype(np.float64)
-        record = _Recorder([positions.copy()], [headings.copy()], [], [])
+        dt = self.config.dt_s
+        record = Recorder(self.scenario, self.config, positions, headings)
         missed = 0
         overruns = 0
-        reach_step: int | None = 0 if all_reached(positions, goals, config) else None
         end = "max_steps"
         loop_start = anchor = time.monotonic()
         last_step_at = loop_start
         stamp_s = self._publish_tick(inbox, 0, positions, headings)
-        steps = 0
         while True:
-            if reach_step is not None and config.stop_when_reached:
+            if record.finished():
                 end = "reached"
                 break
-            if steps >= config.max_steps:
+            if record.steps >= self.config.max_steps:
                 end = "max_steps"
                 break
-            target = anchor + (steps + 1) * dt  # drift-free schedule
+            target = anchor + (record.steps + 1) * dt  # drift-free schedule
             if stop.wait(max(0.0, target - time.monotonic())):
                 end = "stopped"
                 break
@@ -671,24 +498,12 @@ class SimulatorProcess:
                 # A whole period lost (stall): shift the schedule instead of firing a
                 # burst of back-to-back ticks no agent could follow.
                 anchor += late
-            with inbox.cond:
-                if not inbox.alive:
-                    end = "agents_lost"
-                    break
-                # A robot whose agent went away brakes; so does one whose latest
-                # command is too old (the driver-side watchdog).
-                fresh_after = now - self.options.wheel_timeout_s
-                commands = [
-                    inbox.latest_command.get(i) if i in inbox.alive else None for i in range(count)
-                ]
-                for i in range(count):
-                    if (
-                        commands[i] is not None
-                        and inbox.latest_received_s.get(i, -math.inf) < fresh_after
-                    ):
-                        commands[i] = None
-                        self._watchdog_stops += 1
-                statuses = [inbox.latest_status.get(i) for i in range(count)]
+            held = inbox.held_commands(fresh_after=now - self.options.wheel_timeout_s)
+            if held is None:
+                end = "agents_lost"
+                break
+            commands, statuses, watchdog_stops = held
+            self._watchdog_stops += watchdog_stops
             for command in commands:
                 if (
                     command is None
@@ -697,72 +512,52 @@ class SimulatorProcess:
                 ):
                     missed += 1
             positions, headings = self._integrate(positions, headings, commands)
-            steps += 1
+            record.add_step(positions, headings)
             last_step_at = now
-            record.positions.append(positions.copy())
-            record.headings.append(headings.copy())
-            record.desired.append(
-                np.array(
-                    [
-                        (math.nan, math.nan) if s is None else (s.desired_vx_mps, s.desired_vy_mps)
-                        for s in statuses
-                    ],
-                    dtype=np.float64,
-                )
+            record.add_velocities(
+                [NAN_VELOCITIES if s is None else status_velocities(s) for s in statuses]
             )
-            record.safe.append(
-                np.array(
-                    [
-                        (math.nan, math.nan) if s is None else (s.safe_vx_mps, s.safe_vy_mps)
-                        for s in statuses
-                    ],
-                    dtype=np.float64,
-                )
-            )
-            if reach_step is None and all_reached(positions, goals, config):
-                reach_step = steps
-            stamp_s = self._publish_tick(inbox, steps, positions, headings)
+            stamp_s = self._publish_tick(inbox, record.steps, positions, headings)
         elapsed = last_step_at - loop_start
+        steps = record.steps
+        rate_hz = steps / elapsed if steps and elapsed > 0 else 0.0
+        return self._finish(
+            inbox, record, started_at, end, rate_hz, missed=missed, overruns=overruns
+        )
+
+    # ----------------------------------------------------------------------------------
+
+    def _finish(
+        self,
+        inbox: Inbox,
+        record: Recorder,
+        started_at: float,
+        end: str,
+        rate_hz: float,
+        *,
+        timeouts: int = 0,
+        missed: int = 0,
+        overruns: int = 0,
+    ) -> SimulatorReport:
+        """The report of a run that started; writes it and the trajectory."""
         report = self._report(
             inbox,
-            steps,
-            0,
+            record.steps,
+            timeouts,
             missed,
             overruns,
-            steps / elapsed if steps and elapsed > 0 else 0.0,
-            reach_step,
+            rate_hz,
+            record.reach_step,
             started_at,
             True,
             end,
         )
-        self._write(self._trajectory(record), report)
+        self._write(record.trajectory(clock=self.options.clock, swarm=self.options.swarm), report)
         return report
-
-    # ----------------------------------------------------------------------------------
-
-    def _trajectory(self, record: _Recorder) -> Trajectory:
-        steps = len(record.desired)
-        count = self.scenario.count
-        return Trajectory(
-            times_s=self.config.dt_s * np.arange(steps + 1, dtype=np.float64),
-            positions=np.array(record.positions),
-            headings_rad=np.array(record.headings),
-            desired=np.array(record.desired, dtype=np.float64).reshape(steps, count, 2),
-            safe=np.array(record.safe, dtype=np.float64).reshape(steps, count, 2),
-            goals=self.scenario.goals.astype(np.float64).copy(),
-            robot_ids=self.scenario.robot_ids,
-            safety_distance_m=self.config.safety_distance_m,
-            config={
-                "scenario": self.scenario.name,
-                **asdict(self.config),
-                "clock": self.options.clock,
-                "swarm": self.options.swarm,
-            },
-        )
 
     def _report(
         self,
-        inbox: _Inbox,
+        inbox: Inbox,
         ticks: int,
         timeouts: int,
         missed: int,
@@ -773,9 +568,8 @@ class SimulatorProcess:
         started: bool,
         end: str,
     ) -> SimulatorReport:
-        with inbox.cond:
-            latencies = np.array(inbox.latencies, dtype=np.float64)
-            decode_errors = inbox.decode_errors
+        measured, decode_errors = inbox.latency_and_errors()
+        latencies = np.array(measured, dtype=np.float64)
         return SimulatorReport(
             ticks=ticks,
             timeouts=timeouts,

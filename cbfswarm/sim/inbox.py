@@ -1,0 +1,233 @@
+"""What the agents send the simulator process, as its Zenoh callbacks store it.
+
+:class:`Inbox` is the state shared by the callbacks (wheel commands, agent statuses,
+liveliness tokens) and the simulation loop of :class:`~cbfswarm.sim.process.SimulatorProcess`,
+guarded by one condition variable. Callbacks only decode, check and store; the loop
+reads through the methods here, which take the lock themselves.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+
+import zenoh
+
+from cbfswarm.errors import DecodeError
+from cbfswarm.wire import ALIVE_TOPIC, AgentStatus, WheelCommand, parse_robot_key
+
+__all__ = ["NAN_VELOCITIES", "STOP_POLL_S", "Inbox", "VelocityRow", "status_velocities"]
+
+log = logging.getLogger(__name__)
+
+STOP_POLL_S = 0.05
+"""How often a blocking wait looks at the stop event (s)."""
+
+VelocityRow = tuple[float, float, float, float]
+"""One robot's (desired vx, desired vy, safe vx, safe vy) of one step (m/s)."""
+
+NAN_VELOCITIES: VelocityRow = (math.nan,) * 4
+"""The velocities of a robot whose status did not arrive."""
+
+
+def status_velocities(status: AgentStatus) -> VelocityRow:
+    """The desired and safe velocities an agent reported."""
+    return (status.desired_vx_mps, status.desired_vy_mps, status.safe_vx_mps, status.safe_vy_mps)
+
+
+class Inbox:
+    """State shared by the Zenoh callbacks and the simulation loop (under ``cond``).
+
+    Callbacks only decode and store; the loop does all the work.
+
+    Args:
+        robot_ids: The scenario's robots, in index order; samples of other robots are
+            dropped (after their key and payload were checked).
+        planar: Single-integrator robots: a wheel command must carry ``vx``/``vy``.
+    """
+
+    def __init__(self, robot_ids: tuple[str, ...], *, planar: bool) -> None:
+        self.cond = threading.Condition()
+        self.count = len(robot_ids)
+        self.index = {robot: i for i, robot in enumerate(robot_ids)}
+        self.planar = planar
+        self.alive: set[int] = set()
+        self.has_goal: set[int] = set()
+        self.decode_errors = 0
+        self.running = False  # tick 0 published: measure latencies, keep statuses
+        self.current_tick = -1  # last tick published (lockstep collects its commands)
+        self.tick_commands: dict[int, WheelCommand] = {}
+        self.latest_command: dict[int, WheelCommand] = {}
+        self.latest_received_s: dict[int, float] = {}  # time.monotonic() of arrival
+        self.latest_status: dict[int, AgentStatus] = {}
+        self.statuses: dict[tuple[int, int], VelocityRow] = {}
+        self.latencies: list[float] = []
+
+    # ------------------------------------------------------------------ callbacks
+
+    def _robot_index(self, sample: zenoh.Sample, topic: str) -> tuple[str, int | None]:
+        """(robot, index or None for a robot outside the scenario); raises DecodeError."""
+        key = parse_robot_key(str(sample.key_expr))
+        if key.topic != topic:
+            raise DecodeError("key", f"unexpected topic {key.topic!r}")
+        return key.robot, self.index.get(key.robot)
+
+    def _count_error(self, error: DecodeError, sample: zenoh.Sample) -> None:
+        with self.cond:
+            self.decode_errors += 1
+        log.debug("dropping payload on %s: %s", sample.key_expr, error)
+
+    def on_wheels(self, sample: zenoh.Sample) -> None:
+        """Callback of the ``wheels`` subscriber."""
+        received_s = time.time()
+        try:
+            robot, index = self._robot_index(sample, "wheels")
+            command = WheelCommand.decode(sample.payload.to_bytes())
+            if command.robot != robot:
+                raise DecodeError("wheels", f"robot {command.robot!r} does not match the key")
+            if self.planar and (command.vx_mps is None or command.vy_mps is None):
+                raise DecodeError("wheels", "single-integrator robot: vx/vy must be set")
+        except DecodeError as error:
+            self._count_error(error, sample)
+            return
+        if index is None:
+            return
+        with self.cond:
+            if self.running and command.pose_stamp_s is not None:
+                self.latencies.append(received_s - command.pose_stamp_s)
+            self.latest_command[index] = command
+            self.latest_received_s[index] = time.monotonic()
+            if command.tick is not None and command.tick == self.current_tick:
+                self.tick_commands[index] = command
+                self.cond.notify_all()
+
+    def on_status(self, sample: zenoh.Sample) -> None:
+        """Callback of the ``status`` subscriber."""
+        try:
+            robot, index = self._robot_index(sample, "status")
+            status = AgentStatus.decode(sample.payload.to_bytes())
+            if status.robot != robot:
+                raise DecodeError("status", f"robot {status.robot!r} does not match the key")
+        except DecodeError as error:
+            self._count_error(error, sample)
+            return
+        if index is None:
+            return
+        with self.cond:
+            if status.goal_x_m is not None and index not in self.has_goal:
+                self.has_goal.add(index)
+                self.cond.notify_all()
+            if self.running:
+                self.latest_status[index] = status
+            # A status of tick k counts only once SimTick k is out (not a startup one).
+            if status.tick <= self.current_tick:
+                self.statuses[(index, status.tick)] = status_velocities(status)
+                self.cond.notify_all()
+
+    def on_alive(self, sample: zenoh.Sample) -> None:
+        """Callback of the liveliness subscriber on the ``alive`` keys."""
+        try:
+            _, index = self._robot_index(sample, ALIVE_TOPIC)
+        except DecodeError as error:
+            self._count_error(error, sample)
+            return
+        if index is None:
+            return
+        with self.cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(index)
+            else:
+                self.alive.discard(index)
+            self.cond.notify_all()
+
+    # ------------------------------------------------------------------ the loop's side
+
+    def _wait(self, done: Callable[[], bool], deadline: float, stop: threading.Event) -> bool:
+        """With ``cond`` held: wait until ``done()`` or the deadline (monotonic clock).
+
+        Returns False when ``stop`` was set first, else True.
+        """
+        while True:
+            if stop.is_set():
+                return False
+            if done():
+                return True
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return True
+            self.cond.wait(min(remaining, STOP_POLL_S))
+
+    def open_tick(self, tick: int) -> None:
+        """From now on, collect the wheel commands of ``tick`` (and keep statuses)."""
+        with self.cond:
+            self.current_tick = tick
+            self.tick_commands = {}
+            self.running = True
+
+    def anyone_alive(self) -> bool:
+        """Whether any agent holds its liveliness token."""
+        with self.cond:
+            return bool(self.alive)
+
+    def collect(self, timeout_s: float, stop: threading.Event) -> list[WheelCommand | None] | None:
+        """Commands of the current tick once every live agent answered or time is up.
+
+        None when ``stop`` was set meanwhile.
+        """
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            if not self._wait(lambda: self.alive <= self.tick_commands.keys(), deadline, stop):
+                return None
+            commands = dict(self.tick_commands)
+        return [commands.get(i) for i in range(self.count)]
+
+    def await_statuses(
+        self, answered: list[set[int]], grace_s: float, stop: threading.Event
+    ) -> dict[tuple[int, int], VelocityRow]:
+        """Give in-flight AgentStatus messages of answered ticks ``grace_s`` to arrive.
+
+        Args:
+            answered: Per tick, the robots whose command arrived.
+
+        Returns:
+            The velocities of every status received, by (robot index, tick).
+        """
+        wanted = {(i, step) for step, robots in enumerate(answered) for i in robots}
+        deadline = time.monotonic() + grace_s
+        with self.cond:
+            self._wait(lambda: wanted <= self.statuses.keys(), deadline, stop)
+            return dict(self.statuses)
+
+    def held_commands(
+        self, fresh_after: float
+    ) -> tuple[list[WheelCommand | None], list[AgentStatus | None], int] | None:
+        """Realtime: each robot's latest command and status, or None when no agent is alive.
+
+        A robot whose agent went away brakes (command None); so does one whose latest
+        command arrived before ``fresh_after`` (monotonic clock: the driver-side
+        watchdog). Returns (commands, statuses, robots braked by the watchdog).
+        """
+        with self.cond:
+            if not self.alive:
+                return None
+            commands = [
+                self.latest_command.get(i) if i in self.alive else None for i in range(self.count)
+            ]
+            watchdog_stops = 0
+            for i in range(self.count):
+                if (
+                    commands[i] is not None
+                    and self.latest_received_s.get(i, -math.inf) < fresh_after
+                ):
+                    commands[i] = None
+                    watchdog_stops += 1
+            statuses = [self.latest_status.get(i) for i in range(self.count)]
+        return commands, statuses, watchdog_stops
+
+    def latency_and_errors(self) -> tuple[list[float], int]:
+        """(every pose-to-command latency measured, payloads rejected so far)."""
+        with self.cond:
+            return list(self.latencies), self.decode_errors
