@@ -1,77 +1,46 @@
-"""Secured Zenoh profile: TLS, user/password authentication and access control.
+"""The files of a secured profile: one Zenoh config per role, passwords, the manifest.
 
-``cbfswarm security init --out DIR --robots r0,r1`` writes one Zenoh JSON5 config per
-role, which every cbfswarm process takes with ``--zenoh-config``:
-
-- ``router.json5``: the enforcement point, run with ``cbfswarm security router``. It
-  listens on TLS only, requires mutual TLS (a client certificate signed by the
-  profile's CA) *and* a user name and password from ``credentials.txt``, and applies the
-  access-control rules below to every message it receives from a client.
-- ``coordinator.json5``, ``simulator.json5``, ``agent-<robot>.json5``: Zenoh *clients*
-  of the router, each with its own certificate, private key and password embedded
-  (base64), verifying the router's certificate against the CA and its name.
-
-Design (why a router): Zenoh applies access control in the node that receives or
-forwards a message, against the identity of the link it came on; a user name is only
-known to the side that *accepted* the connection. With clients that only ever connect
-to one router, every message between two processes crosses the router, which knows who
-sent it (user name and certificate common name, both required to match), and drops what
-that role may not publish. Clients do not listen, so nobody can bypass the router by
-connecting to a robot directly. Measured with eclipse-zenoh 1.10.2: the Python package
-runs a router (``mode: "router"``) with TLS, mTLS, ``usrpwd`` and ACL.
-
-Rules (default deny, swarm ``S``):
-
-==================  =========================================================
-who                 may put (router ingress)
-==================  =========================================================
-coordinator         ``cbfswarm/S/*/goal``, ``cbfswarm/S/*/safe_velocity``
-simulator           ``cbfswarm/S/*/pose``, ``cbfswarm/S/sim/tick``, ``cbfswarm/S/sim/cell/**``
-agent of robot R    ``cbfswarm/S/R/{wheels,goal_ack,status,desired}`` and the
-                    liveliness token ``cbfswarm/S/R/alive``
-every role          subscribe (and liveliness-subscribe/query) to ``cbfswarm/S/**``
-==================  =========================================================
-
-Everything else (deletes, queries, queryables, keys outside the swarm, wildcard puts
-that are not inside an allowed key expression) is denied. The CA private key is never
-written to disk: to add a robot or rotate keys, run ``init`` again (``--force``) and
-redistribute every config.
+:func:`init_profile` generates a profile into a directory (keys and certificates from
+:mod:`.authority`, the router's rules from :mod:`.access`); :func:`load_profile` reads
+one back from its ``profile.json``; :class:`SecurityProfile` says where its files are.
 """
 
 from __future__ import annotations
 
 import base64
-import datetime
-import ipaddress
 import json
 import os
 import secrets
-import signal
-import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from cbfswarm import wire
-from cbfswarm.errors import ConfigError, InvalidParameterError, MissingExtraError
+from cbfswarm.errors import ConfigError, InvalidParameterError
+from cbfswarm.wire.security.access import access_control
+from cbfswarm.wire.security.authority import CertificateAuthority, x509_module
+from cbfswarm.wire.security.roles import (
+    COORDINATOR,
+    ROUTER,
+    SIMULATOR,
+    agent_user,
+    check_host,
+    check_robots,
+    parse_endpoint,
+)
 
 __all__ = [
-    "COORDINATOR",
+    "CA_FILE",
+    "CREDENTIALS_FILE",
     "DEFAULT_ENDPOINT",
-    "SIMULATOR",
+    "DEFAULT_HOSTS",
+    "MANIFEST_FILE",
     "SecurityProfile",
-    "access_control",
-    "agent_user",
     "init_profile",
     "load_profile",
-    "run_router",
 ]
 
-COORDINATOR = "coordinator"
-SIMULATOR = "simulator"
-ROUTER = "router"
-AGENT_PREFIX = "agent-"
 DEFAULT_ENDPOINT = "tls/127.0.0.1:7447"
 DEFAULT_HOSTS = ("127.0.0.1", "localhost")
 CA_FILE = "ca.pem"
@@ -79,11 +48,6 @@ CREDENTIALS_FILE = "credentials.txt"
 MANIFEST_FILE = "profile.json"
 SECRET_MODE = 0o600
 PUBLIC_MODE = 0o644
-
-
-def agent_user(robot: str) -> str:
-    """User name (and certificate common name) of a robot's agent."""
-    return f"{AGENT_PREFIX}{robot}"
 
 
 @dataclass(frozen=True)
@@ -142,279 +106,10 @@ class SecurityProfile:
         ]
 
 
-# ------------------------------------------------------------------ validation
-def _parse_endpoint(endpoint: str, name: str) -> str:
-    """Host of a ``tls/HOST:PORT`` endpoint (brackets of an IPv6 host removed)."""
-    if not isinstance(endpoint, str) or not endpoint.startswith("tls/"):
-        raise ConfigError(f"{name} must be a TLS endpoint tls/HOST:PORT, got {endpoint!r}")
-    address = endpoint[len("tls/") :].split("#", 1)[0]
-    host, sep, port = address.rpartition(":")
-    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise ConfigError(f"{name} must look like tls/HOST:PORT, got {endpoint!r}")
-    return host[1:-1] if host.startswith("[") and host.endswith("]") else host
-
-
-def _check_robots(robots: Sequence[str]) -> tuple[str, ...]:
-    if isinstance(robots, str):
-        raise ConfigError("robots must be a list of ids, not one string")
-    checked: list[str] = []
-    for robot in robots:
-        try:
-            robot = wire.validate_id("robot", robot)
-        except InvalidParameterError as error:
-            raise ConfigError(str(error)) from None
-        if robot in wire.RESERVED_ROBOT_IDS:
-            raise ConfigError(f"robot id {robot!r} is reserved")
-        if robot in checked:
-            raise ConfigError(f"robot id {robot!r} is given twice")
-        checked.append(robot)
-    if not checked:
-        raise ConfigError("at least one robot id is needed (--robots r0,r1,...)")
-    return tuple(checked)
-
-
-def _check_host(host: str) -> str:
-    host = host.strip()
-    try:
-        return str(ipaddress.ip_address(host))
-    except ValueError:
-        pass
-    labels = host.split(".")
-    if (
-        not host
-        or len(host) > 253
-        or not all(
-            label and len(label) <= 63 and label.replace("-", "").isalnum() and label.isascii()
-            for label in labels
-        )
-    ):
-        raise ConfigError(f"not a host name or IP address: {host!r}")
-    return host.lower()
-
-
-# ------------------------------------------------------------------ access control
-def access_control(swarm: str, robots: Sequence[str]) -> dict[str, Any]:
-    """The router's ``access_control`` section: default deny, one identity per role.
-
-    A subject matches a client only if its user name *and* its certificate's common name
-    are the role's, over TLS.
-    """
-    swarm = wire.validate_id("swarm", swarm)
-    robots = _check_robots(robots)
-    prefix = f"{wire.KEY_PREFIX}/{swarm}"
-    users = [COORDINATOR, SIMULATOR, *(agent_user(r) for r in robots)]
-    rules: list[dict[str, Any]] = [
-        {
-            "id": "subscribe",
-            "messages": [
-                "declare_subscriber",
-                "declare_liveliness_subscriber",
-                "liveliness_query",
-            ],
-            "flows": ["ingress", "egress"],
-            "permission": "allow",
-            "key_exprs": [f"{prefix}/**"],
-        },
-        {
-            # What the router forwards to a client (it only forwards what passed ingress).
-            "id": "deliver",
-            "messages": ["put", "liveliness_token"],
-            "flows": ["egress"],
-            "permission": "allow",
-            "key_exprs": [f"{prefix}/**"],
-        },
-        {
-            "id": "publish-coordinator",
-            "messages": ["put"],
-            "flows": ["ingress"],
-            "permission": "allow",
-            "key_exprs": [
-                wire.goal_key(swarm, "*"),
-                wire.safe_velocity_key(swarm, "*"),
-            ],
-        },
-        {
-            "id": "publish-simulator",
-            "messages": ["put"],
-            "flows": ["ingress"],
-            "permission": "allow",
-            "key_exprs": [
-                wire.pose_key(swarm, "*"),
-                wire.sim_tick_key(swarm),
-                # Grid-cell frames (--cell-frames): cbfswarm/S/sim/cell/<L_mm>/<i>/<j>.
-                f"{wire.KEY_PREFIX}/{swarm}/{wire.SIM_NAMESPACE}/cell/**",
-            ],
-        },
-    ]
-    policies: list[dict[str, Any]] = [
-        {"id": "everyone-reads", "rules": ["subscribe", "deliver"], "subjects": users},
-        {"id": "coordinator", "rules": ["publish-coordinator"], "subjects": [COORDINATOR]},
-        {"id": "simulator", "rules": ["publish-simulator"], "subjects": [SIMULATOR]},
-    ]
-    for robot in robots:
-        rules.append(
-            {
-                "id": f"publish-{robot}",
-                "messages": ["put"],
-                "flows": ["ingress"],
-                "permission": "allow",
-                "key_exprs": [
-                    wire.wheels_key(swarm, robot),
-                    wire.goal_ack_key(swarm, robot),
-                    wire.status_key(swarm, robot),
-                    wire.desired_key(swarm, robot),
-                ],
-            }
-        )
-        rules.append(
-            {
-                "id": f"alive-{robot}",
-                "messages": ["liveliness_token"],
-                "flows": ["ingress"],
-                "permission": "allow",
-                "key_exprs": [wire.alive_key(swarm, robot)],
-            }
-        )
-        policies.append(
-            {
-                "id": agent_user(robot),
-                "rules": [f"publish-{robot}", f"alive-{robot}"],
-                "subjects": [agent_user(robot)],
-            }
-        )
-    subjects = [
-        {
-            "id": user,
-            "usernames": [user],
-            "cert_common_names": [user],
-            "link_protocols": ["tls"],
-        }
-        for user in users
-    ]
-    return {
-        "enabled": True,
-        "default_permission": "deny",
-        "rules": rules,
-        "subjects": subjects,
-        "policies": policies,
-    }
-
-
-# ------------------------------------------------------------------ certificates
-def _crypto() -> Any:
-    try:
-        from cryptography import x509
-    except ModuleNotFoundError:
-        raise MissingExtraError(
-            "secure",
-            "the secured profile needs the 'cryptography' package: pip install 'cbfswarm[secure]'",
-        ) from None
-    return x509
-
-
-class _Authority:
-    """An in-memory CA (its private key never touches the disk)."""
-
-    def __init__(self, name: str, days: int) -> None:
-        x509 = _crypto()
-        from cryptography.hazmat.primitives import hashes
-        from cryptography.hazmat.primitives.asymmetric import ec
-        from cryptography.x509.oid import NameOID
-
-        self._now = datetime.datetime.now(datetime.UTC)
-        self._not_after = self._now + datetime.timedelta(days=days)
-        self._key = ec.generate_private_key(ec.SECP256R1())
-        self.name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)])
-        public = self._key.public_key()
-        self.certificate = (
-            x509.CertificateBuilder()
-            .subject_name(self.name)
-            .issuer_name(self.name)
-            .public_key(public)
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(self._now - datetime.timedelta(minutes=5))
-            .not_valid_after(self._not_after)
-            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
-            .add_extension(_key_usage(ca=True), critical=True)
-            .add_extension(x509.SubjectKeyIdentifier.from_public_key(public), critical=False)
-            .sign(self._key, hashes.SHA256())
-        )
-
-    @property
-    def not_after(self) -> datetime.datetime:
-        return self._not_after
-
-    def issue(self, common_name: str, hosts: Sequence[str]) -> tuple[bytes, bytes]:
-        """(certificate PEM, PKCS#8 private key PEM) for ``common_name``; ``hosts`` go
-        into the subject alternative names (what a client checks the router against)."""
-        x509 = _crypto()
-        from cryptography.hazmat.primitives import hashes, serialization
-        from cryptography.hazmat.primitives.asymmetric import ec
-        from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
-        key = ec.generate_private_key(ec.SECP256R1())
-        names: list[Any] = []
-        for host in dict.fromkeys([common_name, *hosts]):
-            try:
-                names.append(x509.IPAddress(ipaddress.ip_address(host)))
-            except ValueError:
-                names.append(x509.DNSName(host))
-        certificate = (
-            x509.CertificateBuilder()
-            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, common_name)]))
-            .issuer_name(self.name)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(self._now - datetime.timedelta(minutes=5))
-            .not_valid_after(self._not_after)
-            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
-            .add_extension(_key_usage(ca=False), critical=True)
-            .add_extension(
-                x509.ExtendedKeyUsage(
-                    [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
-                ),
-                critical=False,
-            )
-            .add_extension(x509.SubjectAlternativeName(names), critical=False)
-            .add_extension(
-                x509.AuthorityKeyIdentifier.from_issuer_public_key(self._key.public_key()),
-                critical=False,
-            )
-            .sign(self._key, hashes.SHA256())
-        )
-        key_pem = key.private_bytes(
-            serialization.Encoding.PEM,
-            serialization.PrivateFormat.PKCS8,
-            serialization.NoEncryption(),
-        )
-        return certificate.public_bytes(serialization.Encoding.PEM), key_pem
-
-    def certificate_pem(self) -> bytes:
-        from cryptography.hazmat.primitives import serialization
-
-        return bytes(self.certificate.public_bytes(serialization.Encoding.PEM))
-
-
-def _key_usage(*, ca: bool) -> Any:
-    x509 = _crypto()
-    return x509.KeyUsage(
-        digital_signature=True,
-        content_commitment=False,
-        key_encipherment=False,
-        data_encipherment=False,
-        key_agreement=False,
-        key_cert_sign=ca,
-        crl_sign=ca,
-        encipher_only=False,
-        decipher_only=False,
-    )
-
-
 def _b64(pem: bytes) -> str:
     return base64.b64encode(pem).decode("ascii")
 
 
-# ------------------------------------------------------------------ configs
 def _base(mode: str) -> dict[str, Any]:
     return {
         "mode": mode,
@@ -490,11 +185,11 @@ def _write(path: Path, data: bytes, mode: int) -> None:
 
 
 def _hosts_for(profile: SecurityProfile, hosts: Sequence[str]) -> list[str]:
-    names = [_check_host(h) for h in hosts]
+    names = [check_host(h) for h in hosts]
     for endpoint in (profile.endpoint, profile.router_listen):
-        host = _parse_endpoint(endpoint, "endpoint")
+        host = parse_endpoint(endpoint, "endpoint")
         if host not in ("0.0.0.0", "::"):
-            names.append(_check_host(host))
+            names.append(check_host(host))
     return list(dict.fromkeys(names))
 
 
@@ -532,10 +227,10 @@ def init_profile(
         swarm = wire.validate_id("swarm", swarm)
     except InvalidParameterError as error:
         raise ConfigError(str(error)) from None
-    robots = _check_robots(robots)
-    _parse_endpoint(endpoint, "endpoint")
+    robots = check_robots(robots)
+    parse_endpoint(endpoint, "endpoint")
     router_listen = endpoint if router_listen is None else router_listen
-    _parse_endpoint(router_listen, "router listen endpoint")
+    parse_endpoint(router_listen, "router listen endpoint")
     if isinstance(days, bool) or not isinstance(days, int) or not 1 <= days <= 3650:
         raise ConfigError(f"days must be an integer in [1, 3650], got {days!r}")
     directory = Path(out)
@@ -543,7 +238,7 @@ def init_profile(
         raise ConfigError(f"{directory} exists and is not a directory")
     if directory.is_dir() and any(directory.iterdir()) and not force:
         raise ConfigError(f"{directory} is not empty; pass --force to overwrite the profile")
-    _crypto()
+    x509_module()
     profile = SecurityProfile(directory, swarm, robots, endpoint, router_listen)
     router_hosts = _hosts_for(profile, hosts)
 
@@ -563,7 +258,7 @@ def _write_profile(
     if force:
         _remove_old_profile(directory)
 
-    authority = _Authority(f"cbfswarm {swarm} CA", days)
+    authority = CertificateAuthority(f"cbfswarm {swarm} CA", days)
     ca_pem = authority.certificate_pem()
     users = [COORDINATOR, SIMULATOR, *(agent_user(r) for r in robots)]
     passwords = {user: secrets.token_urlsafe(24) for user in users}
@@ -630,21 +325,3 @@ def load_profile(directory: str | Path) -> SecurityProfile:
         raise ConfigError(f"no security profile in {directory} ({MANIFEST_FILE} missing)") from None
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise ConfigError(f"{path}: not a cbfswarm security profile: {error}") from None
-
-
-# ------------------------------------------------------------------ router
-def run_router(session: Any, stop: threading.Event | None = None) -> int:
-    """Keep a router session open until SIGINT/SIGTERM (or ``stop``) arrives."""
-    stop = stop or threading.Event()
-    previous: dict[signal.Signals, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
-        print(f"cbfswarm security router: running as {session.zid()} (Ctrl-C stops)", flush=True)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return 0
