@@ -13,6 +13,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
+from typing import TypeVar
 
 import zenoh
 
@@ -31,6 +32,8 @@ VelocityRow = tuple[float, float, float, float]
 
 NAN_VELOCITIES: VelocityRow = (math.nan,) * 4
 """The velocities of a robot whose status did not arrive."""
+
+_Message = TypeVar("_Message", WheelCommand, AgentStatus)
 
 
 def status_velocities(status: AgentStatus) -> VelocityRow:
@@ -80,21 +83,42 @@ class Inbox:
             self.decode_errors += 1
         log.debug("dropping payload on %s: %s", sample.key_expr, error)
 
+    def _decode(
+        self,
+        sample: zenoh.Sample,
+        topic: str,
+        kind: type[_Message],
+        check: Callable[[_Message], None] | None = None,
+    ) -> tuple[int, _Message] | None:
+        """(robot index, message) of a sample on ``topic``; None when it was dropped.
+
+        A payload that does not decode, names another robot than its key, or fails
+        ``check`` (raising DecodeError) is counted; one of a robot outside the scenario
+        is checked the same way, then dropped.
+        """
+        try:
+            robot, index = self._robot_index(sample, topic)
+            message = kind.decode(sample.payload.to_bytes())
+            if message.robot != robot:
+                raise DecodeError(topic, f"robot {message.robot!r} does not match the key")
+            if check is not None:
+                check(message)
+        except DecodeError as error:
+            self._count_error(error, sample)
+            return None
+        return None if index is None else (index, message)
+
+    def _check_planar(self, command: WheelCommand) -> None:
+        if self.planar and (command.vx_mps is None or command.vy_mps is None):
+            raise DecodeError("wheels", "single-integrator robot: vx/vy must be set")
+
     def on_wheels(self, sample: zenoh.Sample) -> None:
         """Callback of the ``wheels`` subscriber."""
         received_s = time.time()
-        try:
-            robot, index = self._robot_index(sample, "wheels")
-            command = WheelCommand.decode(sample.payload.to_bytes())
-            if command.robot != robot:
-                raise DecodeError("wheels", f"robot {command.robot!r} does not match the key")
-            if self.planar and (command.vx_mps is None or command.vy_mps is None):
-                raise DecodeError("wheels", "single-integrator robot: vx/vy must be set")
-        except DecodeError as error:
-            self._count_error(error, sample)
+        decoded = self._decode(sample, "wheels", WheelCommand, self._check_planar)
+        if decoded is None:
             return
-        if index is None:
-            return
+        index, command = decoded
         with self.cond:
             if self.running and command.pose_stamp_s is not None:
                 self.latencies.append(received_s - command.pose_stamp_s)
@@ -106,16 +130,10 @@ class Inbox:
 
     def on_status(self, sample: zenoh.Sample) -> None:
         """Callback of the ``status`` subscriber."""
-        try:
-            robot, index = self._robot_index(sample, "status")
-            status = AgentStatus.decode(sample.payload.to_bytes())
-            if status.robot != robot:
-                raise DecodeError("status", f"robot {status.robot!r} does not match the key")
-        except DecodeError as error:
-            self._count_error(error, sample)
+        decoded = self._decode(sample, "status", AgentStatus)
+        if decoded is None:
             return
-        if index is None:
-            return
+        index, status = decoded
         with self.cond:
             if status.goal_x_m is not None and index not in self.has_goal:
                 self.has_goal.add(index)
