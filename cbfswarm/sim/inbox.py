@@ -17,8 +17,8 @@ from typing import TypeVar
 
 import zenoh
 
-from cbfswarm.errors import DecodeError
-from cbfswarm.wire import ALIVE_TOPIC, AgentStatus, WheelCommand, parse_robot_key
+from cbfswarm.wire import ALIVE_TOPIC, AgentStatus, WheelCommand
+from cbfswarm.wire.receive import Receiver
 
 __all__ = ["NAN_VELOCITIES", "STOP_POLL_S", "Inbox", "VelocityRow", "status_velocities"]
 
@@ -59,7 +59,7 @@ class Inbox:
         self.planar = planar
         self.alive: set[int] = set()
         self.has_goal: set[int] = set()
-        self.decode_errors = 0
+        self.receiver = Receiver("simulator", log)
         self.running = False  # tick 0 published: measure latencies, keep statuses
         self.current_tick = -1  # last tick published (lockstep collects its commands)
         self.tick_commands: dict[int, WheelCommand] = {}
@@ -71,51 +71,30 @@ class Inbox:
 
     # ------------------------------------------------------------------ callbacks
 
-    def _robot_index(self, sample: zenoh.Sample, topic: str) -> tuple[str, int | None]:
-        """(robot, index or None for a robot outside the scenario); raises DecodeError."""
-        key = parse_robot_key(str(sample.key_expr))
-        if key.topic != topic:
-            raise DecodeError("key", f"unexpected topic {key.topic!r}")
-        return key.robot, self.index.get(key.robot)
-
-    def _count_error(self, error: DecodeError, sample: zenoh.Sample) -> None:
-        with self.cond:
-            self.decode_errors += 1
-        log.debug("dropping payload on %s: %s", sample.key_expr, error)
-
     def _decode(
         self,
         sample: zenoh.Sample,
-        topic: str,
         kind: type[_Message],
-        check: Callable[[_Message], None] | None = None,
+        check: Callable[[_Message], str | None] | None = None,
     ) -> tuple[int, _Message] | None:
-        """(robot index, message) of a sample on ``topic``; None when it was dropped.
-
-        A payload that does not decode, names another robot than its key, or fails
-        ``check`` (raising DecodeError) is counted; one of a robot outside the scenario
-        is checked the same way, then dropped.
-        """
-        try:
-            robot, index = self._robot_index(sample, topic)
-            message = kind.decode(sample.payload.to_bytes())
-            if message.robot != robot:
-                raise DecodeError(topic, f"robot {message.robot!r} does not match the key")
-            if check is not None:
-                check(message)
-        except DecodeError as error:
-            self._count_error(error, sample)
+        """(robot index, message) of a sample; None when it was dropped (a payload that
+        does not decode, names another robot than its key, or fails ``check``: counted)
+        or is of a robot outside the scenario (checked the same way, then ignored)."""
+        message = self.receiver.decode(sample, kind, check, robot_key=True)
+        if message is None:
             return None
+        index = self.index.get(message.robot)
         return None if index is None else (index, message)
 
-    def _check_planar(self, command: WheelCommand) -> None:
+    def _check_planar(self, command: WheelCommand) -> str | None:
         if self.planar and (command.vx_mps is None or command.vy_mps is None):
-            raise DecodeError("wheels", "single-integrator robot: vx/vy must be set")
+            return "single-integrator robot: vx/vy must be set"
+        return None
 
     def on_wheels(self, sample: zenoh.Sample) -> None:
         """Callback of the ``wheels`` subscriber."""
         received_s = time.time()
-        decoded = self._decode(sample, "wheels", WheelCommand, self._check_planar)
+        decoded = self._decode(sample, WheelCommand, self._check_planar)
         if decoded is None:
             return
         index, command = decoded
@@ -130,7 +109,7 @@ class Inbox:
 
     def on_status(self, sample: zenoh.Sample) -> None:
         """Callback of the ``status`` subscriber."""
-        decoded = self._decode(sample, "status", AgentStatus)
+        decoded = self._decode(sample, AgentStatus)
         if decoded is None:
             return
         index, status = decoded
@@ -147,11 +126,8 @@ class Inbox:
 
     def on_alive(self, sample: zenoh.Sample) -> None:
         """Callback of the liveliness subscriber on the ``alive`` keys."""
-        try:
-            _, index = self._robot_index(sample, ALIVE_TOPIC)
-        except DecodeError as error:
-            self._count_error(error, sample)
-            return
+        robot = self.receiver.key_robot(sample, ALIVE_TOPIC)
+        index = None if robot is None else self.index.get(robot)
         if index is None:
             return
         with self.cond:
@@ -248,4 +224,4 @@ class Inbox:
     def latency_and_errors(self) -> tuple[list[float], int]:
         """(every pose-to-command latency measured, payloads rejected so far)."""
         with self.cond:
-            return list(self.latencies), self.decode_errors
+            return list(self.latencies), self.receiver.dropped
