@@ -23,7 +23,6 @@ import math
 import threading
 import time
 from collections.abc import Callable, Coroutine
-from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
@@ -36,6 +35,7 @@ from cbfswarm.agent.central_client import CentralClient
 from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.agent.drivers.sim import SimWheelDriver
 from cbfswarm.agent.neighbors import NeighborPose, NeighborTable
+from cbfswarm.agent.options import AgentOptions, AgentReport
 from cbfswarm.agent.pipeline import RobotController, StepCommand
 from cbfswarm.agent.pose_sources import PoseSource, SourceLink, make_pose_source
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
@@ -44,8 +44,7 @@ from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, default_cell_size_m
-from cbfswarm.wire.faults import FaultConfig
-from cbfswarm.wire.receive import DropLog, Receiver
+from cbfswarm.wire.receive import Receiver
 
 __all__ = ["Agent", "AgentOptions", "AgentReport"]
 
@@ -55,112 +54,6 @@ FloatArray = NDArray[np.float64]
 Clock = Literal["lockstep", "realtime"]
 
 IDLE_STATUS_PERIOD_S = 0.2  # heartbeat status while no tick / no pose arrives
-
-
-@dataclass(frozen=True)
-class AgentOptions:
-    """Settings of one agent process.
-
-    Attributes:
-        robot: This robot's id.
-        swarm: Swarm namespace.
-        clock: ``realtime`` (step on new poses or an own timer) or ``lockstep`` (answer
-            the simulator's ticks).
-        rate_hz: Realtime control rate (Hz); default 1 / dt.
-        arena_half_size_m: Goals farther than this from the origin on either axis are
-            rejected (m).
-        central_timeout_s: With ``filter = "central"`` in lockstep: how long to wait for
-            the coordinator's safe velocity before braking (s).
-        pose_source: ``poses`` (one message per robot on its pose key, as a mocap relay
-            publishes them) or ``frames`` (the simulator's tick message with every
-            pose at once: one message per tick instead of N, so N agents cost the
-            publisher N deliveries per tick instead of N^2), or ``cells`` (realtime):
-            the simulator's frame of the grid cell it is in, so what it receives does
-            not grow with the swarm (:mod:`cbfswarm.wire.cells`).
-        stale_after_s, static_after_s, motion_horizon_s: The stale-data rule's
-            thresholds (s), see :mod:`cbfswarm.agent.staleness`.
-        liveliness_grace_s: A robot seen without a liveliness token for longer than this
-            after its first pose is taken with full responsibility (s).
-        own_pose_timeout_s: Realtime: with no pose of its own for longer than this, the
-            agent brakes and reports ``stale_pose`` (s).
-        faults: Faults injected into the wheel commands this agent publishes (testing).
-        cell_size_m: Grid cell size for ``pose_source="cells"`` (m); default the
-            sensing radius + :data:`cbfswarm.wire.cells.CELL_SWITCH_MARGIN_M`.
-        trigger: Realtime: ``timer`` (step every period) or ``pose`` (step as soon as
-            a new pose of this robot or frame arrives: no timer phase in the latency;
-            the period then only paces the own-pose watchdog). Default: ``pose``
-            with frames or cells, ``timer`` with per-robot poses.
-        status_period_s: Realtime: publish a status at most this often (s); ``None``
-            after every step. Lockstep always reports every tick.
-        known_robots: The swarm's roster: a pose, frame or tick naming any other robot
-            is dropped and counted as bad input. ``None`` accepts every valid id.
-        compiled_kernels: Solve with the numba kernels (a few µs instead of ~100 µs per
-            step, but numba adds ~140 MB to the process); off by default: one agent per
-            robot, often on a small on-board computer.
-    """
-
-    robot: str
-    swarm: str
-    clock: Clock = "realtime"
-    rate_hz: float | None = None
-    arena_half_size_m: float = wire.DEFAULT_ARENA_HALF_SIZE_M
-    central_timeout_s: float = 2.0
-    pose_source: Literal["poses", "frames", "cells"] = "poses"
-    stale_after_s: float = 0.1
-    static_after_s: float = 1.0
-    motion_horizon_s: float = 1.0
-    liveliness_grace_s: float = 1.0
-    own_pose_timeout_s: float = 0.5
-    faults: FaultConfig | None = None
-    cell_size_m: float | None = None
-    trigger: Literal["timer", "pose"] | None = None
-    status_period_s: float | None = None
-    known_robots: frozenset[str] | None = None
-    compiled_kernels: bool = False
-
-
-@dataclass
-class AgentReport:
-    """Counters of a finished agent run."""
-
-    steps: int = 0
-    infeasible: int = 0
-    goals_accepted: int = 0
-    goals_rejected: int = 0
-    central_timeouts: int = 0
-    """Steps braked because the centralized filter's answer did not come in time."""
-    last_error: str | None = None
-    solve_times_s: list[float] = field(default_factory=list)
-    pose_messages: int = 0
-    """Messages received carrying poses (pose keys, frames, ticks, cell frames): the
-    fan-in this agent pays for."""
-    pose_bytes: int = 0
-    """Payload bytes of those messages."""
-    run_started_s: float | None = None
-    """``time.monotonic()`` of the first own pose with a tick (counting starts)."""
-    last_pose_message_s: float | None = None
-    """``time.monotonic()`` of the last message counted."""
-    step_errors: int = 0
-    """Steps that raised unexpectedly: the robot braked, the loop went on."""
-    stale_pose_steps: int = 0
-    """Realtime steps braked because the robot's own pose was missing or too old."""
-    agents_lost: dict[str, float] = field(default_factory=dict)
-    """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
-    drops: DropLog = field(default_factory=lambda: DropLog(log), repr=False, compare=False)
-    """Dropped bad messages per kind (``drops.counts``), logged at most once a second."""
-
-    @property
-    def decode_errors(self) -> int:
-        """Messages dropped as bad input: rejected by the decoder or by the receiver's
-        checks (:mod:`cbfswarm.wire.receive`, :mod:`cbfswarm.agent.bad_input`)."""
-        return self.drops.total
-
-    def pose_message_rate_per_s(self) -> tuple[float, float]:
-        """(messages, bytes) per second over the counted window (NaN without one)."""
-        if self.run_started_s is None or self.last_pose_message_s is None:
-            return math.nan, math.nan
-        window = max(self.last_pose_message_s - self.run_started_s, 1e-9)
-        return self.pose_messages / window, self.pose_bytes / window
 
 
 class Agent:
