@@ -23,7 +23,7 @@ import math
 import threading
 import time
 from collections.abc import Callable, Coroutine
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -51,7 +51,6 @@ __all__ = ["Agent", "AgentOptions", "AgentReport"]
 log = logging.getLogger("cbfswarm.agent")
 
 FloatArray = NDArray[np.float64]
-Clock = Literal["lockstep", "realtime"]
 
 IDLE_STATUS_PERIOD_S = 0.2  # heartbeat status while no tick / no pose arrives
 
