@@ -12,7 +12,9 @@ Two entry points, both single-threaded (the machines this runs on are shared):
   exact pruning of rows that cannot bind, and the projection, in one call.
 
 numba is optional: :data:`AVAILABLE` says whether it is installed. Without it the
-callers keep their numpy paths (and these functions still run, as slow Python). numba
+callers keep their numpy paths (and these functions still run, as slow Python);
+:func:`use_by_default` says which path a filter takes when not told (the environment
+variable ``CBFSWARM_KERNELS`` overrides it, so CI can run the numpy path). numba
 is imported and the kernels compiled on the first call; compiled code is cached on
 disk (``cache=True``), so only the first run on a machine compiles (about 1-4 s), and a
 later process's first call costs about 0.4 s (numba's import and the cache load).
@@ -22,25 +24,72 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import os
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.cbf import BARRIER_ROUNDING_M2
+from cbfswarm.errors import ConfigError
+
 # numba is imported (and the kernels compiled, or loaded from the on-disk cache) on the
 # first call, not at import: a process that never filters in batch, or an agent before
 # its first tick, does not pay numba's ~0.3 s import.
 AVAILABLE = importlib.util.find_spec("numba") is not None
 
-__all__ = ["AVAILABLE", "local_step", "project_batch", "project_single"]
+__all__ = [
+    "AGREEMENT_MPS",
+    "AVAILABLE",
+    "ENV_VAR",
+    "FEASIBILITY_TOLERANCE",
+    "PARALLEL_TOLERANCE",
+    "local_step",
+    "project_batch",
+    "project_single",
+    "use_by_default",
+]
 
 FloatArray = NDArray[np.float64]
 
-FEASIBILITY_TOLERANCE = 1e-12  # must equal cbfswarm.agent.qp2d.FEASIBILITY_TOLERANCE
-PARALLEL_TOLERANCE = 1e-12  # |det| below this (relative) means parallel lines
+# The tolerances of the exact projection, shared by both paths (cbfswarm.agent.qp2d
+# reads them from here) and by the tests that compare the paths. They live in this file
+# because numba freezes a global into the compiled code and invalidates its on-disk
+# cache only when the file of the kernel changes: a constant imported from elsewhere
+# could be edited without the cached kernels noticing. (The barrier rounding of
+# cbfswarm.cbf is passed to the kernel as an argument for the same reason.)
+FEASIBILITY_TOLERANCE = 1e-12
+"""Relative tolerance on a row, scaled by 1 + |b| + ||a|| * ||û|| (dimensionless)."""
+PARALLEL_TOLERANCE = 1e-12
+"""Two rows are parallel when |det| <= this * ||a_1|| * ||a_2|| (dimensionless)."""
 PARALLEL_TOLERANCE_SQ = PARALLEL_TOLERANCE * PARALLEL_TOLERANCE
-BARRIER_ROUNDING_M2 = 1e-8  # must equal cbfswarm.cbf.BARRIER_ROUNDING_M2
+AGREEMENT_MPS = 1e-12
+"""The compiled and numpy paths agree to this on every solution (absolute, m/s): they
+take the same candidates in the same order with the same tolerances."""
+
+ENV_VAR = "CBFSWARM_KERNELS"
+"""Environment variable choosing the default path: ``numpy``, ``compiled`` or ``auto``."""
+
+
+def use_by_default() -> bool:
+    """Whether a filter not told otherwise (``compiled=None``) uses these kernels.
+
+    ``CBFSWARM_KERNELS=numpy``: never (the numpy fallback, e.g. for CI to test it);
+    ``compiled``: always (a ConfigError if numba is not installed); unset, empty or
+    ``auto``: whenever numba is installed (:data:`AVAILABLE`). Read at each call, so a
+    test can set it for one filter.
+    """
+    choice = os.environ.get(ENV_VAR, "").strip().lower()
+    if choice in ("", "auto"):
+        return AVAILABLE
+    if choice == "numpy":
+        return False
+    if choice == "compiled":
+        if not AVAILABLE:
+            raise ConfigError(f"{ENV_VAR}=compiled, but numba is not installed")
+        return True
+    raise ConfigError(f"{ENV_VAR} must be 'numpy', 'compiled' or 'auto', not {choice!r}")
 
 
 _KERNELS: list[str] = []  # compiled on first use, callees before callers
@@ -256,7 +305,9 @@ def _project_single(target, A, b):
 
 
 @_jit
-def _local_step(positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius):
+def _local_step(
+    positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius, rounding
+):
     """One decentralized step for N robots (``LocalFilter.filter_batch``'s exact path).
 
     Robot i keeps, for every j with ||x_i - x_j||^2 <= radius^2, the half row
@@ -268,6 +319,8 @@ def _local_step(positions, desired, share_of, safety_distance, gamma, max_speed,
     Args:
         radius: Search radius (m), finite; the caller passes the sensing radius or, if
             that is infinite, a radius beyond which no row can bind.
+        rounding: Barrier values in (-rounding, 0) read as 0 (m^2):
+            :data:`cbfswarm.cbf.BARRIER_ROUNDING_M2`, as the numpy path's rows use.
 
     Returns:
         (velocities (N, 2), feasible (N,), rows (N,), active_rows (N,)); velocities
@@ -388,7 +441,7 @@ def _local_step(positions, desired, share_of, safety_distance, gamma, max_speed,
             dx = xi - positions[j, 0]
             dy = yi - positions[j, 1]
             h = dx * dx + dy * dy - ds_sq
-            if h < 0.0 and h > -BARRIER_ROUNDING_M2:
+            if h < 0.0 and h > -rounding:
                 h = 0.0
             kappa = h * h * h if cubic else h
             bound = share_of[j] * (gamma * kappa)
@@ -454,5 +507,13 @@ def local_step(
     """Compiled :func:`_local_step`: a whole decentralized step for N robots."""
     _compile()
     return _local_step(
-        positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius
+        positions,
+        desired,
+        share_of,
+        safety_distance,
+        gamma,
+        max_speed,
+        cubic,
+        radius,
+        BARRIER_ROUNDING_M2,
     )

@@ -112,8 +112,12 @@ class LocalFilter:
         solver: ``"exact"`` (closed-form 2-D projection) or ``"proxsuite"``.
         compiled: Use the numba kernels of :mod:`cbfswarm.agent._kernels` for the exact
             solver (same results, ~20x faster per solve); ``None``: when numba is
-            installed. numba adds ~140 MB to a process, so agent processes, which solve
-            one small QP per step, run with ``False`` (see
+            installed, unless the environment variable ``CBFSWARM_KERNELS`` says
+            otherwise: ``numpy`` selects the numpy path (CI runs the filter tests once
+            so, to keep the fallback honest), ``compiled`` insists on the kernels,
+            ``auto`` is the default (:func:`cbfswarm.agent._kernels.use_by_default`).
+            numba adds ~140 MB to a process, so agent processes, which solve one small
+            QP per step, run with ``False`` (see
             :class:`cbfswarm.agent.runtime.AgentOptions`).
     """
 
@@ -132,7 +136,7 @@ class LocalFilter:
         if solver not in ("exact", "proxsuite"):
             raise InvalidParameterError("solver", solver, "must be 'exact' or 'proxsuite'")
         self.solver: Solver = solver
-        self.compiled = _kernels.AVAILABLE if compiled is None else bool(compiled)
+        self.compiled = _kernels.use_by_default() if compiled is None else bool(compiled)
         if self.compiled and not _kernels.AVAILABLE:
             raise InvalidParameterError("compiled", compiled, "numba is not installed")
 

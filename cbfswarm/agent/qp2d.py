@@ -15,6 +15,8 @@ small because rows that cannot bind are pruned first.
 Two implementations give the same results: a compiled scalar loop per robot
 (:mod:`cbfswarm.agent._kernels`, used when numba is installed) and the numpy one below,
 vectorized over robots (the fallback, and the reference the tests compare it with).
+Both read their tolerances from :mod:`cbfswarm.agent._kernels`; the environment variable
+``CBFSWARM_KERNELS`` chooses the default path (:func:`cbfswarm.agent._kernels.use_by_default`).
 """
 
 from __future__ import annotations
@@ -31,8 +33,10 @@ __all__ = ["Projection2D", "project_onto_polygons"]
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-FEASIBILITY_TOLERANCE = 1e-12
+FEASIBILITY_TOLERANCE = _kernels.FEASIBILITY_TOLERANCE
 """Relative tolerance on a row, scaled by 1 + |b| + ||a|| * ||û|| (dimensionless)."""
+PARALLEL_TOLERANCE = _kernels.PARALLEL_TOLERANCE
+"""Rows with |det| <= this * ||a_1|| * ||a_2|| are parallel (no vertex)."""
 
 _CHUNK = 1024  # robots per vectorized pass: bounds the (B, candidates, rows) temporaries
 
@@ -66,7 +70,9 @@ def project_onto_polygons(
         A: (B, m, 2) row normals.
         b: (B, m) right-hand sides.
         used: (B, m) mask of rows that take part; unused rows are ignored (padding).
-        compiled: Use the compiled kernel (``None``: whenever numba is installed).
+        compiled: Use the compiled kernel (``None``: as
+            :func:`cbfswarm.agent._kernels.use_by_default` says: when numba is installed,
+            unless ``CBFSWARM_KERNELS=numpy``).
 
     Returns:
         The projections, feasibility flags and active-row masks.
@@ -74,7 +80,7 @@ def project_onto_polygons(
     count, rows = b.shape
     if used is None:
         used = np.ones((count, rows), dtype=bool)
-    if _kernels.AVAILABLE if compiled is None else compiled:
+    if _kernels.use_by_default() if compiled is None else compiled:
         solution, feasible, active = _kernels.project_batch(
             np.ascontiguousarray(target, dtype=np.float64),
             np.ascontiguousarray(A, dtype=np.float64),
@@ -162,7 +168,7 @@ def _project(
         det = a1[..., 0] * a2[..., 1] - a1[..., 1] * a2[..., 0]
         pair_ok = lead_ok[rest][:, :, None] & line[rest][:, None, :]
         pair_scale = np.sqrt(norm_sq[index, lead][rest][:, :, None] * norm_sq[rest][:, None, :])
-        pair_ok &= np.abs(det) > 1e-12 * pair_scale
+        pair_ok &= np.abs(det) > PARALLEL_TOLERANCE * pair_scale
         safe_det = np.where(pair_ok, det, 1.0)
         b1 = b[index, lead][rest][:, :, None]
         b2 = b[rest][:, None, :]

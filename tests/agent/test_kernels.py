@@ -1,6 +1,15 @@
-"""The compiled kernels give the numpy paths' results; the grid finds every close pair."""
+"""The compiled kernels give the numpy paths' results; the grid finds every close pair.
+
+Each parity test builds its reference with the numpy path for real (``compiled=False``),
+and :func:`test_the_numpy_path_never_calls_the_kernels` checks that such a filter does
+not reach the compiled code; CI also runs the filter tests with
+``CBFSWARM_KERNELS=numpy`` (scripts/test). Both paths share their tolerances
+(:mod:`cbfswarm.agent._kernels`), and so do these tests.
+"""
 
 from __future__ import annotations
+
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -8,11 +17,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent import _kernels
+from cbfswarm.agent._kernels import AGREEMENT_MPS
 from cbfswarm.agent.local_cbf import LocalFilter, _all_pairs_within, _candidate_pairs
 from cbfswarm.agent.qp2d import project_onto_polygons
 from cbfswarm.cbf import no_bind_radius_m
+from cbfswarm.errors import ConfigError
 from tests.support.builders import (
     MAX_SPEED_MPS,
+    QUADPROG_AGREEMENT_MPS,
     SAFETY_DISTANCE_M,
     local_reference,
     quadprog_projection,
@@ -24,27 +36,43 @@ seeds = st.integers(min_value=0, max_value=2**32 - 1)
 needs_numba = pytest.mark.skipif(not _kernels.AVAILABLE, reason="numba is not installed")
 
 
+def random_polygons(
+    seed: int, rows: int, batch: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(target, A, b, used) of ``batch`` random projection problems."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(batch, rows, 2))
+    b = rng.normal(size=(batch, rows)) + 0.5
+    used = rng.random((batch, rows)) < 0.85
+    target = rng.normal(scale=2.0, size=(batch, 2))
+    return target, A, b, used
+
+
 @pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=needs_numba)])
 @settings(max_examples=120, deadline=None, derandomize=True)
 @given(seed=seeds, rows=st.integers(1, 14), batch=st.integers(1, 30))
 def test_both_projection_paths_match_quadprog(
     compiled: bool, seed: int, rows: int, batch: int
 ) -> None:
-    rng = np.random.default_rng(seed)
-    A = rng.normal(size=(batch, rows, 2))
-    b = rng.normal(size=(batch, rows)) + 0.5
-    used = rng.random((batch, rows)) < 0.85
-    target = rng.normal(scale=2.0, size=(batch, 2))
+    target, A, b, used = random_polygons(seed, rows, batch)
     result = project_onto_polygons(target, A, b, used, compiled=compiled)
-    other = project_onto_polygons(target, A, b, used, compiled=not compiled)
-    np.testing.assert_array_equal(result.feasible, other.feasible)
-    np.testing.assert_allclose(result.solution, other.solution, atol=1e-12)
-    np.testing.assert_array_equal(result.active, other.active)
     for k in range(batch):
         expected = quadprog_projection(target[k], A[k][used[k]], b[k][used[k]], box=1e6)
         assert result.feasible[k] == (expected is not None)
         if expected is not None:
-            np.testing.assert_allclose(result.solution[k], expected, atol=1e-8)
+            np.testing.assert_allclose(result.solution[k], expected, atol=QUADPROG_AGREEMENT_MPS)
+
+
+@needs_numba
+@settings(max_examples=120, deadline=None, derandomize=True)
+@given(seed=seeds, rows=st.integers(1, 14), batch=st.integers(1, 30))
+def test_compiled_projection_equals_numpy_projection(seed: int, rows: int, batch: int) -> None:
+    target, A, b, used = random_polygons(seed, rows, batch)
+    compiled = project_onto_polygons(target, A, b, used, compiled=True)
+    reference = project_onto_polygons(target, A, b, used, compiled=False)
+    np.testing.assert_array_equal(compiled.feasible, reference.feasible)
+    np.testing.assert_allclose(compiled.solution, reference.solution, rtol=0, atol=AGREEMENT_MPS)
+    np.testing.assert_array_equal(compiled.active, reference.active)
 
 
 @needs_numba
@@ -58,8 +86,70 @@ def test_single_projection_matches_batch(seed: int, rows: int) -> None:
     solution, feasible, active = _kernels.project_single(target, A, b)
     batch = project_onto_polygons(target[None], A[None], b[None], compiled=False)
     assert feasible == batch.feasible[0]
-    np.testing.assert_allclose(solution, batch.solution[0], atol=1e-12)
+    np.testing.assert_allclose(solution, batch.solution[0], rtol=0, atol=AGREEMENT_MPS)
     np.testing.assert_array_equal(active, batch.active[0])
+
+
+@pytest.fixture
+def kernels_forbidden(monkeypatch: pytest.MonkeyPatch) -> Iterator[None]:
+    """Every compiled entry point raises: code that still runs took the numpy path."""
+
+    def forbidden(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the numpy path called a compiled kernel")
+
+    for name in ("project_batch", "project_single", "local_step"):
+        monkeypatch.setattr(_kernels, name, forbidden)
+    yield
+
+
+def _some_swarm(seed: int = 3, count: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return random_swarm(rng, count, density=0.4), random_desired(rng, count)
+
+
+def test_the_numpy_path_never_calls_the_kernels(kernels_forbidden: None) -> None:
+    positions, desired = _some_swarm()
+    local = LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS, compiled=False)
+    assert local.compiled is False
+    batch = local.filter_batch(positions, desired)
+    single = local.filter(positions[0], desired[0], positions[1:])
+    np.testing.assert_array_equal(single.velocity, batch.velocities[0])
+    target, A, b, used = random_polygons(0, 6, 5)
+    project_onto_polygons(target, A, b, used, compiled=False)
+
+
+@pytest.mark.parametrize("value", ["numpy", " NumPy "])
+def test_the_environment_selects_the_numpy_path(
+    monkeypatch: pytest.MonkeyPatch, kernels_forbidden: None, value: str
+) -> None:
+    monkeypatch.setenv(_kernels.ENV_VAR, value)
+    assert _kernels.use_by_default() is False
+    local = LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS)
+    assert local.compiled is False
+    positions, desired = _some_swarm()
+    local.filter_batch(positions, desired)  # would raise on a compiled call
+    target, A, b, used = random_polygons(0, 6, 5)
+    project_onto_polygons(target, A, b, used)
+    # An explicit choice still wins over the environment.
+    if _kernels.AVAILABLE:
+        assert LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS, compiled=True).compiled
+
+
+@pytest.mark.parametrize("value", ["", "auto", "compiled"])
+def test_the_environment_default_and_compiled(monkeypatch: pytest.MonkeyPatch, value: str) -> None:
+    monkeypatch.setenv(_kernels.ENV_VAR, value)
+    if value == "compiled" and not _kernels.AVAILABLE:
+        with pytest.raises(ConfigError, match="numba is not installed"):
+            LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS)
+        return
+    expected = True if value == "compiled" else _kernels.AVAILABLE
+    assert LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS).compiled is expected
+
+
+def test_an_unknown_kernel_choice_is_an_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv(_kernels.ENV_VAR, "fortran")
+    with pytest.raises(ConfigError, match="CBFSWARM_KERNELS must be"):
+        LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS)
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)
@@ -97,14 +187,13 @@ def test_compiled_batch_equals_numpy_batch(
     positions = random_swarm(rng, count, density=0.4)
     desired = random_desired(rng, count)
     cooperative = rng.random(count) < 0.8
-    local = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, radius, class_k)
-    compiled = local.filter_batch(positions, desired, cooperative)
-    try:
-        _kernels.AVAILABLE = False
-        reference = local.filter_batch(positions, desired, cooperative)
-    finally:
-        _kernels.AVAILABLE = True
-    np.testing.assert_allclose(compiled.velocities, reference.velocities, atol=1e-12)
+    fast = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, radius, class_k, compiled=True)
+    numpy = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, radius, class_k, compiled=False)
+    compiled = fast.filter_batch(positions, desired, cooperative)
+    reference = numpy.filter_batch(positions, desired, cooperative)
+    np.testing.assert_allclose(
+        compiled.velocities, reference.velocities, rtol=0, atol=AGREEMENT_MPS
+    )
     np.testing.assert_array_equal(compiled.status, reference.status)
     np.testing.assert_array_equal(compiled.rows, reference.rows)
     np.testing.assert_array_equal(compiled.active_rows, reference.active_rows)
@@ -127,7 +216,7 @@ def test_unlimited_sensing_searches_no_farther_than_rows_can_bind(
         expected = local_reference(
             local.params, positions[i], desired[i], np.delete(positions, i, axis=0)
         )
-        np.testing.assert_allclose(batch.velocities[i], expected, atol=1e-8)
+        np.testing.assert_allclose(batch.velocities[i], expected, atol=QUADPROG_AGREEMENT_MPS)
 
 
 @needs_numba
@@ -139,15 +228,14 @@ def test_single_robot_filter_same_with_and_without_numba(
     rng = np.random.default_rng(seed)
     positions = random_swarm(rng, count)
     desired = random_desired(rng, count)
-    local = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS)
+    fast = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, compiled=True)
+    numpy = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, compiled=False)
     for i in range(count):
         others = np.delete(positions, i, axis=0)
-        compiled = local.filter(positions[i], desired[i], others)
-        try:
-            _kernels.AVAILABLE = False
-            reference = local.filter(positions[i], desired[i], others)
-        finally:
-            _kernels.AVAILABLE = True
-        np.testing.assert_allclose(compiled.velocity, reference.velocity, atol=1e-12)
+        compiled = fast.filter(positions[i], desired[i], others)
+        reference = numpy.filter(positions[i], desired[i], others)
+        np.testing.assert_allclose(
+            compiled.velocity, reference.velocity, rtol=0, atol=AGREEMENT_MPS
+        )
         assert compiled.status is reference.status
         assert compiled.active_neighbors == reference.active_neighbors

@@ -12,6 +12,7 @@ from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.cbf import FilterStatus, no_bind_radius_m
 from tests.support.builders import (
     MAX_SPEED_MPS,
+    QUADPROG_AGREEMENT_MPS,
     SAFETY_DISTANCE_M,
     central_violation,
     local_reference,
@@ -81,8 +82,8 @@ def test_matches_exact_reference(seed: int, count: int, gamma: float, class_k: s
         expected = local_reference(local.params, positions[i], desired[i], others)
         assert expected is not None
         single = local.filter(positions[i], desired[i], others)
-        np.testing.assert_allclose(single.velocity, expected, atol=1e-8)
-        np.testing.assert_allclose(batch.velocities[i], expected, atol=1e-8)
+        np.testing.assert_allclose(single.velocity, expected, atol=QUADPROG_AGREEMENT_MPS)
+        np.testing.assert_allclose(batch.velocities[i], expected, atol=QUADPROG_AGREEMENT_MPS)
 
 
 @settings(max_examples=60, deadline=None, derandomize=True)
@@ -130,11 +131,11 @@ def test_sensing_radius_selects_neighbours(seed: int, count: int, gamma: float) 
         distance = np.linalg.norm(positions - positions[i], axis=1)
         near = (distance <= radius) & (distance > 0)
         expected = local_reference(local.params, positions[i], desired[i], positions[near])
-        np.testing.assert_allclose(batch.velocities[i], expected, atol=1e-8)
+        np.testing.assert_allclose(batch.velocities[i], expected, atol=QUADPROG_AGREEMENT_MPS)
         np.testing.assert_allclose(
             local.filter(positions[i], desired[i], np.delete(positions, i, 0)).velocity,
             expected,
-            atol=1e-8,
+            atol=QUADPROG_AGREEMENT_MPS,
         )
 
 

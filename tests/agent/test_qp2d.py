@@ -1,4 +1,8 @@
-"""The exact 2-D projection solver agrees with quadprog to 1e-8 on random problems."""
+"""The exact 2-D projection solver agrees with quadprog on random problems.
+
+The path is the default one: compiled when numba is installed, numpy under
+``CBFSWARM_KERNELS=numpy`` (scripts/test runs this module both ways).
+"""
 
 from __future__ import annotations
 
@@ -6,8 +10,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cbfswarm.agent.qp2d import project_onto_polygons
-from tests.support.builders import quadprog_projection
+from cbfswarm.agent.qp2d import FEASIBILITY_TOLERANCE, project_onto_polygons
+from tests.support.builders import QUADPROG_AGREEMENT_MPS, quadprog_projection
 
 
 @settings(max_examples=200, deadline=None, derandomize=True)
@@ -22,14 +26,14 @@ def test_random_polygons_match_quadprog(seed: int, rows: int, batch: int) -> Non
         expected = quadprog_projection(target[k], A[k], b[k], box=1e6)
         assert result.feasible[k] == (expected is not None)
         if expected is not None:
-            np.testing.assert_allclose(result.solution[k], expected, atol=1e-8)
+            np.testing.assert_allclose(result.solution[k], expected, atol=QUADPROG_AGREEMENT_MPS)
             residual = A[k] @ result.solution[k] - b[k]
             assert np.all(residual <= 1e-9)
             # Active rows are exactly the ones that hold with equality.
             np.testing.assert_array_equal(
                 result.active[k],
                 np.abs(residual)
-                <= 1e-12
+                <= FEASIBILITY_TOLERANCE
                 * (1 + np.abs(b[k]) + np.linalg.norm(A[k], axis=1) * np.linalg.norm(target[k])),
             )
         else:

@@ -12,6 +12,9 @@ FloatArray = NDArray[np.float64]
 
 SAFETY_DISTANCE_M = 0.17
 MAX_SPEED_MPS = 0.2
+QUADPROG_AGREEMENT_MPS = 1e-8
+"""The exact filters (either path) agree with the quadprog references below to this (m/s);
+the two paths agree with each other far closer (:data:`cbfswarm.agent._kernels.AGREEMENT_MPS`)."""
 
 
 def random_swarm(
