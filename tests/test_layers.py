@@ -1,0 +1,330 @@
+"""The package's layering holds: who may import whom, and no import cycles.
+
+Every module of ``cbfswarm`` is parsed (not imported); its imports are read at module
+level and inside functions alike, except under ``if TYPE_CHECKING:``. ``from cbfswarm
+import x`` counts as importing ``cbfswarm.x`` when that is a module. The package root
+(``cbfswarm/__init__.py``, lazy re-exports) is exempt, as importer and as imported.
+
+The layers, bottom up:
+
+* neutral: ``errors``, ``_validation``, ``cbf``, ``config``, ``qp`` (the math and the
+  configuration every process shares);
+* ``wire``: the protocol, on ``errors`` and ``_validation`` only;
+* ``agent`` and ``coordinator``, side by side and blind to each other;
+* ``sim`` (may use agent and coordinator pieces to simulate a swarm in one process);
+* ``experiments``; then ``cli``, which may import anything.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+import cbfswarm
+
+PACKAGE_DIR = Path(cbfswarm.__file__).resolve().parent
+ROOT = "cbfswarm"
+
+NEUTRAL = (
+    "cbfswarm.errors",
+    "cbfswarm._validation",
+    "cbfswarm.cbf",
+    "cbfswarm.config",
+    "cbfswarm.qp",
+)
+
+ONLY = {
+    "cbfswarm.errors": (),
+    "cbfswarm._validation": ("cbfswarm.errors",),
+    "cbfswarm.wire": ("cbfswarm.wire", "cbfswarm.errors", "cbfswarm._validation"),
+    "cbfswarm.cbf": NEUTRAL,
+    "cbfswarm.config": NEUTRAL,
+    "cbfswarm.qp": NEUTRAL,
+}
+"""Layer -> the only layers its modules may import."""
+
+NEVER = {
+    "cbfswarm.agent": (
+        "cbfswarm.sim",
+        "cbfswarm.coordinator",
+        "cbfswarm.experiments",
+        "cbfswarm.cli",
+    ),
+    "cbfswarm.coordinator": (
+        "cbfswarm.agent",
+        "cbfswarm.sim",
+        "cbfswarm.experiments",
+        "cbfswarm.cli",
+    ),
+    "cbfswarm.sim": ("cbfswarm.experiments", "cbfswarm.cli"),
+    "cbfswarm.experiments": ("cbfswarm.cli",),
+}
+"""Layer -> layers its modules must not import."""
+
+
+@dataclass(frozen=True)
+class Edge:
+    """``source`` imports ``target`` at ``path:line``."""
+
+    source: str
+    target: str
+    path: str
+    line: int
+
+    def __str__(self) -> str:
+        return f"{self.path}:{self.line}: {self.source} imports {self.target}"
+
+
+def module_name(path: Path, package_dir: Path = PACKAGE_DIR) -> str:
+    parts = path.relative_to(package_dir.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def modules(package_dir: Path = PACKAGE_DIR) -> dict[str, Path]:
+    """Every module of the package: dotted name -> file."""
+    return {module_name(p, package_dir): p for p in sorted(package_dir.rglob("*.py"))}
+
+
+def in_layer(module: str, layer: str) -> bool:
+    return module == layer or module.startswith(layer + ".")
+
+
+def _is_type_checking(test: ast.expr) -> bool:
+    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
+        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
+    )
+
+
+def _import_nodes(node: ast.AST) -> Iterator[ast.Import | ast.ImportFrom]:
+    """Import statements anywhere below ``node``, skipping ``if TYPE_CHECKING:`` bodies."""
+    for child in ast.iter_child_nodes(node):
+        if isinstance(child, ast.If) and _is_type_checking(child.test):
+            for other in child.orelse:
+                yield from _import_nodes(ast.Module(body=[other], type_ignores=[]))
+            continue
+        if isinstance(child, ast.Import | ast.ImportFrom):
+            yield child
+        yield from _import_nodes(child)
+
+
+def imports_of(name: str, path: Path, known: set[str], package_dir: Path) -> list[Edge]:
+    """The ``cbfswarm`` modules that module ``name`` (file ``path``) imports."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    is_package = path.name == "__init__.py"
+    where = str(path.relative_to(package_dir.parent))
+    edges: list[Edge] = []
+    for node in _import_nodes(tree):
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        else:
+            if node.level:  # relative: resolve against this module's package
+                base_parts = name.split(".") if is_package else name.split(".")[:-1]
+                base_parts = base_parts[: len(base_parts) - (node.level - 1)]
+                base = ".".join([*base_parts, *([node.module] if node.module else [])])
+            else:
+                base = node.module or ""
+            targets = []
+            for alias in node.names:
+                candidate = f"{base}.{alias.name}"
+                targets.append(candidate if candidate in known else base)
+        for target in targets:
+            if not in_layer(target, ROOT):
+                continue
+            # `import cbfswarm.a.b` may name a function-level attribute path: keep the
+            # longest prefix that is a module.
+            while target not in known and "." in target:
+                target = target.rsplit(".", 1)[0]
+            edges.append(Edge(name, target, where, node.lineno))
+    return edges
+
+
+def import_graph(package_dir: Path = PACKAGE_DIR) -> list[Edge]:
+    found = modules(package_dir)
+    known = set(found)
+    edges: list[Edge] = []
+    for name, path in found.items():
+        if name == ROOT:
+            continue
+        edges += [e for e in imports_of(name, path, known, package_dir) if e.target != ROOT]
+    return edges
+
+
+def layer_violations(edges: list[Edge]) -> list[str]:
+    problems = []
+    for edge in edges:
+        for layer, allowed in ONLY.items():
+            if in_layer(edge.source, layer) and not any(in_layer(edge.target, a) for a in allowed):
+                problems.append(f"{edge} (a {layer} module may import only {allowed})")
+        for layer, forbidden in NEVER.items():
+            if in_layer(edge.source, layer):
+                for banned in forbidden:
+                    if in_layer(edge.target, banned):
+                        problems.append(f"{edge} ({layer} must not import {banned})")
+    return problems
+
+
+def cycles(edges: list[Edge]) -> list[list[str]]:
+    """Strongly connected components of more than one module (or a self-import)."""
+    graph: dict[str, set[str]] = {}
+    for edge in edges:
+        graph.setdefault(edge.source, set()).add(edge.target)
+        graph.setdefault(edge.target, set())
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+    counter = 0
+
+    def visit(start: str) -> None:  # iterative Tarjan (no recursion limit)
+        nonlocal counter
+        work = [(start, iter(sorted(graph[start])))]
+        index[start] = low[start] = counter
+        counter += 1
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is None:
+                work.pop()
+                if work:
+                    parent = work[-1][0]
+                    low[parent] = min(low[parent], low[node])
+                if low[node] == index[node]:
+                    component = []
+                    while True:
+                        member = stack.pop()
+                        on_stack.discard(member)
+                        component.append(member)
+                        if member == node:
+                            break
+                    if len(component) > 1 or node in graph[node]:
+                        found.append(sorted(component))
+            elif child not in index:
+                index[child] = low[child] = counter
+                counter += 1
+                stack.append(child)
+                on_stack.add(child)
+                work.append((child, iter(sorted(graph[child]))))
+            elif child in on_stack:
+                low[node] = min(low[node], index[child])
+
+    for node in sorted(graph):
+        if node not in index:
+            visit(node)
+    return found
+
+
+# --------------------------------------------------------------------------------------
+
+
+def test_the_package_has_the_expected_layers() -> None:
+    """The rules name real modules (a renamed layer must not silently pass)."""
+    found = set(modules())
+    for layer in [*ONLY, *NEVER, *(a for allowed in ONLY.values() for a in allowed)]:
+        assert any(in_layer(m, layer) for m in found), f"no module in layer {layer}"
+    assert len(import_graph()) > 100  # the scan sees the imports
+
+
+def test_every_module_imports_only_what_its_layer_may() -> None:
+    problems = layer_violations(import_graph())
+    assert not problems, "layering broken:\n" + "\n".join(problems)
+
+
+def test_there_are_no_import_cycles() -> None:
+    edges = import_graph()
+    found = cycles(edges)
+    details = []
+    for component in found:
+        members = set(component)
+        details.append(" <-> ".join(component))
+        details += [f"    {e}" for e in edges if e.source in members and e.target in members]
+    assert not found, "import cycles:\n" + "\n".join(details)
+
+
+def test_an_agent_process_loads_no_simulator_coordinator_experiment_or_cli() -> None:
+    code = (
+        "import json, sys\n"
+        "import cbfswarm.agent.runtime\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith('cbfswarm'))))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=PACKAGE_DIR.parent,
+    )
+    assert done.returncode == 0, done.stderr
+    loaded = json.loads(done.stdout)
+    assert "cbfswarm.agent.runtime" in loaded
+    banned = NEVER["cbfswarm.agent"]
+    unwanted = [m for m in loaded if any(in_layer(m, layer) for layer in banned)]
+    assert not unwanted, f"importing cbfswarm.agent.runtime loads {unwanted}"
+
+
+# The checker itself, on a made-up package: each rule can fail.
+
+
+def _fake_package(tmp_path: Path, files: dict[str, str]) -> Path:
+    package = tmp_path / "cbfswarm"
+    for relative, text in {"__init__.py": "", **files}.items():
+        path = package / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    for directory in [p for p in package.rglob("*") if p.is_dir()]:
+        (directory / "__init__.py").touch()
+    return package
+
+
+@pytest.mark.parametrize(
+    ("files", "expected"),
+    [
+        ({"agent/a.py": "def f():\n    from cbfswarm.sim import runner\n"}, "must not import"),
+        ({"agent/a.py": "import cbfswarm.cli.main\n"}, "must not import cbfswarm.cli"),
+        ({"coordinator/c.py": "from cbfswarm.agent import a\n"}, "must not import"),
+        ({"wire/w.py": "from cbfswarm import config\n"}, "may import only"),
+        ({"config.py": "from cbfswarm.wire import keys\n"}, "may import only"),
+        ({"sim/s.py": "from ..experiments import e\n"}, "must not import cbfswarm.experiments"),
+        ({"experiments/e.py": "from cbfswarm.cli import x\n"}, "must not import cbfswarm.cli"),
+    ],
+)
+def test_a_forbidden_import_is_reported(
+    tmp_path: Path, files: dict[str, str], expected: str
+) -> None:
+    filler = {
+        "sim/runner.py": "",
+        "cli/main.py": "",
+        "cli/x.py": "",
+        "agent/a.py": "",
+        "wire/keys.py": "",
+        "config.py": "",
+        "experiments/e.py": "",
+    }
+    package = _fake_package(tmp_path, {**filler, **files})
+    problems = layer_violations(import_graph(package))
+    assert len(problems) == 1 and expected in problems[0], problems
+
+
+def test_type_checking_imports_are_ignored_and_cycles_are_found(tmp_path: Path) -> None:
+    package = _fake_package(
+        tmp_path,
+        {
+            "agent/a.py": "from typing import TYPE_CHECKING\n"
+            "if TYPE_CHECKING:\n    from cbfswarm.sim import s\nelse:\n    pass\n",
+            "sim/s.py": "",
+            "x.py": "def f():\n    import cbfswarm.y\n",
+            "y.py": "from cbfswarm import x\n",
+        },
+    )
+    edges = import_graph(package)
+    assert not layer_violations(edges)
+    assert cycles(edges) == [["cbfswarm.x", "cbfswarm.y"]]
