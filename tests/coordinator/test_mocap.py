@@ -11,7 +11,6 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +36,6 @@ from cbfswarm.coordinator.mocap import (
 from cbfswarm.errors import ConfigError
 from cbfswarm.wire import Pose, parse_robot_key, pose_key
 from cbfswarm.wire.session import free_tcp_port, open_session
-from tests.support.zenoh import session_pair
 
 motioncapture = pytest.importorskip("motioncapture", reason="needs the mocap extra")
 
@@ -380,12 +378,6 @@ class PoseCollector:
             return out
 
 
-@pytest.fixture
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    with session_pair() as (first, second, _):
-        yield first, second
-
-
 def test_mock_rig_poses_arrive_on_the_robots_keys_projected(
     tmp_path: Path, sessions: tuple[zenoh.Session, zenoh.Session]
 ) -> None:
@@ -425,7 +417,8 @@ def test_mock_rig_poses_arrive_on_the_robots_keys_projected(
             worker.join(5.0)
         assert not worker.is_alive()
         counters = relay.counters
-    time.sleep(0.2)  # in-flight samples
+    # No wait for samples still in flight: what is checked below holds for any prefix of
+    # the stream (at least the 30 per robot awaited above, at most one per frame).
     subscriber.undeclare()
 
     # Counts: every frame had three mapped bodies, one missing and one unknown.

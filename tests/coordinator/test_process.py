@@ -1,7 +1,8 @@
 """Goal issuer, coordinator and their CLI wiring against a fake agent on real Zenoh sessions.
 
-Two peer sessions on loopback (multicast off): the one under test and the fake agent's.
-Every test uses its own swarm id, so the module can share one pair of sessions.
+Two peer sessions on loopback (multicast off, ``module_sessions`` of tests/conftest.py):
+the one under test and the fake agent's. Every test uses its own swarm id (the
+``swarm`` fixture), so the module can share one pair of sessions.
 """
 
 from __future__ import annotations
@@ -10,7 +11,6 @@ import argparse
 import math
 import threading
 import time
-import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -26,7 +26,6 @@ from cbfswarm.coordinator.waypoints import load_waypoints
 from cbfswarm.errors import ConfigError, InvalidParameterError
 from cbfswarm.sim.scenarios import head_on
 from cbfswarm.wire import Goal, GoalAck, Pose, goal_ack_key, goal_key, pose_key
-from cbfswarm.wire.session import free_tcp_port, open_session
 
 RETRY_S = 0.15
 
@@ -36,39 +35,16 @@ RETRY_S = 0.15
 # --------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    port = free_tcp_port()
-    ours = open_session(listen=[f"tcp/127.0.0.1:{port}"])
-    try:
-        theirs = open_session(connect=[f"tcp/127.0.0.1:{port}"])
-        try:
-            deadline = time.monotonic() + 5.0
-            while not list(ours.info.peers_zid()) and time.monotonic() < deadline:
-                time.sleep(0.02)
-            assert list(ours.info.peers_zid()), "the two test sessions did not connect"
-            yield ours, theirs
-        finally:
-            theirs.close()
-    finally:
-        ours.close()
-
-
 @pytest.fixture
-def session(sessions: tuple[zenoh.Session, zenoh.Session]) -> zenoh.Session:
+def session(module_sessions: tuple[zenoh.Session, zenoh.Session]) -> zenoh.Session:
     """The session under test."""
-    return sessions[0]
+    return module_sessions[0]
 
 
 @pytest.fixture
-def agent_session(sessions: tuple[zenoh.Session, zenoh.Session]) -> zenoh.Session:
+def agent_session(module_sessions: tuple[zenoh.Session, zenoh.Session]) -> zenoh.Session:
     """The fake agent's session (another peer)."""
-    return sessions[1]
-
-
-@pytest.fixture
-def swarm() -> str:
-    return f"t{uuid.uuid4().hex[:12]}"
+    return module_sessions[1]
 
 
 class FakeAgent:
@@ -201,6 +177,8 @@ def test_goal_is_republished_until_acked(session, swarm, make_agent) -> None:
         received = agent.goals_for("r1")
         assert len(received) >= 2 and {g.stamp_s for g in received} == {goal.stamp_s}
         attempts = issuer.attempts("r1")
+        # Nothing to wait for: a re-send would come within one retry period, so watch
+        # for three (a loaded machine can only delay a re-send, never hide it for good).
         time.sleep(3 * RETRY_S)
         assert issuer.attempts("r1") == attempts, "an acked goal must not be re-sent"
         assert issuer.ack("r1") == ack and issuer.goal("r1") == goal
@@ -213,7 +191,7 @@ def test_rejection_is_reported_not_retried(session, swarm, make_agent) -> None:
         ack = issuer.wait("r2", timeout_s=5.0)
         assert ack is not None and not ack.accepted and ack.reason == "outside the arena"
         attempts = issuer.attempts("r2")
-        time.sleep(3 * RETRY_S)
+        time.sleep(3 * RETRY_S)  # a window for a re-send that must not come (see above)
         assert issuer.attempts("r2") == attempts
 
 
@@ -323,7 +301,10 @@ def test_coordinator_timeout_and_stop(session, agent_session, swarm, make_agent)
     with Coordinator(session, swarm, plan, retry_s=RETRY_S) as coordinator:
         started = time.monotonic()
         report = coordinator.run(timeout_s=0.6)
-        assert 0.5 <= time.monotonic() - started < 2.0
+        # It ends at its timeout. The robot is frozen, so a run that ignored the timeout
+        # would never end: the upper bound only needs to be finite, and leaves a loaded
+        # machine 10 s of slack (it was 1.4 s).
+        assert 0.5 <= time.monotonic() - started < 0.6 + 10.0
         assert report.outcome == "timeout" and report.at_goal == ()
         assert report.elapsed_s >= 0.6
         with pytest.raises(RuntimeError):

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -25,12 +25,12 @@ import zenoh
 
 from cbfswarm import wire
 from cbfswarm.wire.session import free_tcp_port, open_session
-from tests.support.launching import alive, assert_all_stopped, running_swarm
+from tests.support.launching import CLI, alive, assert_all_stopped, running_swarm
+from tests.support.waiting import wait_until
 from tests.support.zenoh import Inbox
 
 SIGNALS = [signal.SIGINT, signal.SIGTERM]
 EXIT_TIMEOUT_S = 20.0
-CLI = [sys.executable, "-m", "cbfswarm"]
 
 
 @pytest.fixture
@@ -71,13 +71,6 @@ def stop_with(process: subprocess.Popen[bytes], signum: signal.Signals, log: Pat
     output = log.read_text(errors="replace")
     assert "Traceback" not in output, output
     return output
-
-
-def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, f"not met within {timeout_s} s: {what}"
-        time.sleep(0.05)
 
 
 # --------------------------------------------------------------------------------------
@@ -229,6 +222,58 @@ def test_signalled_coordinator_exits(
             # Interrupted before the robots arrived: not a success, and it says so.
             expected = (0,) if filter_name == "central" else (130,)
             assert coordinator.returncode in expected, output
+    finally:
+        sub.undeclare()
+
+
+# --------------------------------------------------------------------------------------
+# Started with SIGINT ignored (`cbfswarm ... &` from a script): SIGINT still stops it
+# --------------------------------------------------------------------------------------
+
+SIGINT_IGNORED = ["sh", "-c", 'trap "" INT; exec "$@"', "sh"]
+"""Prefix that runs a command with SIGINT ignored, as a script's ``cmd &`` does (ignored
+stays ignored across exec). Not ``preexec_fn``: it runs Python between fork and exec,
+which can deadlock with the Zenoh threads of this process."""
+
+
+def ignores_sigint(pid: int) -> bool:
+    """Whether the process ignores SIGINT (its SigIgn mask in /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigIgn:"):
+            return bool(int(line.split()[1], 16) & (1 << (signal.SIGINT - 1)))
+    raise AssertionError(f"no SigIgn line for {pid}")
+
+
+def test_a_process_started_with_sigint_ignored_would_not_stop(tmp_path: Path) -> None:
+    """The control: a Python process that does not restore SIGINT keeps running."""
+    code = "import time; print('up', flush=True); time.sleep(120)"
+    log = tmp_path / "plain.log"
+    with child([*SIGINT_IGNORED, sys.executable, "-c", code], log) as plain:
+        wait_until(lambda: "up" in log.read_text(), 60, "the plain process up")
+        assert ignores_sigint(plain.pid)
+        plain.send_signal(signal.SIGINT)
+        with pytest.raises(subprocess.TimeoutExpired):
+            plain.wait(1.0)  # a window for an exit that must not come
+
+
+def test_cli_started_with_sigint_ignored_still_stops_on_sigint(
+    hub: tuple[zenoh.Session, str], tmp_path: Path
+) -> None:
+    """``cbfswarm.cli.main`` restores SIGINT's default: the coordinator (which relies on
+    KeyboardInterrupt) stops on SIGINT exactly as when started normally."""
+    session, endpoint = hub
+    swarm = "sigign"
+    goals = Inbox(wire.Goal.decode)
+    sub = session.declare_subscriber(wire.goal_key(swarm, "*"), goals)
+    log = tmp_path / "coordinator.log"
+    argv = [*CLI, "coordinator", "--swarm", swarm, "--connect", endpoint, "--clock", "realtime"]
+    argv += ["--scenario", "head_on", "--filter", "local"]
+    try:
+        with child([*SIGINT_IGNORED, *argv], log) as coordinator:
+            goals.wait_for(lambda g: True, timeout_s=60)  # issuing goals: running
+            assert not ignores_sigint(coordinator.pid)  # main() restored it
+            output = stop_with(coordinator, signal.SIGINT, log)
+            assert coordinator.returncode == 130, output
     finally:
         sub.undeclare()
 

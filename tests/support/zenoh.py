@@ -11,18 +11,30 @@ from typing import Any
 import zenoh
 
 from cbfswarm.wire.session import free_tcp_port, open_session
+from tests.support.waiting import wait_until
 
 
 @contextmanager
 def session_pair() -> Iterator[tuple[zenoh.Session, zenoh.Session, str]]:
-    """Two connected peer sessions (the first listens on the returned endpoint)."""
+    """Two connected peer sessions (the first listens on the returned endpoint), once
+    each sees the other."""
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     first = open_session(listen=[endpoint])
-    second = open_session(connect=[endpoint])
     try:
-        yield first, second, endpoint
+        second = open_session(connect=[endpoint])
+        try:
+            wait_until(
+                lambda: (
+                    any(True for _ in first.info.peers_zid())
+                    and any(True for _ in second.info.peers_zid())
+                ),
+                timeout_s=10.0,
+                what="the two test sessions connected",
+            )
+            yield first, second, endpoint
+        finally:
+            second.close()
     finally:
-        second.close()
         first.close()
 
 

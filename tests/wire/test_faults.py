@@ -7,11 +7,13 @@ import time
 from collections.abc import Callable
 
 import pytest
+import zenoh
 
 from cbfswarm.cli.options import faults_from_args
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.wire.faults import FaultConfig, FaultInjector
-from tests.support.zenoh import Inbox, session_pair
+from tests.support.waiting import wait_until
+from tests.support.zenoh import Inbox
 
 
 class Recorder:
@@ -78,30 +80,43 @@ def test_jitter_reorders_and_counts_it() -> None:
 
 
 def test_closing_loses_what_is_still_in_flight() -> None:
-    injector = FaultInjector(FaultConfig(delay_ms=5000.0))
+    injector = FaultInjector(FaultConfig(delay_ms=50.0))
     recorder = Recorder()
+    control = FaultInjector(FaultConfig(delay_ms=150.0))  # another injector, not closed
+    offered_at = time.monotonic()
     injector.put(recorder.sender(0))
+    control.put(recorder.sender(2))
     injector.close()
     injector.put(recorder.sender(1))
-    time.sleep(0.1)
-    assert recorder.delivered == []
+    # Message 2, offered with message 0 but held longer, marks the moment by which
+    # message 0 would have arrived had close() not dropped it. (This was a bare 0.1 s
+    # window against a 5 s delay: it could not see a delivery close() failed to cancel.)
+    recorder.wait(1)
+    control.close()
+    assert [i for i, _ in recorder.delivered] == [2]
+    assert recorder.delivered[0][1] - offered_at >= 0.15
+    assert injector.stats.offered == 2 and injector.stats.delayed == 1
 
 
-def test_faults_through_a_real_zenoh_publisher() -> None:
-    with session_pair() as (first, second, _):
-        inbox = Inbox(bytes)
-        sub = second.declare_subscriber("t/faulty", inbox)
-        publisher = first.declare_publisher("t/faulty")
-        time.sleep(0.2)  # let the subscription propagate
+def test_faults_through_a_real_zenoh_publisher(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    first, second = sessions
+    inbox = Inbox(bytes)
+    sub = second.declare_subscriber("t/faulty", inbox)
+    publisher = first.declare_publisher("t/faulty")
+    try:
+        wait_until(lambda: publisher.matching_status.matching, what="the subscription known")
         injector = FaultInjector(FaultConfig(drop=0.5, delay_ms=20.0, seed=7))
         for i in range(200):
             injector.put(lambda i=i: publisher.put(str(i).encode()))
-        time.sleep(0.5)
+        expected = 200 - injector.stats.dropped  # drops are decided when offered
+        wait_until(lambda: len(inbox.items) >= expected, what=f"{expected} deliveries")
         injector.close()
-        received = len(inbox.items)
+    finally:
         sub.undeclare()
         publisher.undeclare()
-    assert received == 200 - injector.stats.dropped
+    assert len(inbox.items) == expected and injector.stats.failed == 0
     assert 50 < injector.stats.dropped < 150
 
 
