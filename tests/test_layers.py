@@ -17,17 +17,16 @@ The layers, bottom up:
 
 from __future__ import annotations
 
-import ast
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
 import cbfswarm
+from tests.support.imports import Edge, cycles, in_layer, modules
+from tests.support.imports import import_graph as _import_graph
 
 PACKAGE_DIR = Path(cbfswarm.__file__).resolve().parent
 ROOT = "cbfswarm"
@@ -69,91 +68,9 @@ NEVER = {
 """Layer -> layers its modules must not import."""
 
 
-@dataclass(frozen=True)
-class Edge:
-    """``source`` imports ``target`` at ``path:line``."""
-
-    source: str
-    target: str
-    path: str
-    line: int
-
-    def __str__(self) -> str:
-        return f"{self.path}:{self.line}: {self.source} imports {self.target}"
-
-
-def module_name(path: Path, package_dir: Path = PACKAGE_DIR) -> str:
-    parts = path.relative_to(package_dir.parent).with_suffix("").parts
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
-def modules(package_dir: Path = PACKAGE_DIR) -> dict[str, Path]:
-    """Every module of the package: dotted name -> file."""
-    return {module_name(p, package_dir): p for p in sorted(package_dir.rglob("*.py"))}
-
-
-def in_layer(module: str, layer: str) -> bool:
-    return module == layer or module.startswith(layer + ".")
-
-
-def _is_type_checking(test: ast.expr) -> bool:
-    return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (
-        isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"
-    )
-
-
-def _import_nodes(node: ast.AST) -> Iterator[ast.Import | ast.ImportFrom]:
-    """Import statements anywhere below ``node``, skipping ``if TYPE_CHECKING:`` bodies."""
-    for child in ast.iter_child_nodes(node):
-        if isinstance(child, ast.If) and _is_type_checking(child.test):
-            for other in child.orelse:
-                yield from _import_nodes(ast.Module(body=[other], type_ignores=[]))
-            continue
-        if isinstance(child, ast.Import | ast.ImportFrom):
-            yield child
-        yield from _import_nodes(child)
-
-
-def imports_of(name: str, path: Path, known: set[str], package_dir: Path) -> list[Edge]:
-    """The ``cbfswarm`` modules that module ``name`` (file ``path``) imports."""
-    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
-    is_package = path.name == "__init__.py"
-    where = str(path.relative_to(package_dir.parent))
-    edges: list[Edge] = []
-    for node in _import_nodes(tree):
-        if isinstance(node, ast.Import):
-            targets = [alias.name for alias in node.names]
-        else:
-            if node.level:  # relative: resolve against this module's package
-                base_parts = name.split(".") if is_package else name.split(".")[:-1]
-                base_parts = base_parts[: len(base_parts) - (node.level - 1)]
-                base = ".".join([*base_parts, *([node.module] if node.module else [])])
-            else:
-                base = node.module or ""
-            targets = []
-            for alias in node.names:
-                candidate = f"{base}.{alias.name}"
-                targets.append(candidate if candidate in known else base)
-        for target in targets:
-            if not in_layer(target, ROOT):
-                continue
-            # `import cbfswarm.a.b` may name a function-level attribute path: keep the
-            # longest prefix that is a module.
-            while target not in known and "." in target:
-                target = target.rsplit(".", 1)[0]
-            edges.append(Edge(name, target, where, node.lineno))
-    return edges
-
-
 def import_graph(package_dir: Path = PACKAGE_DIR) -> list[Edge]:
-    found = modules(package_dir)
-    known = set(found)
-    edges: list[Edge] = []
-    for name, path in found.items():
-        if name == ROOT:
-            continue
-        edges += [e for e in imports_of(name, path, known, package_dir) if e.target != ROOT]
-    return edges
+    """The package's imports; the root (lazy re-exports) is exempt."""
+    return _import_graph(package_dir, exempt=(ROOT,))
 
 
 def layer_violations(edges: list[Edge]) -> list[str]:
@@ -170,65 +87,12 @@ def layer_violations(edges: list[Edge]) -> list[str]:
     return problems
 
 
-def cycles(edges: list[Edge]) -> list[list[str]]:
-    """Strongly connected components of more than one module (or a self-import)."""
-    graph: dict[str, set[str]] = {}
-    for edge in edges:
-        graph.setdefault(edge.source, set()).add(edge.target)
-        graph.setdefault(edge.target, set())
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on_stack: set[str] = set()
-    found: list[list[str]] = []
-    counter = 0
-
-    def visit(start: str) -> None:  # iterative Tarjan (no recursion limit)
-        nonlocal counter
-        work = [(start, iter(sorted(graph[start])))]
-        index[start] = low[start] = counter
-        counter += 1
-        stack.append(start)
-        on_stack.add(start)
-        while work:
-            node, children = work[-1]
-            child = next(children, None)
-            if child is None:
-                work.pop()
-                if work:
-                    parent = work[-1][0]
-                    low[parent] = min(low[parent], low[node])
-                if low[node] == index[node]:
-                    component = []
-                    while True:
-                        member = stack.pop()
-                        on_stack.discard(member)
-                        component.append(member)
-                        if member == node:
-                            break
-                    if len(component) > 1 or node in graph[node]:
-                        found.append(sorted(component))
-            elif child not in index:
-                index[child] = low[child] = counter
-                counter += 1
-                stack.append(child)
-                on_stack.add(child)
-                work.append((child, iter(sorted(graph[child]))))
-            elif child in on_stack:
-                low[node] = min(low[node], index[child])
-
-    for node in sorted(graph):
-        if node not in index:
-            visit(node)
-    return found
-
-
 # --------------------------------------------------------------------------------------
 
 
 def test_the_package_has_the_expected_layers() -> None:
     """The rules name real modules (a renamed layer must not silently pass)."""
-    found = set(modules())
+    found = set(modules(PACKAGE_DIR))
     for layer in [*ONLY, *NEVER, *(a for allowed in ONLY.values() for a in allowed)]:
         assert any(in_layer(m, layer) for m in found), f"no module in layer {layer}"
     assert len(import_graph()) > 100  # the scan sees the imports

@@ -35,6 +35,7 @@ from cbfswarm.coordinator.goals import GoalIssuer
 from cbfswarm.errors import DecodeError, InvalidParameterError
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.wire.receive import DropLog
+from tests.support import waiting
 from tests.support.messages import msgpack_values, pose
 from tests.support.zenoh import Inbox, session_pair
 
@@ -147,22 +148,17 @@ class Running:
             self.loop.close()
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 5.0, what: str = "") -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"not met within {timeout_s} s: {what}")
-        time.sleep(0.005)
+def wait_until(predicate: Callable[[], object], timeout_s: float = 10.0, what: str = "") -> None:
+    """:func:`tests.support.waiting.wait_until`, polling often (60 examples per test)."""
+    waiting.wait_until(predicate, timeout_s, what, poll_s=0.005)
 
 
 def put_until_acked(session: zenoh.Session, swarm: str, goal: wire.Goal, acks: Inbox) -> None:
-    deadline = time.monotonic() + 10.0
-    while True:
+    def acknowledged() -> bool:
         session.put(wire.goal_key(swarm, goal.robot), goal.encode())
-        time.sleep(0.1)
-        if any(a.goal_stamp_s == goal.stamp_s for a in acks.items):
-            return
-        assert time.monotonic() < deadline, f"goal never acknowledged in swarm {swarm}"
+        return bool(acks.wait_any(lambda a: a.goal_stamp_s == goal.stamp_s, 0.1))
+
+    waiting.wait_until(acknowledged, 10.0, f"goal acknowledged in swarm {swarm}", poll_s=0.0)
 
 
 def same_command(a: wire.WheelCommand, b: wire.WheelCommand) -> bool:
@@ -494,17 +490,27 @@ def test_goto_reports_the_rejection_reason_and_validates_first(
         with pytest.raises(InvalidParameterError):
             issuer.send(ROBOT, 0.0, 0.0, math.nan)
         assert issuer.goals_sent == 0
-    time.sleep(0.3)
-    assert _counters(rig.fuzzed) == before
+    # Nothing reached the agent: a message sent after them on the same session, counted
+    # once it arrives, is a barrier (instead of sleeping and hoping).
+    rig.tool.put(wire.goal_key("fz", ROBOT), b"\xc1")
+    wait_until(lambda: _counters(rig.fuzzed)[0] >= before[0] + 1, what="the barrier counted")
+    assert _counters(rig.fuzzed) == (before[0] + 1, before[1], before[2])
     # The goal of the fuzz run is still the one in force.
     with rig.fuzzed._lock:
         assert tuple(rig.fuzzed._goal) == GOAL  # type: ignore[arg-type]
 
 
+def pose_warning_allowed(drops: DropLog) -> bool:
+    """Whether the next pose drop would be logged (its kind's period since the last)."""
+    last = drops._last_log_s.get("pose")
+    return last is None or drops.clock() - last >= drops.period_s
+
+
 def test_drops_are_logged_at_most_once_a_second_per_kind(
     rig: Rig, caplog: pytest.LogCaptureFixture
 ) -> None:
-    time.sleep(1.1)  # let the budget of earlier tests expire
+    drops = rig.fuzzed.report.drops
+    wait_until(lambda: pose_warning_allowed(drops), what="the budget of earlier tests expired")
     key = wire.pose_key("fz", NEIGHBOR)
     with caplog.at_level(logging.WARNING, logger="cbfswarm.agent"):
         before = _counters(rig.fuzzed)[0]
@@ -513,7 +519,7 @@ def test_drops_are_logged_at_most_once_a_second_per_kind(
         wait_until(lambda: _counters(rig.fuzzed)[0] >= before + 40, what="40 drops")
         lines = [r.getMessage() for r in caplog.records if "dropped a pose" in r.getMessage()]
         assert len(lines) == 1 and "not valid msgpack" in lines[0]
-        time.sleep(1.1)
+        wait_until(lambda: pose_warning_allowed(drops), what="a second's budget expired")
         rig.tool.put(key, b"\xc1")
         wait_until(lambda: _counters(rig.fuzzed)[0] >= before + 41, what="one more drop")
         wait_until(
@@ -597,15 +603,20 @@ def _warm_up(tool: zenoh.Session, desired: Inbox, wheels: Inbox) -> int:
         k += 1
         tool.put(wire.sim_tick_key("c"), _central_tick_payload(k))
         time.sleep(0.2)
+    # Answer every question until the one for tick k, the last published: once one
+    # tick arrived, every later one does too (same session, in order), so no question
+    # can come after it (this waited for 0.5 s without a new one).
     answered: set[int] = set()
-    while len(answered) < len(desired.items):  # until no question is left for 0.5 s
+    deadline = time.monotonic() + 30.0
+    while k not in answered:
+        assert time.monotonic() < deadline, f"no question for tick {k}; answered {answered}"
         for asked in list(desired.items):
             if asked.tick not in answered:
                 answer = wire.SafeVelocity(ROBOT, time.time(), asked.tick, 0, 0, "optimal")
                 tool.put(wire.safe_velocity_key("c", ROBOT), answer.encode())
                 wheels.wait_for(lambda c, t=asked.tick: c.tick == t)
                 answered.add(asked.tick)
-        time.sleep(0.5)
+        desired.wait_any(lambda d: d.tick not in answered, 0.1)
     return k
 
 
@@ -684,7 +695,10 @@ def test_realtime_agent_ignores_bad_poses_and_future_stamps(pose_source: str) ->
                     tool.put(wire.sim_tick_key("rfz"), payload)
             expected = 5 if pose_source == "poses" else 4
             wait_until(lambda: _counters(agents[0])[0] >= expected, what="bad poses counted")
-            time.sleep(0.2)  # several realtime steps with only bad data
+            # Several realtime steps with only bad data (without a pose the agent brakes
+            # every period): three more commands.
+            seen = len(wheels["rfz"].items)
+            wait_until(lambda: len(wheels["rfz"].items) >= seen + 3, what="three more steps")
             assert _counters(agents[0])[0] == expected
             assert all(c.pose_stamp_s is None and c.vx_mps == 0.0 for c in wheels["rfz"].items)
             assert agents[0].neighbors.get(ROBOT) is None

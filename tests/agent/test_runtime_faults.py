@@ -126,10 +126,15 @@ async def test_a_robot_without_an_agent_counts_as_uncooperative_after_the_grace(
     options = AgentOptions("r0", SWARM, clock="lockstep", liveliness_grace_s=0.3)
     # A robot no agent speaks for may move any time: whole row, robust to its speed.
     half, whole = expected_command(0.5), expected_command(1.0, V_MAX)
-    async with running_agent(options) as (_, tool, wheels, _statuses):
+    async with running_agent(options) as (agent, tool, wheels, _statuses):
         command = await tick(tool, wheels, 0)  # first pose of r1: within the grace
         assert (command.vx_mps, command.vy_mps) == (half[0], half[1])
-        await asyncio.sleep(0.5)
+        # Until the grace is over by the agent's own reckoning (it was a 0.5 s sleep).
+        grace_s = options.liveliness_grace_s
+        await until(
+            lambda: not agent.neighbors.cooperative(("r1",), time.monotonic(), grace_s)[0],
+            what="the grace over",
+        )
         command = await tick(tool, wheels, 1)
         assert (command.vx_mps, command.vy_mps) == (whole[0], whole[1])
 

@@ -14,7 +14,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,7 +23,9 @@ import pytest
 import zenoh
 
 from cbfswarm import wire
+from cbfswarm.sim.scenarios import head_on
 from cbfswarm.wire.session import free_tcp_port, open_session
+from tests.support.agents import FakeAgents
 from tests.support.launching import CLI, alive, assert_all_stopped, running_swarm
 from tests.support.waiting import wait_until
 from tests.support.zenoh import Inbox
@@ -137,40 +138,6 @@ def test_signalled_agent_brakes_and_exits(
 # --------------------------------------------------------------------------------------
 
 
-class FakeAgents:
-    """What the simulator waits for before tick 0: a liveliness token and a status with
-    a goal from every robot of the scenario (r0, r1 of ``head_on``)."""
-
-    def __init__(self, session: zenoh.Session, swarm: str) -> None:
-        self.session = session
-        self.swarm = swarm
-        self.tokens = [
-            session.liveliness().declare_token(wire.alive_key(swarm, r)) for r in ("r0", "r1")
-        ]
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._report, daemon=True)
-        self.thread.start()
-
-    def _report(self) -> None:
-        while not self.stop.wait(0.1):
-            for robot, goal_x in (("r0", 1.0), ("r1", -1.0)):
-                status = wire.AgentStatus(
-                    robot=robot,
-                    stamp_s=time.time(),
-                    tick=0,
-                    filter_status="idle",
-                    goal_x_m=goal_x,
-                    goal_y_m=0.0,
-                )
-                self.session.put(wire.status_key(self.swarm, robot), status.encode())
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(5)
-        for token in self.tokens:
-            token.undeclare()
-
-
 @pytest.mark.parametrize("signum", SIGNALS, ids=lambda s: s.name)
 def test_signalled_simulator_stops_and_writes_its_outputs(
     hub: tuple[zenoh.Session, str], tmp_path: Path, signum: signal.Signals
@@ -179,7 +146,9 @@ def test_signalled_simulator_stops_and_writes_its_outputs(
     swarm = f"ss{signum.value}"
     ticks = Inbox(wire.SimTick.decode)
     sub = session.declare_subscriber(wire.sim_tick_key(swarm), ticks)
-    agents = FakeAgents(session, swarm)
+    # What the simulator waits for before tick 0 (a token and a status with a goal from
+    # each robot of `head_on`); commands are not needed, the robots brake.
+    agents = FakeAgents(session, head_on(2.0), lambda tick: {}, realtime=True, swarm=swarm)
     out = tmp_path / "sim"
     log = tmp_path / "simulator.log"
     argv = [*CLI, "simulator", "--swarm", swarm, "--connect", endpoint, "--clock", "realtime"]

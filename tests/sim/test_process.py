@@ -9,7 +9,6 @@ import argparse
 import json
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,123 +32,21 @@ from cbfswarm.sim.trajectory import Trajectory
 from cbfswarm.sim.world import integrate_single_integrator
 from cbfswarm.wire import (
     AgentStatus,
-    Pose,
     SimTick,
     WheelCommand,
-    alive_key,
-    pose_key,
     sim_tick_key,
-    status_key,
     wheels_key,
 )
+from tests.support.agents import FakeAgents, Responder, command, status
 
 SWARM = "test"
 RUN_TIMEOUT_S = 15.0
-BLOCK = zenoh.CongestionControl.BLOCK
-
-# A reply to one SimTick (or pose): robot -> (command, status), robots left out stay quiet.
-Responder = Callable[[SimTick], dict[str, tuple[WheelCommand, AgentStatus]]]
 
 
 def line_scenario(count: int, far: bool = True) -> Scenario:
     starts = np.array([[0.5 * i, 0.1 * i] for i in range(count)], dtype=np.float64)
     goals = starts + (100.0 if far else 0.0)
     return Scenario("line", starts, np.zeros(count), goals, tuple(f"r{i}" for i in range(count)))
-
-
-def command(
-    robot: str, tick: int | None, vx: float, vy: float, pose_stamp_s: float
-) -> WheelCommand:
-    return WheelCommand(robot, time.time(), 0.0, 0.0, 0.0, 0.0, tick, vx, vy, pose_stamp_s)
-
-
-def status(
-    robot: str, tick: int, goal: tuple[float, float], desired: Any = (0.0, 0.0), safe: Any = None
-) -> AgentStatus:
-    safe = desired if safe is None else safe
-    return AgentStatus(
-        robot=robot,
-        stamp_s=time.time(),
-        tick=tick,
-        filter_status="ok",
-        desired_vx_mps=float(desired[0]),
-        desired_vy_mps=float(desired[1]),
-        safe_vx_mps=float(safe[0]),
-        safe_vy_mps=float(safe[1]),
-        goal_x_m=float(goal[0]),
-        goal_y_m=float(goal[1]),
-    )
-
-
-class FakeAgents:
-    """Agents of several robots in one session, driven by Zenoh callbacks.
-
-    Lockstep: answer each SimTick with ``respond``; realtime: answer each pose. Before the
-    run, each startup pose is answered with a status carrying the robot's goal.
-    """
-
-    def __init__(
-        self,
-        session: zenoh.Session,
-        scenario: Scenario,
-        respond: Responder,
-        *,
-        realtime: bool = False,
-    ) -> None:
-        self.session = session
-        self.goals = {r: tuple(scenario.goals[i]) for i, r in enumerate(scenario.robot_ids)}
-        self.respond = respond
-        self.started = threading.Event()
-        self.tokens: dict[str, Any] = {}
-        self.errors: list[BaseException] = []
-        self.subscribers = [
-            session.declare_subscriber(pose_key(SWARM, "*"), self._on_pose),
-            session.declare_subscriber(sim_tick_key(SWARM), self._on_tick),
-        ]
-        self.realtime = realtime
-        for robot in scenario.robot_ids:
-            self.tokens[robot] = session.liveliness().declare_token(alive_key(SWARM, robot))
-
-    def drop(self, robot: str) -> None:
-        """The agent of ``robot`` goes away (its liveliness token disappears)."""
-        token = self.tokens.pop(robot, None)
-        if token is not None:
-            token.undeclare()
-
-    def close(self) -> None:
-        for subscriber in self.subscribers:
-            subscriber.undeclare()
-        for robot in list(self.tokens):
-            self.drop(robot)
-
-    def _send(self, replies: dict[str, tuple[WheelCommand, AgentStatus]]) -> None:
-        for robot, (wheels, agent_status) in replies.items():
-            self.session.put(wheels_key(SWARM, robot), wheels.encode(), congestion_control=BLOCK)
-            self.session.put(
-                status_key(SWARM, robot), agent_status.encode(), congestion_control=BLOCK
-            )
-
-    def _on_pose(self, sample: zenoh.Sample) -> None:
-        try:
-            pose = Pose.decode(sample.payload.to_bytes())
-            if pose.tick is None and not self.started.is_set():
-                if pose.robot in self.tokens:
-                    goal = self.goals[pose.robot]
-                    self.session.put(
-                        status_key(SWARM, pose.robot), status(pose.robot, 0, goal).encode()
-                    )
-            elif self.realtime and pose.tick is not None:
-                self._send(self.respond(SimTick(pose.tick, 0.0, pose.stamp_s, (pose,))))
-        except BaseException as error:  # surfaced by the test, not swallowed by Zenoh
-            self.errors.append(error)
-
-    def _on_tick(self, sample: zenoh.Sample) -> None:
-        try:
-            self.started.set()
-            if not self.realtime:
-                self._send(self.respond(SimTick.decode(sample.payload.to_bytes())))
-        except BaseException as error:
-            self.errors.append(error)
 
 
 def constant(
@@ -221,7 +118,9 @@ def test_lockstep_applies_the_commands_exactly_and_writes_outputs(
     scenario = line_scenario(2)
     velocity = {"r0": (0.1, -0.05), "r1": (-0.2, 0.15)}
     config = SimConfig(dt_s=0.05, max_steps=20)
-    agents = FakeAgents(agent_session, scenario, constant(scenario, velocity, {}))
+    agents = FakeAgents(
+        agent_session, scenario, swarm=SWARM, respond=constant(scenario, velocity, {})
+    )
     garbage_sent = threading.Event()
 
     def on_tick(sample: zenoh.Sample) -> None:
@@ -319,7 +218,7 @@ def test_lockstep_reproduces_the_in_process_run_bitwise(
     scenario = circle_swap(4, radius_m=0.35, seed=1)
     config = SimConfig(filter="local", dynamics=dynamics, dt_s=0.1, max_steps=150)  # type: ignore[arg-type]
     expected = simulate(scenario, config, lone_baseline=False)
-    agents = FakeAgents(agent_session, scenario, Mirror(scenario, config))
+    agents = FakeAgents(agent_session, scenario, swarm=SWARM, respond=Mirror(scenario, config))
     try:
         report, _ = run_in_thread(
             SimulatorProcess(scenario, config, options(tmp_path), sim_session)
@@ -347,7 +246,9 @@ def test_a_silent_agent_is_counted_as_timeouts_and_brakes(
     scenario = line_scenario(2)
     velocity = {"r0": (0.1, 0.0), "r1": (0.0, 0.1)}
     config = SimConfig(dt_s=0.05, max_steps=8)
-    agents = FakeAgents(agent_session, scenario, constant(scenario, velocity, {"r1": 3}))
+    agents = FakeAgents(
+        agent_session, scenario, swarm=SWARM, respond=constant(scenario, velocity, {"r1": 3})
+    )
     try:
         opts = options(tmp_path, tick_timeout_s=0.2)
         report, took = run_in_thread(SimulatorProcess(scenario, config, opts, sim_session))
@@ -379,7 +280,7 @@ def test_an_agent_whose_token_disappears_is_no_longer_waited_for(
             agents.drop("r1")
         return answer(tick)
 
-    agents = FakeAgents(agent_session, scenario, respond)
+    agents = FakeAgents(agent_session, scenario, swarm=SWARM, respond=respond)
     config = SimConfig(dt_s=0.05, max_steps=10)
     try:
         opts = options(tmp_path, tick_timeout_s=30.0)
@@ -405,7 +306,7 @@ def test_every_agent_leaving_ends_the_run(
             agents.drop("r0")
         return answer(tick)
 
-    agents = FakeAgents(agent_session, scenario, respond)
+    agents = FakeAgents(agent_session, scenario, swarm=SWARM, respond=respond)
     try:
         opts = options(tmp_path, tick_timeout_s=30.0)
         report, took = run_in_thread(SimulatorProcess(scenario, SimConfig(), opts, sim_session))
@@ -422,7 +323,13 @@ def test_realtime_run_keeps_the_rate_and_measures_latency(
     sim_session, agent_session = sessions
     scenario = line_scenario(2)
     velocity = {"r0": (0.1, 0.0), "r1": (0.0, -0.1)}
-    agents = FakeAgents(agent_session, scenario, constant(scenario, velocity, {}), realtime=True)
+    agents = FakeAgents(
+        agent_session,
+        scenario,
+        swarm=SWARM,
+        respond=constant(scenario, velocity, {}),
+        realtime=True,
+    )
     config = SimConfig(dt_s=0.05, max_steps=20)
     try:
         opts = options(tmp_path, clock="realtime")
@@ -529,7 +436,7 @@ def test_realtime_driver_watchdog_stops_a_robot_whose_commands_stop(
     scenario = line_scenario(2)
     velocity = {"r0": (0.1, 0.0), "r1": (0.1, 0.0)}
     responder = constant(scenario, velocity, {"r1": 5})
-    agents = FakeAgents(agent_session, scenario, responder, realtime=True)
+    agents = FakeAgents(agent_session, scenario, swarm=SWARM, respond=responder, realtime=True)
     config = SimConfig(dt_s=0.05, max_steps=30)
     try:
         opts = options(tmp_path, clock="realtime", wheel_timeout_s=wheel_timeout_s)

@@ -52,7 +52,9 @@ class Inbox:
             self.items.append(item)
             self._cond.notify_all()
 
-    def wait_for(self, predicate: Callable[[Any], bool], timeout_s: float = 5.0) -> Any:
+    def wait_any(self, predicate: Callable[[Any], bool], timeout_s: float) -> Any | None:
+        """The first item matching ``predicate``, waiting up to ``timeout_s``; None if none
+        came (for polling loops that act between waits)."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while True:
@@ -61,18 +63,22 @@ class Inbox:
                         return item
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise AssertionError(
-                        f"no matching message within {timeout_s} s; got {len(self.items)}"
-                    )
+                    return None
                 self._cond.wait(left)
+
+    def wait_for(self, predicate: Callable[[Any], bool], timeout_s: float = 5.0) -> Any:
+        """The first item matching ``predicate``; AssertionError after ``timeout_s``."""
+        item = self.wait_any(predicate, timeout_s)
+        if item is None:
+            raise AssertionError(f"no matching message within {timeout_s} s; got {len(self.items)}")
+        return item
 
 
 def put_until_acked(session: zenoh.Session, key: str, payload: bytes, acks: Inbox) -> bool:
-    """One publication of ``payload`` unless an ack is already in ``acks`` (for polling
-    with :func:`tests.support.waiting.until`: a put right after the agent subscribed may
-    be lost, so it is repeated until answered)."""
+    """One publication of ``payload`` unless an ack is already in ``acks``, then up to
+    0.1 s for one (for polling with :func:`tests.support.waiting.until`: a put right
+    after the agent subscribed may be lost, so it is repeated until answered)."""
     if acks.items:
         return True
     session.put(key, payload)
-    time.sleep(0.1)
-    return bool(acks.items)
+    return acks.wait_any(lambda _: True, 0.1) is not None

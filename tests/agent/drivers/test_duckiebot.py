@@ -1,6 +1,6 @@
 """The Duckiebot wheel driver against a real DTPS node that plays the robot on 127.0.0.1.
 
-The stand-in robot (tests/agent/dtps_robot.py) is a dtps-http server exposing the topic
+The stand-in robot (tests/support/dtps_robot.py) is a dtps-http server exposing the topic
 duckietown-sdk's motors driver pushes to; the driver under test is the real SDK client.
 What a real DB21 adds (its 1 s wheel watchdog, the motors themselves, mDNS names) is not
 played here.
@@ -35,6 +35,7 @@ from cbfswarm.errors import ConfigError, MissingExtraError, RobotUnreachableErro
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.wire.session import free_tcp_port, open_session
 from tests.support.dtps_robot import DtpsRobot, PwmSample
+from tests.support.waiting import until
 from tests.support.zenoh import Inbox, session_pair
 
 VEHICLE = "duckie7"
@@ -208,9 +209,11 @@ def test_stop_sends_zeros_and_close_brakes(driver: DuckiebotWheelDriver, robot: 
     assert all((s.left, s.right) == (0.0, 0.0) for s in samples[before:])
     # A closed driver drops commands instead of raising.
     driver.send(wheel_command(0.3, 0.0))
+    assert driver.link.failed_sends == 1
+    # Nothing to wait for but time: no barrier can pass a closed driver, so watch for
+    # three of an agent's periods that nothing arrives.
     time.sleep(0.3)
     assert (robot.samples[-1].left, robot.samples[-1].right) == (0.0, 0.0)
-    assert driver.link.failed_sends == 1
 
 
 # --------------------------------------------------------------------------- unreachable
@@ -275,14 +278,6 @@ def test_missing_sdk_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
 # --------------------------------------------------------------------------- end to end
 
 
-async def _until(predicate, timeout_s: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(0.02)
-
-
 def _status_of_tick(k: int) -> Callable[[wire.AgentStatus], bool]:
     return lambda status: status.tick == k
 
@@ -328,7 +323,7 @@ async def test_agent_drives_the_dtps_robot_and_survives_losing_it(robot: DtpsRob
                     sim.put(wire.goal_key(swarm, "r0"), goal.encode())
                 return bool(acks.items)
 
-            await _until(acked)
+            await until(acked)
             await asyncio.to_thread(statuses.wait_for, lambda s: s.goal_x_m == 1.0)
             sim.put(wire.sim_tick_key(swarm), _tick(0, 0.0, 0.0, 0.3))
             expected = RobotController(config).step(
@@ -342,7 +337,7 @@ async def test_agent_drives_the_dtps_robot_and_survives_losing_it(robot: DtpsRob
 
             # The robot goes away: the agent keeps answering ticks, counts, does not crash.
             await asyncio.to_thread(robot.stop)
-            await _until(lambda: not driver.connected)
+            await until(lambda: not driver.connected)
             for k in range(1, 4):
                 sim.put(wire.sim_tick_key(swarm), _tick(k, 0.0, 0.0, 0.3))
                 await asyncio.to_thread(statuses.wait_for, _status_of_tick(k))
@@ -350,7 +345,7 @@ async def test_agent_drives_the_dtps_robot_and_survives_losing_it(robot: DtpsRob
             assert driver.link.failed_sends >= 3
 
             await asyncio.to_thread(robot.start)
-            await _until(lambda: driver.connected)
+            await until(lambda: driver.connected)
             await asyncio.to_thread(robot.wait_for, last_is(0.0, 0.0))  # brake on reconnect
         finally:
             stop.set()
