@@ -238,9 +238,13 @@ def test_mocap_stops_on_sigterm_while_a_silent_rig_keeps_it_connecting(tmp_path:
         try:
             assert process.stderr is not None
             assert "connecting to vicon" in process.stderr.readline()
-            time.sleep(1.0)  # let the SDK start connecting (nothing to wait on: it is silent)
-            process.send_signal(signal.SIGTERM)
-            process.wait(timeout=15)
+            # Wait until the SDK is connecting: its connection reaches the silent server
+            # (this was a 1 s sleep).
+            silent.settimeout(30.0)
+            connection, _ = silent.accept()
+            with connection:  # held open and silent while the signal comes
+                process.send_signal(signal.SIGTERM)
+                process.wait(timeout=15)
             assert process.returncode in (-signal.SIGTERM, 128 + signal.SIGTERM, 0)
         finally:
             if process.poll() is None:

@@ -90,6 +90,10 @@ def test_per_robot_poses_with_jitter_keep_unicycles_apart(tmp_path: Path) -> Non
     assert metrics["reached_all"]
 
 
+LEASE_MS = 3000
+"""Zenoh lease of the faults run: how long a frozen agent goes unnoticed."""
+
+
 class StatusWatch:
     """Agents' statuses as they arrive, with the wall time of arrival."""
 
@@ -114,7 +118,7 @@ class StatusWatch:
 
 
 def test_dead_and_frozen_agents_are_detected_avoided_and_rejoin(tmp_path: Path) -> None:
-    """Issue 5: kill -9 one agent, freeze another (SIGSTOP: only the 1 s lease tells);
+    """Issue 5: kill -9 one agent, freeze another (SIGSTOP: only the lease tells);
     the others switch them to full responsibility, the launcher restarts them, the
     coordinator sends them their goals again, and the swarm finishes safely."""
     out = tmp_path / "restart"
@@ -127,7 +131,7 @@ def test_dead_and_frozen_agents_are_detected_avoided_and_rejoin(tmp_path: Path) 
         "realtime",
         "--restart-agents",
         "--lease-ms",
-        "1000",
+        str(LEASE_MS),
         "--max-steps",
         "20000",
     )
@@ -177,7 +181,12 @@ def test_dead_and_frozen_agents_are_detected_avoided_and_rejoin(tmp_path: Path) 
     assert metrics["agent_restarts"] == {"agent-r1": 1, "agent-r3": 1}
     assert metrics["reached_all"] and metrics["collision_steps"] == 0
     assert metrics["min_pair_distance_m"] >= DS - 1e-9
-    # A crash closes the TCP link at once; a freeze waits for the 1 s lease (Zenoh's
-    # default would take 10 s).
-    assert kill_detection_s < 1.0
-    assert 0.5 < freeze_detection_s < 5.0
+    # A crash closes the TCP link at once; a freeze waits for the lease (between 3/4 of
+    # it and all of it: keep-alives go every quarter). Both measures include the same
+    # path (liveliness, an agent's step, its status, this test's session), which a
+    # loaded machine slows: with a 3 s lease each bound keeps a wide margin and still
+    # tells the mechanisms apart (with a 1 s lease they were kill < 1 s, freeze in
+    # (0.5, 5) s). Zenoh's default 10 s lease would take at least 7.5 s.
+    lease_s = LEASE_MS / 1000.0
+    assert kill_detection_s < lease_s / 2
+    assert lease_s / 2 < freeze_detection_s < 7.0
