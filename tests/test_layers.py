@@ -98,6 +98,17 @@ def test_the_package_has_the_expected_layers() -> None:
     assert len(import_graph()) > 100  # the scan sees the imports
 
 
+def test_every_directory_of_the_package_is_a_regular_package() -> None:
+    """pyproject.toml finds packages by their ``__init__.py``: a folder without one (a
+    namespace package) works from a checkout but is left out of a wheel."""
+    missing = sorted(
+        str(directory.relative_to(PACKAGE_DIR.parent))
+        for directory in {path.parent for path in PACKAGE_DIR.rglob("*.py")}
+        if not (directory / "__init__.py").exists()
+    )
+    assert not missing, f"no __init__.py (not installed from a wheel): {missing}"
+
+
 def test_every_module_imports_only_what_its_layer_may() -> None:
     problems = layer_violations(import_graph())
     assert not problems, "layering broken:\n" + "\n".join(problems)

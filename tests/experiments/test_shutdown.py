@@ -15,7 +15,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -81,7 +81,10 @@ def stop_with(process: subprocess.Popen[bytes], signum: signal.Signals, log: Pat
 
 @pytest.mark.parametrize("signum", SIGNALS, ids=lambda s: s.name)
 def test_signalled_agent_brakes_and_exits(
-    hub: tuple[zenoh.Session, str], tmp_path: Path, signum: signal.Signals
+    hub: tuple[zenoh.Session, str],
+    tmp_path: Path,
+    signum: signal.Signals,
+    make_pose: Callable[..., wire.Pose],
 ) -> None:
     session, endpoint = hub
     swarm = f"sd{signum.value}"
@@ -113,8 +116,7 @@ def test_signalled_agent_brakes_and_exits(
                 nonlocal k
                 k += 1
                 stamp = time.time()
-                pose = wire.Pose("r0", stamp, "world", 0.0, 0.0, 0.0, "sim", k)
-                tick = wire.SimTick(k, 0.0, stamp, (pose,))
+                tick = wire.SimTick(k, 0.0, stamp, (make_pose("r0", 0.0, 0.0, k, stamp),))
                 session.put(wire.sim_tick_key(swarm), tick.encode())
                 time.sleep(0.1)
                 return any(c.tick is not None and c.vx_mps != 0.0 for c in wheels.items)

@@ -10,17 +10,25 @@ from cbfswarm import wire
 
 
 def pose(
-    robot: str, x: float, y: float, tick: int | None = None, stamp: float | None = None
+    robot: str,
+    x: float,
+    y: float,
+    tick: int | None = None,
+    stamp: float | None = None,
+    *,
+    theta: float = 0.0,
+    source: str = "sim",
 ) -> wire.Pose:
-    """A simulator pose of ``robot`` at (x, y), heading 0, stamped now by default."""
+    """A pose of ``robot`` at (x, y) in the world frame: heading 0, from the simulator,
+    stamped now, unless told otherwise."""
     return wire.Pose(
         robot=robot,
         stamp_s=time.time() if stamp is None else stamp,
         frame="world",
         x_m=x,
         y_m=y,
-        theta_rad=0.0,
-        source="sim",
+        theta_rad=theta,
+        source=source,
         tick=tick,
     )
 

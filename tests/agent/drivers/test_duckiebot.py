@@ -35,6 +35,7 @@ from cbfswarm.errors import ConfigError, MissingExtraError, RobotUnreachableErro
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.wire.session import free_tcp_port, open_session
 from tests.support.dtps_robot import DtpsRobot, PwmSample
+from tests.support.messages import pose
 from tests.support.waiting import until
 from tests.support.zenoh import Inbox, session_pair
 
@@ -283,16 +284,7 @@ def _status_of_tick(k: int) -> Callable[[wire.AgentStatus], bool]:
 
 
 def _tick(k: int, x: float, y: float, theta: float) -> bytes:
-    own = wire.Pose(
-        robot="r0",
-        stamp_s=time.time(),
-        frame="world",
-        x_m=x,
-        y_m=y,
-        theta_rad=theta,
-        source="sim",
-        tick=k,
-    )
+    own = pose("r0", x, y, k, theta=theta)
     return wire.SimTick(tick=k, sim_time_s=0.1 * k, stamp_s=time.time(), poses=(own,)).encode()
 
 
@@ -449,15 +441,7 @@ def test_cli_agent_process_drives_the_dtps_robot(robot: DtpsRobot, tmp_path: Pat
             assert time.monotonic() < deadline, f"no drive command: {log_path.read_text()}"
             assert process.poll() is None, log_path.read_text()
             session.put(wire.goal_key("t", "r0"), goal.encode())
-            own = wire.Pose(
-                robot="r0",
-                stamp_s=time.time(),
-                frame="world",
-                x_m=0.0,
-                y_m=0.0,
-                theta_rad=0.0,
-                source="mocap",
-            )
+            own = pose("r0", 0.0, 0.0, source="mocap")
             session.put(wire.pose_key("t", "r0"), own.encode())
             time.sleep(0.05)
         drive = next(s for s in robot.samples[first:] if s.left > 0.0)
