@@ -80,21 +80,32 @@ def test_jitter_reorders_and_counts_it() -> None:
 
 
 def test_closing_loses_what_is_still_in_flight() -> None:
-    injector = FaultInjector(FaultConfig(delay_ms=50.0))
-    recorder = Recorder()
-    control = FaultInjector(FaultConfig(delay_ms=150.0))  # another injector, not closed
-    offered_at = time.monotonic()
-    injector.put(recorder.sender(0))
-    control.put(recorder.sender(2))
-    injector.close()
-    injector.put(recorder.sender(1))
-    # Message 2, offered with message 0 but held longer, marks the moment by which
-    # message 0 would have arrived had close() not dropped it. (This was a bare 0.1 s
-    # window against a 5 s delay: it could not see a delivery close() failed to cancel.)
-    recorder.wait(1)
-    control.close()
+    """A message held when close() runs is never delivered, nor one offered after it.
+
+    Message 2, offered with message 0 by another injector that stays open and held a
+    little longer, marks the moment by which message 0 would have arrived. The check
+    needs close() to return before message 0 was due; on a machine so loaded that it
+    did not, the attempt proves nothing and is repeated. (This was a bare 0.1 s window
+    against a 5 s delay, which could not see a delivery close() failed to cancel.)
+    """
+    delay_s = 0.2
+    for _ in range(5):
+        injector = FaultInjector(FaultConfig(delay_ms=1000.0 * delay_s))
+        control = FaultInjector(FaultConfig(delay_ms=1000.0 * (delay_s + 0.1)))
+        recorder = Recorder()
+        offered_at = time.monotonic()
+        injector.put(recorder.sender(0))
+        control.put(recorder.sender(2))
+        injector.close()
+        held_when_closed = time.monotonic() < offered_at + delay_s
+        injector.put(recorder.sender(1))
+        recorder.wait(1)
+        control.close()
+        if held_when_closed:
+            break
+    assert held_when_closed, "close() never ran before the message was due"
     assert [i for i, _ in recorder.delivered] == [2]
-    assert recorder.delivered[0][1] - offered_at >= 0.15
+    assert recorder.delivered[0][1] - offered_at >= delay_s + 0.1
     assert injector.stats.offered == 2 and injector.stats.delayed == 1
 
 
