@@ -783,12 +783,14 @@ def _empty_maps(count: int) -> bytes:
     ],
 )
 def test_payload_of_empty_maps_fails_fast(decode: Any, count: int) -> None:
-    # 4 MiB of empty maps would otherwise be 4 million dicts (~0.7 s, ~300 MB).
+    # 4 MiB of empty maps would otherwise be 4 million dicts (~0.7 s, ~300 MB). The
+    # time is this thread's CPU time, which other jobs on a loaded machine do not
+    # stretch (the wall time, bounded before, took 0.26 s once under load).
     payload = _empty_maps(count)
-    start = time.perf_counter()
+    start = time.thread_time()
     error = _decode_error(decode, payload)
     assert "maps / arrays" in error.reason or "limit is" in error.reason
-    assert time.perf_counter() - start < 0.1
+    assert time.thread_time() - start < 0.1
 
 
 def test_container_budget_allows_a_full_sim_tick_but_no_nesting_elsewhere() -> None:
