@@ -14,7 +14,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -24,13 +23,15 @@ import pytest
 import zenoh
 
 from cbfswarm import wire
+from cbfswarm.sim.scenarios import head_on
 from cbfswarm.wire.session import free_tcp_port, open_session
-from tests.support.launching import alive, assert_all_stopped, running_swarm
+from tests.support.agents import FakeAgents
+from tests.support.launching import CLI, alive, assert_all_stopped, running_swarm
+from tests.support.waiting import wait_until
 from tests.support.zenoh import Inbox
 
 SIGNALS = [signal.SIGINT, signal.SIGTERM]
 EXIT_TIMEOUT_S = 20.0
-CLI = [sys.executable, "-m", "cbfswarm"]
 
 
 @pytest.fixture
@@ -73,13 +74,6 @@ def stop_with(process: subprocess.Popen[bytes], signum: signal.Signals, log: Pat
     return output
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not predicate():
-        assert time.monotonic() < deadline, f"not met within {timeout_s} s: {what}"
-        time.sleep(0.05)
-
-
 # --------------------------------------------------------------------------------------
 # Agent: brakes, then exits
 # --------------------------------------------------------------------------------------
@@ -87,7 +81,10 @@ def wait_until(predicate: Callable[[], bool], timeout_s: float, what: str) -> No
 
 @pytest.mark.parametrize("signum", SIGNALS, ids=lambda s: s.name)
 def test_signalled_agent_brakes_and_exits(
-    hub: tuple[zenoh.Session, str], tmp_path: Path, signum: signal.Signals
+    hub: tuple[zenoh.Session, str],
+    tmp_path: Path,
+    signum: signal.Signals,
+    make_pose: Callable[..., wire.Pose],
 ) -> None:
     session, endpoint = hub
     swarm = f"sd{signum.value}"
@@ -119,8 +116,7 @@ def test_signalled_agent_brakes_and_exits(
                 nonlocal k
                 k += 1
                 stamp = time.time()
-                pose = wire.Pose("r0", stamp, "world", 0.0, 0.0, 0.0, "sim", k)
-                tick = wire.SimTick(k, 0.0, stamp, (pose,))
+                tick = wire.SimTick(k, 0.0, stamp, (make_pose("r0", 0.0, 0.0, k, stamp),))
                 session.put(wire.sim_tick_key(swarm), tick.encode())
                 time.sleep(0.1)
                 return any(c.tick is not None and c.vx_mps != 0.0 for c in wheels.items)
@@ -144,40 +140,6 @@ def test_signalled_agent_brakes_and_exits(
 # --------------------------------------------------------------------------------------
 
 
-class FakeAgents:
-    """What the simulator waits for before tick 0: a liveliness token and a status with
-    a goal from every robot of the scenario (r0, r1 of ``head_on``)."""
-
-    def __init__(self, session: zenoh.Session, swarm: str) -> None:
-        self.session = session
-        self.swarm = swarm
-        self.tokens = [
-            session.liveliness().declare_token(wire.alive_key(swarm, r)) for r in ("r0", "r1")
-        ]
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._report, daemon=True)
-        self.thread.start()
-
-    def _report(self) -> None:
-        while not self.stop.wait(0.1):
-            for robot, goal_x in (("r0", 1.0), ("r1", -1.0)):
-                status = wire.AgentStatus(
-                    robot=robot,
-                    stamp_s=time.time(),
-                    tick=0,
-                    filter_status="idle",
-                    goal_x_m=goal_x,
-                    goal_y_m=0.0,
-                )
-                self.session.put(wire.status_key(self.swarm, robot), status.encode())
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(5)
-        for token in self.tokens:
-            token.undeclare()
-
-
 @pytest.mark.parametrize("signum", SIGNALS, ids=lambda s: s.name)
 def test_signalled_simulator_stops_and_writes_its_outputs(
     hub: tuple[zenoh.Session, str], tmp_path: Path, signum: signal.Signals
@@ -186,7 +148,9 @@ def test_signalled_simulator_stops_and_writes_its_outputs(
     swarm = f"ss{signum.value}"
     ticks = Inbox(wire.SimTick.decode)
     sub = session.declare_subscriber(wire.sim_tick_key(swarm), ticks)
-    agents = FakeAgents(session, swarm)
+    # What the simulator waits for before tick 0 (a token and a status with a goal from
+    # each robot of `head_on`); commands are not needed, the robots brake.
+    agents = FakeAgents(session, head_on(2.0), lambda tick: {}, realtime=True, swarm=swarm)
     out = tmp_path / "sim"
     log = tmp_path / "simulator.log"
     argv = [*CLI, "simulator", "--swarm", swarm, "--connect", endpoint, "--clock", "realtime"]
@@ -229,6 +193,58 @@ def test_signalled_coordinator_exits(
             # Interrupted before the robots arrived: not a success, and it says so.
             expected = (0,) if filter_name == "central" else (130,)
             assert coordinator.returncode in expected, output
+    finally:
+        sub.undeclare()
+
+
+# --------------------------------------------------------------------------------------
+# Started with SIGINT ignored (`cbfswarm ... &` from a script): SIGINT still stops it
+# --------------------------------------------------------------------------------------
+
+SIGINT_IGNORED = ["sh", "-c", 'trap "" INT; exec "$@"', "sh"]
+"""Prefix that runs a command with SIGINT ignored, as a script's ``cmd &`` does (ignored
+stays ignored across exec). Not ``preexec_fn``: it runs Python between fork and exec,
+which can deadlock with the Zenoh threads of this process."""
+
+
+def ignores_sigint(pid: int) -> bool:
+    """Whether the process ignores SIGINT (its SigIgn mask in /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigIgn:"):
+            return bool(int(line.split()[1], 16) & (1 << (signal.SIGINT - 1)))
+    raise AssertionError(f"no SigIgn line for {pid}")
+
+
+def test_a_process_started_with_sigint_ignored_would_not_stop(tmp_path: Path) -> None:
+    """The control: a Python process that does not restore SIGINT keeps running."""
+    code = "import time; print('up', flush=True); time.sleep(120)"
+    log = tmp_path / "plain.log"
+    with child([*SIGINT_IGNORED, sys.executable, "-c", code], log) as plain:
+        wait_until(lambda: "up" in log.read_text(), 60, "the plain process up")
+        assert ignores_sigint(plain.pid)
+        plain.send_signal(signal.SIGINT)
+        with pytest.raises(subprocess.TimeoutExpired):
+            plain.wait(1.0)  # a window for an exit that must not come
+
+
+def test_cli_started_with_sigint_ignored_still_stops_on_sigint(
+    hub: tuple[zenoh.Session, str], tmp_path: Path
+) -> None:
+    """``cbfswarm.cli.main`` restores SIGINT's default: the coordinator (which relies on
+    KeyboardInterrupt) stops on SIGINT exactly as when started normally."""
+    session, endpoint = hub
+    swarm = "sigign"
+    goals = Inbox(wire.Goal.decode)
+    sub = session.declare_subscriber(wire.goal_key(swarm, "*"), goals)
+    log = tmp_path / "coordinator.log"
+    argv = [*CLI, "coordinator", "--swarm", swarm, "--connect", endpoint, "--clock", "realtime"]
+    argv += ["--scenario", "head_on", "--filter", "local"]
+    try:
+        with child([*SIGINT_IGNORED, *argv], log) as coordinator:
+            goals.wait_for(lambda g: True, timeout_s=60)  # issuing goals: running
+            assert not ignores_sigint(coordinator.pid)  # main() restored it
+            output = stop_with(coordinator, signal.SIGINT, log)
+            assert coordinator.returncode == 130, output
     finally:
         sub.undeclare()
 

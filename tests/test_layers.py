@@ -1,0 +1,205 @@
+"""The package's layering holds: who may import whom, and no import cycles.
+
+Every module of ``cbfswarm`` is parsed (not imported); its imports are read at module
+level and inside functions alike, except under ``if TYPE_CHECKING:``. ``from cbfswarm
+import x`` counts as importing ``cbfswarm.x`` when that is a module. The package root
+(``cbfswarm/__init__.py``, lazy re-exports) is exempt, as importer and as imported.
+
+The layers, bottom up:
+
+* neutral: ``errors``, ``_validation``, ``cbf``, ``config``, ``qp`` (the math and the
+  configuration every process shares);
+* ``wire``: the protocol, on ``errors`` and ``_validation`` only;
+* ``agent`` and ``coordinator``, side by side and blind to each other;
+* ``sim`` (may use agent and coordinator pieces to simulate a swarm in one process);
+* ``experiments``; then ``cli``, which may import anything.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import cbfswarm
+from tests.support.imports import Edge, cycles, in_layer, modules
+from tests.support.imports import import_graph as _import_graph
+
+PACKAGE_DIR = Path(cbfswarm.__file__).resolve().parent
+ROOT = "cbfswarm"
+
+NEUTRAL = (
+    "cbfswarm.errors",
+    "cbfswarm._validation",
+    "cbfswarm.cbf",
+    "cbfswarm.config",
+    "cbfswarm.qp",
+)
+
+ONLY = {
+    "cbfswarm.errors": (),
+    "cbfswarm._validation": ("cbfswarm.errors",),
+    "cbfswarm.wire": ("cbfswarm.wire", "cbfswarm.errors", "cbfswarm._validation"),
+    "cbfswarm.cbf": NEUTRAL,
+    "cbfswarm.config": NEUTRAL,
+    "cbfswarm.qp": NEUTRAL,
+}
+"""Layer -> the only layers its modules may import."""
+
+NEVER = {
+    "cbfswarm.agent": (
+        "cbfswarm.sim",
+        "cbfswarm.coordinator",
+        "cbfswarm.experiments",
+        "cbfswarm.cli",
+    ),
+    "cbfswarm.coordinator": (
+        "cbfswarm.agent",
+        "cbfswarm.sim",
+        "cbfswarm.experiments",
+        "cbfswarm.cli",
+    ),
+    "cbfswarm.sim": ("cbfswarm.experiments", "cbfswarm.cli"),
+    "cbfswarm.experiments": ("cbfswarm.cli",),
+}
+"""Layer -> layers its modules must not import."""
+
+
+def import_graph(package_dir: Path = PACKAGE_DIR) -> list[Edge]:
+    """The package's imports; the root (lazy re-exports) is exempt."""
+    return _import_graph(package_dir, exempt=(ROOT,))
+
+
+def layer_violations(edges: list[Edge]) -> list[str]:
+    problems = []
+    for edge in edges:
+        for layer, allowed in ONLY.items():
+            if in_layer(edge.source, layer) and not any(in_layer(edge.target, a) for a in allowed):
+                problems.append(f"{edge} (a {layer} module may import only {allowed})")
+        for layer, forbidden in NEVER.items():
+            if in_layer(edge.source, layer):
+                for banned in forbidden:
+                    if in_layer(edge.target, banned):
+                        problems.append(f"{edge} ({layer} must not import {banned})")
+    return problems
+
+
+# --------------------------------------------------------------------------------------
+
+
+def test_the_package_has_the_expected_layers() -> None:
+    """The rules name real modules (a renamed layer must not silently pass)."""
+    found = set(modules(PACKAGE_DIR))
+    for layer in [*ONLY, *NEVER, *(a for allowed in ONLY.values() for a in allowed)]:
+        assert any(in_layer(m, layer) for m in found), f"no module in layer {layer}"
+    assert len(import_graph()) > 100  # the scan sees the imports
+
+
+def test_every_directory_of_the_package_is_a_regular_package() -> None:
+    """pyproject.toml finds packages by their ``__init__.py``: a folder without one (a
+    namespace package) works from a checkout but is left out of a wheel."""
+    missing = sorted(
+        str(directory.relative_to(PACKAGE_DIR.parent))
+        for directory in {path.parent for path in PACKAGE_DIR.rglob("*.py")}
+        if not (directory / "__init__.py").exists()
+    )
+    assert not missing, f"no __init__.py (not installed from a wheel): {missing}"
+
+
+def test_every_module_imports_only_what_its_layer_may() -> None:
+    problems = layer_violations(import_graph())
+    assert not problems, "layering broken:\n" + "\n".join(problems)
+
+
+def test_there_are_no_import_cycles() -> None:
+    edges = import_graph()
+    found = cycles(edges)
+    details = []
+    for component in found:
+        members = set(component)
+        details.append(" <-> ".join(component))
+        details += [f"    {e}" for e in edges if e.source in members and e.target in members]
+    assert not found, "import cycles:\n" + "\n".join(details)
+
+
+def test_an_agent_process_loads_no_simulator_coordinator_experiment_or_cli() -> None:
+    code = (
+        "import json, sys\n"
+        "import cbfswarm.agent.runtime\n"
+        "print(json.dumps(sorted(m for m in sys.modules if m.startswith('cbfswarm'))))\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=PACKAGE_DIR.parent,
+    )
+    assert done.returncode == 0, done.stderr
+    loaded = json.loads(done.stdout)
+    assert "cbfswarm.agent.runtime" in loaded
+    banned = NEVER["cbfswarm.agent"]
+    unwanted = [m for m in loaded if any(in_layer(m, layer) for layer in banned)]
+    assert not unwanted, f"importing cbfswarm.agent.runtime loads {unwanted}"
+
+
+# The checker itself, on a made-up package: each rule can fail.
+
+
+def _fake_package(tmp_path: Path, files: dict[str, str]) -> Path:
+    package = tmp_path / "cbfswarm"
+    for relative, text in {"__init__.py": "", **files}.items():
+        path = package / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    for directory in [p for p in package.rglob("*") if p.is_dir()]:
+        (directory / "__init__.py").touch()
+    return package
+
+
+@pytest.mark.parametrize(
+    ("files", "expected"),
+    [
+        ({"agent/a.py": "def f():\n    from cbfswarm.sim import runner\n"}, "must not import"),
+        ({"agent/a.py": "import cbfswarm.cli.main\n"}, "must not import cbfswarm.cli"),
+        ({"coordinator/c.py": "from cbfswarm.agent import a\n"}, "must not import"),
+        ({"wire/w.py": "from cbfswarm import config\n"}, "may import only"),
+        ({"config.py": "from cbfswarm.wire import keys\n"}, "may import only"),
+        ({"sim/s.py": "from ..experiments import e\n"}, "must not import cbfswarm.experiments"),
+        ({"experiments/e.py": "from cbfswarm.cli import x\n"}, "must not import cbfswarm.cli"),
+    ],
+)
+def test_a_forbidden_import_is_reported(
+    tmp_path: Path, files: dict[str, str], expected: str
+) -> None:
+    filler = {
+        "sim/runner.py": "",
+        "cli/main.py": "",
+        "cli/x.py": "",
+        "agent/a.py": "",
+        "wire/keys.py": "",
+        "config.py": "",
+        "experiments/e.py": "",
+    }
+    package = _fake_package(tmp_path, {**filler, **files})
+    problems = layer_violations(import_graph(package))
+    assert len(problems) == 1 and expected in problems[0], problems
+
+
+def test_type_checking_imports_are_ignored_and_cycles_are_found(tmp_path: Path) -> None:
+    package = _fake_package(
+        tmp_path,
+        {
+            "agent/a.py": "from typing import TYPE_CHECKING\n"
+            "if TYPE_CHECKING:\n    from cbfswarm.sim import s\nelse:\n    pass\n",
+            "sim/s.py": "",
+            "x.py": "def f():\n    import cbfswarm.y\n",
+            "y.py": "from cbfswarm import x\n",
+        },
+    )
+    edges = import_graph(package)
+    assert not layer_violations(edges)
+    assert cycles(edges) == [["cbfswarm.x", "cbfswarm.y"]]
