@@ -35,6 +35,7 @@ from cbfswarm.wire.receive import Receiver
 __all__ = [
     "DEFAULT_GOTO_TIMEOUT_S",
     "DEFAULT_RETRY_S",
+    "Closing",
     "GoalIssuer",
     "positive",
     "robot_id",
@@ -85,7 +86,25 @@ def positive(name: str, value: object) -> float:
     return float(value)
 
 
-class GoalIssuer:
+class Closing:
+    """``with`` support for the coordinator's pieces: leaving the block calls ``close()``."""
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+class GoalIssuer(Closing):
     """Sends goals and re-publishes each until its agent acknowledges it.
 
     One goal per robot is current: :meth:`send` replaces the previous goal of that robot
@@ -280,17 +299,6 @@ class GoalIssuer:
             self._subscriber.undeclare()
         except Exception as error:  # the caller may have closed the session already
             log.debug("undeclaring the goal-ack subscriber failed: %s", error)
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # -- internals ---------------------------------------------------------------------
 

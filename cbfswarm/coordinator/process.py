@@ -15,12 +15,12 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from types import MappingProxyType, TracebackType
-from typing import Literal, Self
+from types import MappingProxyType
+from typing import Literal
 
 import zenoh
 
-from cbfswarm.coordinator.goals import DEFAULT_RETRY_S, GoalIssuer, positive, robot_id
+from cbfswarm.coordinator.goals import DEFAULT_RETRY_S, Closing, GoalIssuer, positive, robot_id
 from cbfswarm.coordinator.waypoints import Point
 from cbfswarm.errors import DecodeError, InvalidParameterError
 from cbfswarm.wire import (
@@ -167,7 +167,7 @@ def _validate_plan(plan: Plan) -> dict[str, tuple[Point, ...]]:
     return result
 
 
-class Coordinator:
+class Coordinator(Closing):
     """Walks every robot of a plan through its waypoints.
 
     :meth:`run` issues each robot's first waypoint, then follows the poses published on
@@ -319,17 +319,6 @@ class Coordinator:
             except Exception as error:
                 log.debug("undeclaring a subscriber failed: %s", error)
         self._issuer.close()
-
-    def __enter__(self) -> Self:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # -- internals ---------------------------------------------------------------------
 
