@@ -33,6 +33,9 @@ COMMANDS: dict[str, str] = {
     "JSON/CSV and a Markdown report with plots",
     "suite": "run a seeded randomized suite of scenarios and measure how many finish",
     "security": "secured Zenoh profile: TLS, passwords and access control (init, router)",
+    "record": "record every message of a live swarm (simulated or real robots) into an MCAP file",
+    "report": "metrics, plots and the filter's decisions of a recorded run (MCAP file)",
+    "view": "watch a live swarm in the browser, or replay a recording",
 }
 """Command -> its one-line help (module ``cbfswarm.cli.<command>``)."""
 

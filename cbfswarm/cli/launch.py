@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from cbfswarm.cli import options
 
@@ -78,6 +79,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="start an agent again when it dies (up to 3 times each) instead of stopping the "
         "swarm; the others avoid it alone meanwhile",
     )
+    group.add_argument(
+        "--record",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="also record every message of the run into this MCAP file (`cbfswarm report "
+        "FILE` and `cbfswarm view FILE` read it; needs the record extra)",
+    )
     options.add_scenario_options(parser)
     options.add_config_options(parser, SimConfig)
     options.add_fault_options(parser)
@@ -92,6 +101,12 @@ def run(args: argparse.Namespace) -> int:
 
     scenario, config = options.scenario_and_config(args, SimConfig)
     prepare_out_dir(args.out)
+    if args.record is not None:
+        from cbfswarm.cli.record import check_out_file
+        from cbfswarm.experiments.recording import require_mcap
+
+        require_mcap()
+        check_out_file(args.record, "--record")
     network: list[str] = []
     if args.lease_ms is not None:
         network += ["--lease-ms", str(args.lease_ms)]

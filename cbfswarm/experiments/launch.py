@@ -19,7 +19,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +28,7 @@ import numpy as np
 from cbfswarm import wire
 from cbfswarm.errors import CbfSwarmError
 from cbfswarm.experiments.reporting import print_summary, progress_bar, write_run_outputs
+from cbfswarm.experiments.signals import sigterm_interrupts
 from cbfswarm.sim.runner import SimConfig, metrics_from_trajectory
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
@@ -204,12 +205,16 @@ def launch(
     )
     interrupted = False
     terminated: list[bool] = []
-    previous_sigterm = _sigterm_interrupts(terminated)
+    previous_sigterm = sigterm_interrupts(terminated)
     failure: str | None = None
     started = time.monotonic()
     subscriber = None
+    recorder = None
     try:
         subscriber = session.declare_subscriber(wire.status_key(swarm, "*"), telemetry.on_status)
+        if getattr(args, "record", None) is not None:
+            # Subscribed before any child starts: the recording misses nothing.
+            recorder = _recorder(session, args, scenario, config).start()
         print(
             f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock {args.clock}; "
             f"Zenoh endpoint {endpoint} (attach with --connect {endpoint})",
@@ -224,6 +229,10 @@ def launch(
     finally:
         _write_pids(out, children)  # also when interrupted while starting them
         _stop_all(children)
+        if recorder is not None:
+            record_report = recorder.stop()
+            if not args.quiet or record_report.error or record_report.dropped:
+                print(f"cbfswarm launch: {record_report.summary()}", file=sys.stderr)
         if subscriber is not None:
             subscriber.undeclare()
         session.close()
@@ -291,6 +300,22 @@ def launch(
             )
         print(f"agent RSS            max {result['agent_max_rss_mib']:.1f} MiB")
     return 0
+
+
+def _recorder(session: Any, args: argparse.Namespace, scenario: Scenario, config: SimConfig) -> Any:
+    """A recorder of this run, with what the report needs to know of it."""
+    from cbfswarm.experiments.record import SwarmRecorder
+
+    run_info = {
+        "source": "cbfswarm launch",
+        "clock": args.clock,
+        "scenario": scenario.name,
+        "robot_ids": json.dumps(list(scenario.robot_ids)),
+        "config": json.dumps(asdict(config)),
+        "topology": getattr(args, "topology", "mesh"),
+        "pose_source": getattr(args, "pose_source", "frames"),
+    }
+    return SwarmRecorder(session, args.record, args.swarm, run_info)
 
 
 def _write_pids(out: Path, children: list[ChildProcess]) -> None:
@@ -380,22 +405,6 @@ def _robots_at_goal(telemetry: _Telemetry, tolerance_m: float) -> int:
             continue
         count += int(np.hypot(s.x_m - s.goal_x_m, s.y_m - s.goal_y_m) <= tolerance_m)
     return count
-
-
-def _sigterm_interrupts(terminated: list[bool]) -> Any:
-    """Make SIGTERM unwind like Ctrl-C, so the launcher stops every child instead of
-    dying and orphaning them; ``terminated`` records that it came. Only the first
-    SIGTERM interrupts (a second one must not cut the stopping short). Returns the
-    previous handler, or None off the main thread (handlers cannot be set there)."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
-
-    def on_sigterm(signum: int, frame: Any) -> None:
-        if not terminated:
-            terminated.append(True)
-            raise KeyboardInterrupt
-
-    return signal.signal(signal.SIGTERM, on_sigterm)
 
 
 def _stop_all(children: list[ChildProcess]) -> None:

@@ -13,7 +13,20 @@ from types import MappingProxyType
 from typing import Any, NamedTuple, TypeAlias
 
 from cbfswarm.errors import DecodeError
-from cbfswarm.wire.keys import is_valid_id
+from cbfswarm.wire.keys import (
+    DESIRED_TOPIC,
+    GOAL_ACK_TOPIC,
+    GOAL_TOPIC,
+    KEY_PREFIX,
+    POSE_TOPIC,
+    SAFE_VELOCITY_TOPIC,
+    SIM_CELL_TOPIC,
+    SIM_NAMESPACE,
+    SIM_TICK_TOPIC,
+    STATUS_TOPIC,
+    WHEELS_TOPIC,
+    is_valid_id,
+)
 from cbfswarm.wire.schema import (
     DUTY,
     FINITE,
@@ -29,6 +42,7 @@ from cbfswarm.wire.schema import (
     check_version,
     choice,
     int_check,
+    json_schema,
     message,
     optional,
     payload_size,
@@ -44,6 +58,7 @@ __all__ = [
     "MAX_SIM_TICK_POSES",
     "MESSAGE_TYPES",
     "POSE_SOURCES",
+    "TOPIC_TYPES",
     "AgentStatus",
     "DesiredVelocity",
     "Goal",
@@ -55,6 +70,8 @@ __all__ = [
     "SimTick",
     "WheelCommand",
     "decode_any",
+    "message_json_schema",
+    "message_type_of_key",
 ]
 
 MAX_SIM_TICK_PAYLOAD_BYTES = 4 << 20
@@ -456,3 +473,38 @@ def decode_any(payload: bytes) -> Message:
         return cls.from_wire(data, 2)
     except FieldError as exc:
         raise DecodeError(tag, exc.reason) from None
+
+
+TOPIC_TYPES: Mapping[str, type[Message]] = MappingProxyType(
+    {
+        POSE_TOPIC: Pose,
+        WHEELS_TOPIC: WheelCommand,
+        GOAL_TOPIC: Goal,
+        GOAL_ACK_TOPIC: GoalAck,
+        STATUS_TOPIC: AgentStatus,
+        DESIRED_TOPIC: DesiredVelocity,
+        SAFE_VELOCITY_TOPIC: SafeVelocity,
+    }
+)
+"""Message class of each per-robot topic (the ``alive`` topic carries no message)."""
+
+
+def message_type_of_key(key: str) -> type[Message] | None:
+    """The message class a concrete key carries (``cbfswarm/<swarm>/<robot>/status`` ->
+    :class:`AgentStatus`, ``.../sim/tick`` and ``.../sim/cell/...`` -> :class:`SimTick`),
+    or ``None`` for a key of no message (liveliness, another protocol). Ids are not
+    checked here: the receiver checks the key when it decodes."""
+    parts = key.split("/")
+    if len(parts) < 4 or parts[0] != KEY_PREFIX:
+        return None
+    if parts[2] == SIM_NAMESPACE:
+        if parts[3:] == [SIM_TICK_TOPIC] or (len(parts) == 7 and parts[3] == SIM_CELL_TOPIC):
+            return SimTick
+        return None
+    return TOPIC_TYPES.get(parts[3]) if len(parts) == 4 else None
+
+
+def message_json_schema(cls: type[Message]) -> dict[str, Any]:
+    """The JSON Schema of a message's payload map (see
+    :func:`cbfswarm.wire.schema.json_schema`)."""
+    return json_schema(cls, nested={"Pose": Pose})

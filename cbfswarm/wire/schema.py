@@ -51,6 +51,7 @@ __all__ = [
     "FieldError",
     "MessageBase",
     "WireField",
+    "json_schema",
     "message",
     "unpack",
     "wire_field",
@@ -473,3 +474,93 @@ class MessageBase:
 def payload_size(payload: bytes | bytearray | memoryview) -> int:
     """Size of a payload in bytes."""
     return _nbytes(payload)
+
+
+# --------------------------------------------------------------------------------------
+# JSON Schema of a message (for recordings that other tools decode, docs/record.md)
+# --------------------------------------------------------------------------------------
+
+_JSON_TYPES = {"float": "number", "int": "integer", "str": "string", "bool": "boolean"}
+_ATTRIBUTE = re.compile(r"^ {8}(\w+): (.*)$")
+_CONTINUATION = re.compile(r"^ {12}(\S.*)$")
+
+
+def attribute_docs(cls: type) -> dict[str, str]:
+    """The ``Attributes:`` section of a class docstring, attribute -> its text."""
+    docs: dict[str, str] = {}
+    current: str | None = None
+    in_section = False
+    for line in (cls.__doc__ or "").splitlines():
+        if line.strip() == "Attributes:":
+            in_section = True
+            continue
+        if not in_section:
+            continue
+        match = _ATTRIBUTE.match(line)
+        if match is not None:
+            current = match.group(1)
+            docs[current] = match.group(2).strip()
+            continue
+        more = _CONTINUATION.match(line)
+        if more is not None and current is not None:
+            docs[current] += " " + more.group(1).strip()
+        elif line.strip():
+            break
+    return docs
+
+
+def _json_type(annotation: str, nested: dict[str, type[MessageBase]]) -> dict[str, Any]:
+    parts = [part.strip() for part in annotation.split("|")]
+    types: list[str] = []
+    for part in parts:
+        if part == "None":
+            types.append("null")
+        elif part in _JSON_TYPES:
+            types.append(_JSON_TYPES[part])
+        elif part.startswith("tuple[") and part[6:-1].split(",")[0] in nested:
+            item = nested[part[6:-1].split(",")[0]]
+            return {"type": "array", "items": json_schema(item, header=False)}
+        else:
+            raise TypeError(f"no JSON type for annotation {annotation!r}")
+    return {"type": types[0] if len(types) == 1 else types}
+
+
+def json_schema(
+    cls: type[MessageBase],
+    *,
+    header: bool = True,
+    nested: dict[str, type[MessageBase]] | None = None,
+) -> dict[str, Any]:
+    """A JSON Schema (draft 2020-12) of ``cls``'s msgpack map, built from its declared
+    fields (wire key, type from the annotation, text from the docstring), so a tool that
+    does not know cbfswarm can decode and check a recorded payload.
+
+    Args:
+        cls: A message class (see :func:`message`).
+        header: Include ``"v"`` and ``"t"`` (a top-level payload; the poses inside a
+            ``SimTick`` have none).
+        nested: Message classes that may appear inside (``{"Pose": Pose}``).
+    """
+    nested = nested or {}
+    docs = attribute_docs(cls)
+    properties: dict[str, Any] = {}
+    if header:
+        properties["v"] = {"const": PROTOCOL_VERSION, "description": "protocol version"}
+        properties["t"] = {"const": cls.TYPE_TAG, "description": "type tag"}
+    for f, spec in zip(dataclasses.fields(cls), cls.FIELDS, strict=True):  # type: ignore[arg-type]
+        entry = _json_type(str(f.type), nested)
+        entry["title"] = spec.attr
+        if spec.attr in docs:
+            entry["description"] = docs[spec.attr]
+        properties[spec.wire] = entry
+    schema: dict[str, Any] = {
+        "title": cls.__name__,
+        "description": (cls.__doc__ or "").strip().splitlines()[0],
+        "type": "object",
+        "properties": properties,
+        "required": list(properties),
+        "additionalProperties": False,
+    }
+    if header:
+        schema = {"$schema": "https://json-schema.org/draft/2020-12/schema", **schema}
+    return schema
