@@ -35,6 +35,7 @@ __all__ = [
     "add_swarm_option",
     "add_zenoh_options",
     "close_session",
+    "config_fields",
     "config_from_args",
     "default_text",
     "faults_from_args",
@@ -104,6 +105,12 @@ def default_text(value: Any) -> str:
 # ------------------------------------------------------------------ configuration
 def _flag_fields(config_type: type[SwarmConfig]) -> list[dataclasses.Field[Any]]:
     return [f for f in dataclasses.fields(config_type) if f.metadata.get("flag")]
+
+
+def config_fields(config_type: type[SwarmConfig]) -> list[str]:
+    """The fields of ``config_type`` that have a flag (their values in parsed args are
+    ``None`` unless given)."""
+    return [f.name for f in _flag_fields(config_type)]
 
 
 def _value_type(f: dataclasses.Field[Any]) -> Callable[[str], Any]:
