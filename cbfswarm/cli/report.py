@@ -29,6 +29,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="read a recording that was not closed (recorder killed): the messages before the cut",
     )
     parser.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default=None,
+        help="the simulator's clock, for a recording of a simulated run that does not say "
+        "[default: the recording's, else found from the ticks' timing]",
+    )
+    parser.add_argument(
         "--no-lone-baseline",
         action="store_true",
         help="do not simulate each robot alone for reach_time_ratio",
@@ -47,6 +54,8 @@ def run(args: argparse.Namespace) -> int:
     overrides = {name: getattr(args, name, None) for name in options.config_fields(SimConfig)}
     config = run_config(recording, overrides)
     out = prepare_out_dir(args.out)
-    recorded = load_run(recording, config, lone_baseline=not args.no_lone_baseline)
+    recorded = load_run(
+        recording, config, lone_baseline=not args.no_lone_baseline, clock=args.clock
+    )
     write_report(recorded, out, plots=not args.no_plots, gif=not args.no_gif, quiet=args.quiet)
     return 0

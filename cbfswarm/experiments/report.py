@@ -145,8 +145,6 @@ class _Replay:
     solve_times_s: list[float] = field(default_factory=list)
     latencies_s: list[float] = field(default_factory=list)
     latency_times_s: list[float] = field(default_factory=list)
-    lockstep_commands: int = 0
-    commands: int = 0
     counts: dict[str, int] = field(default_factory=dict)
     order: list[str] = field(default_factory=list)
 
@@ -199,8 +197,6 @@ def _replay(recording: Recording, reader: MessageReader, *, lockstep: bool, dt_s
             if message.robot not in state.order:
                 state.order.append(message.robot)
         elif isinstance(message, WheelCommand):
-            state.commands += 1
-            state.lockstep_commands += message.tick is not None
             running = state.current_tick >= 0 or not state.ticks
             if running and message.pose_stamp_s is not None:
                 state.latencies_s.append(recorded.log_time_s - message.pose_stamp_s)
@@ -210,13 +206,20 @@ def _replay(recording: Recording, reader: MessageReader, *, lockstep: bool, dt_s
     return state
 
 
-def _mode(state: _Replay, clock: str | None) -> Mode:
+def _mode(state: _Replay, clock: str | None, dt_s: float) -> Mode:
+    """Where the states come from: ``clock`` if known (``launch --record`` stores it,
+    ``report --clock`` says it), else from the ticks' stamps: a realtime simulator never
+    publishes tick k before ``k dt`` after tick 0, a lockstep one as fast as its agents
+    answer (so a lockstep run slower than real time reads as realtime: say ``--clock``)."""
     if not state.ticks:
         return "poses"
     if clock in ("lockstep", "realtime"):
         return clock  # type: ignore[return-value]
-    every_command_ticked = state.commands and state.lockstep_commands == state.commands
-    return "lockstep" if every_command_ticked else "realtime"
+    first, last = min(state.ticks), max(state.ticks)
+    if last == first:
+        return "realtime"
+    span_s = state.ticks[last][1].stamp_s - state.ticks[first][1].stamp_s
+    return "lockstep" if span_s < 0.9 * (last - first) * dt_s else "realtime"
 
 
 def _robot_ids(state: _Replay, stored: Any) -> tuple[str, ...]:
@@ -299,6 +302,7 @@ def load_run(
     config: SimConfig | None = None,
     *,
     lone_baseline: bool = True,
+    clock: str | None = None,
 ) -> RecordedRun:
     """Rebuild the run of ``recording`` (see the module doc).
 
@@ -307,6 +311,8 @@ def load_run(
         config: The run's configuration (default: :func:`run_config`).
         lone_baseline: Also simulate every robot alone from its start to its goal, for
             ``reach_time_ratio`` (as ``cbfswarm launch`` does).
+        clock: ``lockstep`` or ``realtime`` if known (default: the recording's, else
+            found from the ticks' stamps).
 
     Raises:
         ConfigError: the recording holds no state of the swarm (no tick, no pose of
@@ -315,9 +321,10 @@ def load_run(
     config = config or run_config(recording)
     info = recording.run_info()
     reader = MessageReader("report", log)
-    state = _replay(recording, reader, lockstep=info.get("clock") == "lockstep", dt_s=config.dt_s)
-    mode = _mode(state, info.get("clock"))
-    if mode == "lockstep" and info.get("clock") != "lockstep":  # found out on the way
+    clock = clock or info.get("clock")
+    state = _replay(recording, reader, lockstep=clock == "lockstep", dt_s=config.dt_s)
+    mode = _mode(state, clock, config.dt_s)
+    if mode == "lockstep" and clock != "lockstep":  # found out on the way
         reader = MessageReader("report", log)
         state = _replay(recording, reader, lockstep=True, dt_s=config.dt_s)
     ids = _robot_ids(state, info.get("robot_ids"))
