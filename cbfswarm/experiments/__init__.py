@@ -1,0 +1,2 @@
+"""Experiments on whole swarms: launching, comparing, suites, recording, reports and
+the browser view."""
