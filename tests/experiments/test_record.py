@@ -33,18 +33,12 @@ from cbfswarm.experiments.report import load_run
 from cbfswarm.sim.runner import RunMetrics, SimConfig, simulate
 from cbfswarm.sim.scenarios import circle_swap
 from cbfswarm.sim.trajectory import Trajectory
-from tests.support.launching import (
-    CLI,
-    DS,
-    assert_all_stopped,
-    launch,
-    running_swarm,
-)
+from tests.support.launching import CLI, DS, assert_all_stopped, running_swarm
 from tests.support.messages import pose
+from tests.support.recording import AGENTS
 from tests.support.waiting import wait_until
 from tests.support.zenoh import session_pair
 
-AGENTS = 4
 RUN_METRIC_FIELDS = [name for name in RunMetrics.__dataclass_fields__]
 
 
@@ -57,28 +51,6 @@ def _mcap_messages(path: Path) -> list[tuple[Any, Any, Any]]:
 def _report(recording: Path, out: Path, *flags: str) -> subprocess.CompletedProcess[str]:
     argv = [*CLI, "report", str(recording), "--out", str(out), "--quiet", "--no-gif", *flags]
     return subprocess.run(argv, capture_output=True, text=True, timeout=300)
-
-
-@pytest.fixture(scope="module")
-def recorded_lockstep(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A lockstep launch of 4 agents that recorded itself: (its output folder, the file)."""
-    base = tmp_path_factory.mktemp("recorded")
-    out, recording = base / "run", base / "run.mcap"
-    done = launch(
-        out,
-        "--agents",
-        str(AGENTS),
-        "--clock",
-        "lockstep",
-        "--gamma",
-        "1.0",
-        "--no-plots",
-        "--record",
-        str(recording),
-    )
-    assert done.returncode == 0, done.stderr
-    assert_all_stopped(out)
-    return out, recording
 
 
 def test_a_recorded_launch_is_a_valid_mcap_file_other_tools_can_decode(

@@ -63,7 +63,8 @@ def _page(name: str) -> bytes:
 
 
 def replay_frames(recording: Recording, settings: ViewSettings) -> list[dict[str, Any]]:
-    """A frame every ``1 / FRAME_RATE_HZ`` s of the recording (and its last instant)."""
+    """A frame every ``1 / FRAME_RATE_HZ`` s of the recording (and its last instant),
+    from the first instant every robot has a pose."""
     reader = MessageReader("view", log)
     info = recording.run_info()
     stored = info.get("robot_ids")
@@ -77,7 +78,10 @@ def replay_frames(recording: Recording, settings: ViewSettings) -> list[dict[str
         if next_s is None:
             next_s = last_s
         while last_s >= next_s:
-            frames.append(model.frame(next_s))
+            frame = model.frame(next_s)
+            robots = frame["robots"]
+            if frames or (robots and all(robot["x"] is not None for robot in robots)):
+                frames.append(frame)
             next_s += period_s
         message = reader.recorded(recorded.key, recorded.payload)
         if message is not None:

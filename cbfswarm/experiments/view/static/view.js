@@ -1,5 +1,7 @@
 // cbfswarm view: draws the frames the server sends (cbfswarm/experiments/view/model.py).
-// window.cbfswarmView holds what was drawn last (tests read it).
+// window.cbfswarmView holds what was drawn last (tests read it); setting its `hold` to
+// true keeps the drawing still while live frames go on arriving (a test's screenshot and
+// the state it checks are then of the same frame).
 "use strict";
 
 const CLASSES = {
@@ -18,7 +20,7 @@ let replay = false;
 let playing = null;
 let bounds = null;
 
-const view = { frame: null, drawn: [], frames: 0, replay: false, title: "" };
+const view = { frame: null, drawn: [], frames: 0, replay: false, title: "", hold: false };
 window.cbfswarmView = view;
 
 function $(id) { return document.getElementById(id); }
@@ -206,7 +208,7 @@ function connect() {
       frames.push(message.frame);
       if (frames.length > LIVE_FRAMES + TRAIL_FRAMES) frames.splice(0, frames.length - LIVE_FRAMES);
       grow(message.frame);
-      show(frames.length - 1);
+      if (!view.hold) show(frames.length - 1);
     }
   };
 }
