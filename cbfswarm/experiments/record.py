@@ -205,15 +205,18 @@ class SwarmRecorder:
         by_topic = dict(self.drops.counts)
         dropped = sum(by_topic.values())
         duration_s = time.monotonic() - self._started_s if self._started_s else 0.0
-        self._writer.close(
-            {
-                "messages": str(self._writer.messages),
-                "dropped": str(dropped),
-                "dropped_by_topic": ",".join(f"{k}={v}" for k, v in sorted(by_topic.items())),
-                "duration_s": f"{duration_s:.3f}",
-                "error": error or "",
-            }
-        )
+        try:
+            self._writer.close(
+                {
+                    "messages": str(self._writer.messages),
+                    "dropped": str(dropped),
+                    "dropped_by_topic": ",".join(f"{k}={v}" for k, v in sorted(by_topic.items())),
+                    "duration_s": f"{duration_s:.3f}",
+                    "error": error or "",
+                }
+            )
+        except OSError as failure:  # disk full at the end: say so, do not hide the run
+            error = error or f"closing {self.path} failed: {failure}"
         self._report = RecordReport(
             path=self.path,
             messages=self._writer.messages,

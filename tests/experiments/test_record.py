@@ -27,6 +27,7 @@ from cbfswarm.experiments.recording import (
     RECORDER_METADATA,
     RUN_METADATA,
     RecordingError,
+    RecordingWriter,
     open_recording,
 )
 from cbfswarm.experiments.report import load_run
@@ -250,6 +251,22 @@ def test_a_killed_recorder_leaves_a_truncated_file_that_says_so(tmp_path: Path) 
     assert salvaged.truncated
     poses = [m for m in salvaged.messages() if m.key == "cbfswarm/swarm/r0/pose"]
     assert poses and all(wire.Pose.decode(m.payload).robot == "r0" for m in poses)
+
+
+def test_a_flush_puts_everything_written_so_far_on_disk(tmp_path: Path) -> None:
+    """What a recorder killed right after a flush leaves: every message before it."""
+    path = tmp_path / "flushed.mcap"
+    writer = RecordingWriter(path, {"swarm": "swarm"})
+    payloads = [pose("r0", 0.01 * i, 0.0).encode() for i in range(20)]
+    for i, payload in enumerate(payloads):
+        writer.write("cbfswarm/swarm/r0/pose", payload, 1_000 + i)
+    writer.flush()
+    # No close: the file ends after the flushed chunk, like a SIGKILLed recorder's.
+    salvaged = open_recording(path, allow_truncated=True)
+    assert [m.payload for m in salvaged.messages()] == payloads
+    assert [m.log_time_ns for m in salvaged.messages()] == list(range(1_000, 1_020))
+    writer.close({})
+    assert open_recording(path).message_counts == {"cbfswarm/swarm/r0/pose": 20}
 
 
 def test_foreign_and_broken_files_give_one_line_errors(tmp_path: Path) -> None:

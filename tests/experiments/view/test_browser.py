@@ -177,3 +177,23 @@ def test_the_page_is_served_on_loopback_only(
             urllib.request.urlopen(view.url + "nothing", timeout=10)
     finally:
         assert view.stop() == 0, view.stderr
+
+
+def test_a_port_in_use_is_a_one_line_error(recorded_lockstep: tuple[Path, Path]) -> None:
+    import socket
+    import subprocess
+
+    _, recording = recorded_lockstep
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run(
+            [*CLI, "view", str(recording), "--port", str(port)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert done.returncode == 2, done.stderr
+    line = done.stderr.strip()
+    assert line.startswith("cbfswarm view: error: cannot serve on 127.0.0.1:") and "\n" not in line
