@@ -9,6 +9,11 @@ what the recorder dropped. The recorder runs inside the launcher (one more subsc
 its Zenoh session, one writer thread), as ``launch --record`` does.
 
     python -m benchmarks.record [--agents 32] [--seconds 20] [--repeats 3]
+
+A third configuration records everything but the per-robot poses
+(``--record-topics``): Zenoh sends nothing on a key nobody subscribes to, and a launched
+simulator's ticks already carry every pose, so recording them costs the simulator one
+message per robot per tick that would otherwise go nowhere.
 """
 
 from __future__ import annotations
@@ -25,14 +30,26 @@ from benchmarks._common import launch_realtime, write
 
 DT_S = 0.033
 
+CONFIGS: dict[str, list[str] | None] = {
+    "plain": None,
+    "recorded": [],
+    # Everything but the per-robot poses, which the simulator's ticks repeat.
+    "recorded-no-pose": [
+        "--record-topics",
+        "wheels,goal,goal_ack,status,desired,safe_velocity,alive,tick,cell",
+    ],
+}
+
 
 def _children_cpu_s() -> float:
     usage = resource.getrusage(resource.RUSAGE_CHILDREN)
     return usage.ru_utime + usage.ru_stime
 
 
-def run_once(agents: int, seconds: float, out: Path, record: Path | None) -> dict[str, Any]:
-    extra = [] if record is None else ["--record", str(record)]
+def run_once(
+    agents: int, seconds: float, out: Path, record: Path | None, flags: list[str]
+) -> dict[str, Any]:
+    extra = [] if record is None else ["--record", str(record), *flags]
     cpu_before = _children_cpu_s()
     metrics = launch_realtime(agents, DT_S, int(seconds / DT_S), out, *extra)
     # The launcher waits for its children: this is the whole swarm's CPU time, the
@@ -79,13 +96,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=20.0, help="run length (ticks x dt)")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
-    runs: dict[str, list[dict[str, Any]]] = {"plain": [], "recorded": []}
+    runs: dict[str, list[dict[str, Any]]] = {name: [] for name in CONFIGS}
     with tempfile.TemporaryDirectory(prefix="cbfswarm-bench-record-") as tmp:
         for repeat in range(args.repeats):
-            for name in ("plain", "recorded"):
+            for name, flags in CONFIGS.items():
                 base = Path(tmp) / f"{name}-{repeat}"
-                record = base.with_suffix(".mcap") if name == "recorded" else None
-                figures = run_once(args.agents, args.seconds, base, record)
+                record = None if flags is None else base.with_suffix(".mcap")
+                figures = run_once(args.agents, args.seconds, base, record, flags or [])
                 runs[name].append(figures)
                 print(f"{name:9s} #{repeat}: {figures}", file=sys.stderr, flush=True)
     keys = (
@@ -97,23 +114,23 @@ def main(argv: list[str] | None = None) -> int:
         "swarm_cpu_ms_per_tick",
     )
     summary = {name: {k: _median(r, k) for k in keys} for name, r in runs.items()}
-    recorded = runs["recorded"]
-    summary["recorded"].update(
-        {
-            k: _median(recorded, k)
-            for k in ("mib_per_min", "mib_per_run_min", "messages_per_s", "dropped", "file_mib")
-        }
-    )
-    plain, rec = summary["plain"], summary["recorded"]
+    file_keys = ("mib_per_min", "mib_per_run_min", "messages_per_s", "dropped", "file_mib")
+    for name, flags in CONFIGS.items():
+        if flags is not None:
+            summary[name].update({k: _median(runs[name], k) for k in file_keys})
     print(f"agents {args.agents}, {args.seconds:g} s of ticks, medians of {args.repeats} runs")
-    print(f"{'':22s} {'plain':>10s} {'recorded':>10s}")
+    print(f"{'':22s}" + "".join(f"{name:>18s}" for name in CONFIGS))
     for key in keys:
-        print(f"{key:22s} {plain[key]:10.3f} {rec[key]:10.3f}")
-    print(
-        f"recording: {rec['mib_per_min']:.2f} MiB per minute recorded "
-        f"({rec['mib_per_run_min']:.2f} per minute of ticks), "
-        f"{rec['messages_per_s']:.0f} messages/s, dropped {rec['dropped']:.0f}"
-    )
+        print(f"{key:22s}" + "".join(f"{summary[name][key]:18.3f}" for name in CONFIGS))
+    for name, flags in CONFIGS.items():
+        if flags is None:
+            continue
+        rec = summary[name]
+        print(
+            f"{name}: {rec['mib_per_run_min']:.2f} MiB per minute of run at the nominal "
+            f"rate ({rec['mib_per_min']:.2f} per minute recorded, startup included), "
+            f"{rec['messages_per_s']:.0f} messages/s, dropped {rec['dropped']:.0f}"
+        )
     path = write("record", {"args": vars(args), "summary": summary, "runs": runs})
     print(f"written to {path}")
     return 0

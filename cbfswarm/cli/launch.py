@@ -87,6 +87,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also record every message of the run into this MCAP file (`cbfswarm report "
         "FILE` and `cbfswarm view FILE` read it; needs the record extra)",
     )
+    group.add_argument(
+        "--record-topics",
+        default=None,
+        metavar="LIST",
+        help="with --record: only these topics (as `cbfswarm record --topics`) "
+        "[default: everything]",
+    )
     options.add_scenario_options(parser)
     options.add_config_options(parser, SimConfig)
     options.add_fault_options(parser)
@@ -103,10 +110,12 @@ def run(args: argparse.Namespace) -> int:
     prepare_out_dir(args.out)
     if args.record is not None:
         from cbfswarm.cli.record import check_out_file
+        from cbfswarm.experiments.record import parse_topics
         from cbfswarm.experiments.recording import require_mcap
 
         require_mcap()
         check_out_file(args.record, "--record")
+        parse_topics(args.record_topics)
     network: list[str] = []
     if args.lease_ms is not None:
         network += ["--lease-ms", str(args.lease_ms)]

@@ -49,6 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="payload that may wait for the disk; beyond it messages are dropped and "
         "counted [default: 64]",
     )
+    group.add_argument(
+        "--topics",
+        default=None,
+        metavar="LIST",
+        help="record only these topics, comma-separated, from pose, wheels, goal, goal_ack, "
+        "status, desired, safe_velocity, alive, tick, cell (e.g. leave out pose for a "
+        "simulated swarm: its ticks hold every pose) [default: everything]",
+    )
     group.add_argument("--quiet", action="store_true", help="print only errors")
     options.add_zenoh_options(parser)
 
@@ -65,16 +73,18 @@ def check_out_file(path: Path, flag: str = "--out") -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    from cbfswarm.experiments.record import parse_topics
     from cbfswarm.experiments.recording import require_mcap
 
     require_mcap()  # before joining the swarm: a missing extra is the first thing said
     check_out_file(args.out)
+    parse_topics(args.topics)
     return options.in_session(args, lambda session: record(args, session))
 
 
 def record(args: argparse.Namespace, session: Any) -> int:
     """Record on an open session until stopped; prints the summary line."""
-    from cbfswarm.experiments.record import SwarmRecorder
+    from cbfswarm.experiments.record import SwarmRecorder, parse_topics
     from cbfswarm.experiments.signals import sigterm_interrupts
 
     recorder = SwarmRecorder(
@@ -83,6 +93,7 @@ def record(args: argparse.Namespace, session: Any) -> int:
         args.swarm,
         {"source": "cbfswarm record"},
         max_buffer_bytes=args.buffer_mib << 20,
+        topics=parse_topics(args.topics),
     )
     terminated: list[bool] = []
     previous = sigterm_interrupts(terminated)

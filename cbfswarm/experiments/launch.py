@@ -304,7 +304,7 @@ def launch(
 
 def _recorder(session: Any, args: argparse.Namespace, scenario: Scenario, config: SimConfig) -> Any:
     """A recorder of this run, with what the report needs to know of it."""
-    from cbfswarm.experiments.record import SwarmRecorder
+    from cbfswarm.experiments.record import SwarmRecorder, parse_topics
 
     run_info = {
         "source": "cbfswarm launch",
@@ -315,7 +315,8 @@ def _recorder(session: Any, args: argparse.Namespace, scenario: Scenario, config
         "topology": getattr(args, "topology", "mesh"),
         "pose_source": getattr(args, "pose_source", "frames"),
     }
-    return SwarmRecorder(session, args.record, args.swarm, run_info)
+    topics = parse_topics(getattr(args, "record_topics", None))
+    return SwarmRecorder(session, args.record, args.swarm, run_info, topics=topics)
 
 
 def _write_pids(out: Path, children: list[ChildProcess]) -> None:

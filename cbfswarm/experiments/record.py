@@ -17,15 +17,33 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cbfswarm.errors import ConfigError
 from cbfswarm.experiments.recording import RecordingWriter
-from cbfswarm.wire import alive_key, swarm_key, validate_id
+from cbfswarm.wire import alive_key, robot_key, sim_tick_key, swarm_key, validate_id
+from cbfswarm.wire.keys import (
+    ALIVE_TOPIC,
+    KEY_PREFIX,
+    ROBOT_TOPICS,
+    SIM_CELL_TOPIC,
+    SIM_NAMESPACE,
+    SIM_TICK_TOPIC,
+)
 from cbfswarm.wire.receive import DropLog
 
-__all__ = ["DEFAULT_BUFFER_BYTES", "RecordReport", "SwarmRecorder"]
+__all__ = [
+    "DEFAULT_BUFFER_BYTES",
+    "TOPICS",
+    "RecordReport",
+    "SwarmRecorder",
+    "check_topics",
+    "parse_topics",
+    "topic_keys",
+]
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +54,39 @@ FLUSH_PERIOD_S = 1.0
 """The writer hands the file to the OS at least this often (s)."""
 
 _Item = tuple[int, str, bytes | None, bool]  # log time (ns), key, payload, alive
+
+TOPICS = frozenset({*ROBOT_TOPICS, SIM_TICK_TOPIC, SIM_CELL_TOPIC})
+"""What can be recorded: every per-robot topic (``alive``: the liveliness tokens), the
+simulator's ``tick`` and its grid-cell frames (``cell``)."""
+
+
+def check_topics(topics: Collection[str]) -> frozenset[str]:
+    """``topics`` as a set, or ConfigError naming the unknown ones."""
+    chosen = frozenset(topics)
+    unknown = sorted(chosen - TOPICS)
+    if unknown or not chosen:
+        raise ConfigError(f"unknown topic(s) {unknown}; choose from {sorted(TOPICS)}")
+    return chosen
+
+
+def parse_topics(text: str | None) -> frozenset[str] | None:
+    """A comma-separated ``--topics`` list (ConfigError for an unknown topic), or None
+    (everything) for None."""
+    if text is None:
+        return None
+    return check_topics([t.strip() for t in text.split(",") if t.strip()])
+
+
+def topic_keys(swarm: str, topics: frozenset[str] | None) -> list[str]:
+    """Subscription keys of ``topics`` (``None``: ``cbfswarm/<swarm>/**``, everything)."""
+    if topics is None:
+        return [swarm_key(swarm)]
+    keys = [robot_key(swarm, "*", t) for t in sorted(topics & ROBOT_TOPICS - {ALIVE_TOPIC})]
+    if SIM_TICK_TOPIC in topics:
+        keys.append(sim_tick_key(swarm))
+    if SIM_CELL_TOPIC in topics:
+        keys.append(f"{KEY_PREFIX}/{swarm}/{SIM_NAMESPACE}/{SIM_CELL_TOPIC}/**")
+    return keys
 
 
 @dataclass(frozen=True)
@@ -87,6 +138,10 @@ class SwarmRecorder:
         run_info: Extra ``cbfswarm.run`` metadata (string values, e.g. JSON).
         max_buffer_bytes: Payload bytes that may wait for the writer; more are dropped.
         flush_period_s: The file is flushed at least this often (s).
+        topics: Record only these topics (:data:`TOPICS`); ``None``: everything of the
+            swarm. A key nobody subscribes to costs its publisher nothing in Zenoh, so
+            leaving out ``pose`` (which a simulator's ``tick`` repeats) spares the
+            simulator one message per robot per tick.
     """
 
     def __init__(
@@ -97,8 +152,10 @@ class SwarmRecorder:
         run_info: dict[str, str] | None = None,
         max_buffer_bytes: int = DEFAULT_BUFFER_BYTES,
         flush_period_s: float = FLUSH_PERIOD_S,
+        topics: Collection[str] | None = None,
     ) -> None:
         self.session = session
+        self.topics = None if topics is None else check_topics(topics)
         self.path = path
         self.swarm = validate_id("swarm", swarm)
         self.max_buffer_bytes = max_buffer_bytes
@@ -175,14 +232,14 @@ class SwarmRecorder:
         """Subscribe and start writing."""
         self._started_s = time.monotonic()
         self._thread.start()
-        self._subscribers.append(
-            self.session.declare_subscriber(swarm_key(self.swarm), self._on_sample)
-        )
-        self._subscribers.append(
-            self.session.liveliness().declare_subscriber(
-                alive_key(self.swarm, "*"), self._on_alive, history=True
+        for key in topic_keys(self.swarm, self.topics):
+            self._subscribers.append(self.session.declare_subscriber(key, self._on_sample))
+        if self.topics is None or ALIVE_TOPIC in self.topics:
+            self._subscribers.append(
+                self.session.liveliness().declare_subscriber(
+                    alive_key(self.swarm, "*"), self._on_alive, history=True
+                )
             )
-        )
         return self
 
     def stop(self) -> RecordReport:

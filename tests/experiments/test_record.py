@@ -320,6 +320,35 @@ def test_a_full_buffer_drops_and_counts_instead_of_growing(tmp_path: Path) -> No
     assert int(opened.metadata[RECORDER_METADATA]["dropped"]) == report.dropped
 
 
+def test_only_the_topics_asked_for_are_recorded(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "topics.mcap"
+    with session_pair() as (publisher, subscriber, _):
+        recorder = SwarmRecorder(subscriber, path, "swarm", topics={"status", "tick"}).start()
+        try:
+            status = wire.AgentStatus(robot="r0", stamp_s=1.0, tick=0, filter_status="idle")
+            tick = wire.SimTick(0, 0.0, 1.0, (pose("r0", 0.0, 0.0, tick=0),))
+
+            def sent_and_recorded() -> bool:
+                publisher.put(wire.pose_key("swarm", "r0"), pose("r0", 0.0, 0.0).encode())
+                publisher.put(wire.status_key("swarm", "r0"), status.encode())
+                publisher.put(wire.sim_tick_key("swarm"), tick.encode())
+                return recorder._writer.messages >= 4
+
+            wait_until(sent_and_recorded, timeout_s=10, what="statuses and ticks recorded")
+        finally:
+            recorder.stop()
+    counts = open_recording(path).message_counts
+    assert counts is not None
+    assert set(counts) == {"cbfswarm/swarm/r0/status", "cbfswarm/swarm/sim/tick"}
+    from cbfswarm.cli import main
+
+    argv = ["record", "--out", str(tmp_path / "x.mcap"), "--topics", "status,posture"]
+    assert main(argv) == 2
+    assert "unknown topic(s) ['posture']" in capsys.readouterr().err
+
+
 def test_a_motion_capture_recording_is_resampled_and_keeps_goal_changes(
     tmp_path: Path,
 ) -> None:
