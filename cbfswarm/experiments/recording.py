@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -355,8 +354,3 @@ def _check_cbfswarm(recording: Recording) -> None:
         f"{KEY_PREFIX}/... key and no {RUN_METADATA} metadata"
         + (f" (its {len(recording.channels)} channel(s): {found[:200]})" if found else "")
     )
-
-
-def now_ns() -> int:
-    """Wall-clock time in ns (a recording's time base)."""
-    return time.time_ns()

@@ -65,8 +65,9 @@ class RobotLog:
     """What one agent reported, status by status.
 
     Attributes:
-        times_s: Time of each status (s): in lockstep its tick times dt (simulated
-            time), else its receive time since the recording's first message.
+        times_s: Receive time of each status (s since the recording's first message).
+        sim_times_s: Its tick times dt (simulated time in lockstep; 0 for a status sent
+            before the tick it names was out, i.e. before the run).
         desired: (K, 2) desired velocities (m/s).
         safe: (K, 2) safe velocities (m/s).
         active: (K,) binding rows.
@@ -76,6 +77,7 @@ class RobotLog:
     """
 
     times_s: list[float] = field(default_factory=list)
+    sim_times_s: list[float] = field(default_factory=list)
     desired: list[tuple[float, float]] = field(default_factory=list)
     safe: list[tuple[float, float]] = field(default_factory=list)
     active: list[int] = field(default_factory=list)
@@ -83,8 +85,9 @@ class RobotLog:
     classes: list[str] = field(default_factory=list)
     goals: list[tuple[float, float, float]] = field(default_factory=list)
 
-    def add(self, time_s: float, status: AgentStatus) -> None:
+    def add(self, time_s: float, sim_time_s: float, status: AgentStatus) -> None:
         self.times_s.append(time_s)
+        self.sim_times_s.append(sim_time_s)
         self.desired.append((status.desired_vx_mps, status.desired_vy_mps))
         self.safe.append((status.safe_vx_mps, status.safe_vy_mps))
         self.active.append(status.active_constraints)
@@ -156,7 +159,7 @@ class _Replay:
         return self.robots[robot]
 
 
-def _replay(recording: Recording, reader: MessageReader, *, lockstep: bool, dt_s: float) -> _Replay:
+def _replay(recording: Recording, reader: MessageReader, dt_s: float) -> _Replay:
     state = _Replay()
     tick_key_tail = f"/{SIM_NAMESPACE}/{SIM_TICK_TOPIC}"
     for recorded in recording.messages():
@@ -181,8 +184,8 @@ def _replay(recording: Recording, reader: MessageReader, *, lockstep: bool, dt_s
                     state.order.append(pose.robot)
         elif isinstance(message, AgentStatus):
             robot = message.robot
-            lockstep_time_s = message.tick * dt_s if message.tick <= state.current_tick else 0.0
-            state.robot(robot).add(lockstep_time_s if lockstep else time_s, message)
+            sim_time_s = message.tick * dt_s if message.tick <= state.current_tick else 0.0
+            state.robot(robot).add(time_s, sim_time_s, message)
             if message.filter_status != "idle":
                 state.solve_times_s.append(message.solve_time_s)
             if state.current_tick >= 0:  # the simulator keeps statuses once tick 0 is out
@@ -322,11 +325,8 @@ def load_run(
     info = recording.run_info()
     reader = MessageReader("report", log)
     clock = clock or info.get("clock")
-    state = _replay(recording, reader, lockstep=clock == "lockstep", dt_s=config.dt_s)
+    state = _replay(recording, reader, config.dt_s)
     mode = _mode(state, clock, config.dt_s)
-    if mode == "lockstep" and clock != "lockstep":  # found out on the way
-        reader = MessageReader("report", log)
-        state = _replay(recording, reader, lockstep=True, dt_s=config.dt_s)
     ids = _robot_ids(state, info.get("robot_ids"))
     if not ids:
         raise ConfigError(f"{recording.path}: no pose and no tick in the recording")

@@ -42,11 +42,15 @@ def time_label(run: RecordedRun) -> str:
     return "simulated time (s)" if run.mode == "lockstep" else "receive time (s)"
 
 
-def plot_robot(robot: str, log: RobotLog, path: Path, time_label: str) -> Path:
+def _times(run: RecordedRun, log: RobotLog) -> list[float]:
+    return log.sim_times_s if run.mode == "lockstep" else log.times_s
+
+
+def plot_robot(robot: str, log: RobotLog, path: Path, times_s: list[float], label: str) -> Path:
     """Desired vs safe speed, binding rows, and status class and token over time."""
     figure = _new_figure(8.0, 6.0)
     speed, rows, status = figure.subplots(3, 1, sharex=True, height_ratios=(3, 2, 1.4))
-    times = np.array(log.times_s)
+    times = np.array(times_s)
     desired = np.hypot(*np.array(log.desired).reshape(-1, 2).T)
     safe = np.hypot(*np.array(log.safe).reshape(-1, 2).T)
     speed.plot(times, desired, color="0.45", lw=1.2, label="desired |û|")
@@ -56,9 +60,9 @@ def plot_robot(robot: str, log: RobotLog, path: Path, time_label: str) -> Path:
     speed.legend(loc="upper right", fontsize=8)
     rows.step(times, log.active, where="post", color="#1f77b4", lw=1.0)
     rows.set_ylabel("binding rows")
-    _class_band(status, log.times_s, log.classes)
+    _class_band(status, times_s, log.classes)
     status.set_yticks([])
-    status.set_xlabel(time_label)
+    status.set_xlabel(label)
     tokens = sorted(set(log.tokens))
     status.set_ylabel("status")
     handles = [
@@ -81,8 +85,9 @@ def plot_status_timeline(run: RecordedRun, path: Path) -> Path:
         log = run.robots.get(robot)
         if log is None or not log.times_s:
             continue
-        ends = [*log.times_s[1:], log.times_s[-1]]
-        for start, end, name in zip(log.times_s, ends, log.classes, strict=True):
+        times_s = _times(run, log)
+        ends = [*times_s[1:], times_s[-1]]
+        for start, end, name in zip(times_s, ends, log.classes, strict=True):
             axes.barh(row, end - start, left=start, height=0.8, color=STATUS_COLOURS[name], lw=0)
     axes.set_yticks(range(len(ids)), ids, fontsize=7)
     axes.invert_yaxis()
@@ -121,7 +126,13 @@ def write_filter_plots(run: RecordedRun, out: Path) -> list[Path]:
     directory = out / FILTER_DIR
     directory.mkdir(parents=True, exist_ok=True)
     written = [
-        plot_robot(robot, run.robots[robot], directory / f"{robot}.png", time_label(run))
+        plot_robot(
+            robot,
+            run.robots[robot],
+            directory / f"{robot}.png",
+            _times(run, run.robots[robot]),
+            time_label(run),
+        )
         for robot in run.trajectory.robot_ids
         if robot in run.robots
     ]
