@@ -71,6 +71,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds to wait for every agent (liveliness token + status with a goal) before "
         f"tick 0 [default: {defaults.start_timeout_s:g}]",
     )
+    group.add_argument(
+        "--lost-timeout",
+        type=options.positive_float,
+        default=defaults.lost_timeout_s,
+        metavar="S",
+        help="end the run (agents_lost) when no agent has been alive for this long; "
+        "meanwhile every robot brakes (a restarted router drops every agent for a few "
+        f"seconds) [default: {defaults.lost_timeout_s:g}]",
+    )
     options.add_scenario_options(parser)
     options.add_config_options(parser, SimConfig)
     options.add_zenoh_options(parser)
@@ -100,6 +109,7 @@ def serve(args: argparse.Namespace, scenario: Any, config: Any, session: Any) ->
         start_timeout_s=args.start_timeout,
         out_dir=prepare_out_dir(args.out),
         wheel_timeout_s=args.wheel_timeout,
+        lost_timeout_s=args.lost_timeout,
         faults=options.faults_from_args(args),
         cell_size_m=(
             (args.cell_size or default_cell_size_m(config.effective_sensing_radius_m()))

@@ -161,9 +161,12 @@ class Inbox:
             self.tick_commands = {}
             self.running = True
 
-    def anyone_alive(self) -> bool:
-        """Whether any agent holds its liveliness token."""
+    def await_anyone_alive(self, timeout_s: float, stop: threading.Event) -> bool | None:
+        """Wait up to ``timeout_s`` for an agent to hold its token: whether one does,
+        None when ``stop`` was set first."""
         with self.cond:
+            if not self._wait(lambda: bool(self.alive), time.monotonic() + timeout_s, stop):
+                return None
             return bool(self.alive)
 
     def collect(self, timeout_s: float, stop: threading.Event) -> list[WheelCommand | None] | None:
@@ -197,16 +200,16 @@ class Inbox:
 
     def held_commands(
         self, fresh_after: float
-    ) -> tuple[list[WheelCommand | None], list[AgentStatus | None], int] | None:
-        """Realtime: each robot's latest command and status, or None when no agent is alive.
+    ) -> tuple[list[WheelCommand | None], list[AgentStatus | None], int, bool]:
+        """Realtime: each robot's latest command and status.
 
         A robot whose agent went away brakes (command None); so does one whose latest
         command arrived before ``fresh_after`` (monotonic clock: the driver-side
-        watchdog). Returns (commands, statuses, robots braked by the watchdog).
+        watchdog). Returns (commands, statuses, robots braked by the watchdog, whether
+        any agent is alive).
         """
         with self.cond:
-            if not self.alive:
-                return None
+            anyone = bool(self.alive)
             commands = [
                 self.latest_command.get(i) if i in self.alive else None for i in range(self.count)
             ]
@@ -219,7 +222,7 @@ class Inbox:
                     commands[i] = None
                     watchdog_stops += 1
             statuses = [self.latest_status.get(i) for i in range(self.count)]
-        return commands, statuses, watchdog_stops
+        return commands, statuses, watchdog_stops, anyone
 
     def latency_and_errors(self) -> tuple[list[float], int]:
         """(every pose-to-command latency measured, payloads rejected so far)."""

@@ -106,6 +106,11 @@ class SimulatorOptions:
         cell_size_m: Also publish one frame per grid cell of this size at every tick
             (agents with ``--pose-source cells`` hear only their own cell's, see
             :mod:`cbfswarm.wire.cells`); ``None`` for none (m).
+        lost_timeout_s: How long no agent may hold its liveliness token before the run
+            ends (``agents_lost``) (s). Meanwhile every robot brakes; lockstep waits
+            for an agent before the next tick. A restarted Zenoh router withdraws every
+            token at once and the clients declare them again within seconds, so this is
+            not 0.
     """
 
     swarm: str = DEFAULT_SWARM
@@ -116,6 +121,7 @@ class SimulatorOptions:
     wheel_timeout_s: float = 1.0
     faults: FaultConfig | None = None
     cell_size_m: float | None = None
+    lost_timeout_s: float = 10.0
 
     def __post_init__(self) -> None:
         validate_id("swarm", self.swarm)
@@ -123,7 +129,7 @@ class SimulatorOptions:
             raise InvalidParameterError(
                 "clock", self.clock, "must be one of ('lockstep', 'realtime')"
             )
-        for name in ("tick_timeout_s", "start_timeout_s", "wheel_timeout_s"):
+        for name in ("tick_timeout_s", "start_timeout_s", "wheel_timeout_s", "lost_timeout_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise InvalidParameterError(name, value, "must be a number")
@@ -154,7 +160,7 @@ class SimulatorReport:
             key, single-integrator command without ``vx``/``vy``).
         started: Whether every agent showed up and tick 0 ran.
         end_reason: ``reached``, ``max_steps``, ``stopped`` (stop event), ``agents_lost``
-            (every liveliness token disappeared) or ``start_timeout``.
+            (no liveliness token for ``lost_timeout_s``) or ``start_timeout``.
         watchdog_stops: Realtime: robot-ticks braked because the robot's latest command
             was older than ``wheel_timeout_s`` (the driver-side watchdog).
         faults: Fault-injection counters (offered, dropped, delayed, reordered, failed)
@@ -431,7 +437,11 @@ class SimulatorProcess:
             if record.finished():
                 end = "reached"
                 break
-            if not inbox.anyone_alive():
+            waited = inbox.await_anyone_alive(self.options.lost_timeout_s, stop)
+            if waited is None:
+                end = "stopped"
+                break
+            if not waited:
                 end = "agents_lost"
                 break
             self._publish_tick(inbox, step, positions, headings)
@@ -478,6 +488,7 @@ class SimulatorProcess:
         end = "max_steps"
         loop_start = anchor = time.monotonic()
         last_step_at = loop_start
+        nobody_since: float | None = None  # since when no agent is alive
         stamp_s = self._publish_tick(inbox, 0, positions, headings)
         while True:
             if record.finished():
@@ -498,11 +509,17 @@ class SimulatorProcess:
                 # A whole period lost (stall): shift the schedule instead of firing a
                 # burst of back-to-back ticks no agent could follow.
                 anchor += late
-            held = inbox.held_commands(fresh_after=now - self.options.wheel_timeout_s)
-            if held is None:
+            commands, statuses, watchdog_stops, anyone = inbox.held_commands(
+                fresh_after=now - self.options.wheel_timeout_s
+            )
+            if anyone:
+                nobody_since = None
+            elif nobody_since is None:
+                nobody_since = now
+                log.warning("no agent is alive: every robot brakes")
+            elif now - nobody_since > self.options.lost_timeout_s:
                 end = "agents_lost"
                 break
-            commands, statuses, watchdog_stops = held
             self._watchdog_stops += watchdog_stops
             for command in commands:
                 if (

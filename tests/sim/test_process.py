@@ -129,6 +129,11 @@ class FakeAgents:
         if token is not None:
             token.undeclare()
 
+    def rejoin(self, robot: str) -> None:
+        """The agent of ``robot`` is back (its token declared again)."""
+        if robot not in self.tokens:
+            self.tokens[robot] = self.session.liveliness().declare_token(alive_key(SWARM, robot))
+
     def close(self) -> None:
         for subscriber in self.subscribers:
             subscriber.undeclare()
@@ -420,13 +425,64 @@ def test_every_agent_leaving_ends_the_run(
 
     agents = FakeAgents(agent_session, scenario, respond)
     try:
-        opts = options(tmp_path, tick_timeout_s=30.0)
+        opts = options(tmp_path, tick_timeout_s=30.0, lost_timeout_s=0.5)
         report, took = run_in_thread(SimulatorProcess(scenario, SimConfig(), opts, sim_session))
     finally:
         agents.close()
     assert report.end_reason == "agents_lost"
     assert 2 <= report.ticks <= 3  # tick 2 may start before the token's removal arrives
     assert took < 8.0
+
+
+@pytest.mark.parametrize(("absent_s", "lost_timeout_s"), [(0.6, 5.0), (None, 0.3)])
+def test_realtime_agents_all_gone_brake_and_end_the_run_only_after_the_lost_timeout(
+    sessions: tuple[zenoh.Session, zenoh.Session],
+    tmp_path: Path,
+    absent_s: float | None,
+    lost_timeout_s: float,
+) -> None:
+    """What a restarted router does: every token goes at once and comes back when the
+    clients reconnect. Within ``lost_timeout_s`` the run goes on with every robot
+    braked; agents that stay away end it (``agents_lost``) after it."""
+    sim_session, agent_session = sessions
+    scenario = line_scenario(2)
+    velocity = {"r0": (0.1, 0.0), "r1": (0.0, -0.1)}
+    moving = constant(scenario, velocity, {})
+    agents: FakeAgents
+    gone_at: list[int] = []
+
+    def respond(tick: SimTick) -> dict[str, tuple[WheelCommand, AgentStatus]]:
+        if tick.tick == 10 and not gone_at:
+            gone_at.append(tick.tick)
+            for robot in scenario.robot_ids:
+                agents.drop(robot)
+            if absent_s is not None:
+                threading.Timer(
+                    absent_s, lambda: [agents.rejoin(r) for r in scenario.robot_ids]
+                ).start()
+        return moving(tick) if len(agents.tokens) == 2 else {}
+
+    agents = FakeAgents(agent_session, scenario, respond, realtime=True)
+    config = SimConfig(dt_s=0.05, max_steps=60)
+    try:
+        opts = options(tmp_path, clock="realtime", lost_timeout_s=lost_timeout_s)
+        report, took = run_in_thread(SimulatorProcess(scenario, config, opts, sim_session))
+    finally:
+        agents.close()
+    assert not agents.errors
+    positions = Trajectory.load(tmp_path / "trajectory.npz").positions
+    still = np.isclose(np.diff(positions, axis=0), 0.0, atol=1e-15).all(axis=(1, 2))
+    if absent_s is None:
+        assert report.end_reason == "agents_lost"
+        assert report.ticks < 60 and took < RUN_TIMEOUT_S
+        # The steps after the tokens went: braked, until the run gave up on the agents.
+        assert still[12:].all() and still[12:].size >= int(lost_timeout_s / 0.05) - 2
+    else:
+        assert report.end_reason == "max_steps" and report.ticks == 60
+        # Braked while gone (0.6 s = 12 ticks; a few for the tokens to travel), moving
+        # again after.
+        assert still[10:40].sum() >= 6
+        assert not still[-5:].any()
 
 
 def test_realtime_run_keeps_the_rate_and_measures_latency(
