@@ -144,6 +144,10 @@ class AgentReport:
     """Steps that raised unexpectedly: the robot braked, the loop went on."""
     stale_pose_steps: int = 0
     """Realtime steps braked because the robot's own pose was missing or too old."""
+    stale_neighbor_steps: int = 0
+    """Steps that kept an inflated distance from at least one stale neighbour."""
+    uncooperative_steps: int = 0
+    """Steps that took at least one neighbour's whole row (its agent lost or silent)."""
     agents_lost: dict[str, float] = field(default_factory=dict)
     """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
     drops: DropLog = field(default_factory=lambda: DropLog(log), repr=False, compare=False)
@@ -154,6 +158,27 @@ class AgentReport:
         """Messages dropped as bad input: rejected by the decoder or by the receiver's
         checks (:mod:`cbfswarm.wire.receive`, :mod:`cbfswarm.agent.bad_input`)."""
         return self.drops.total
+
+    def to_dict(self) -> dict[str, Any]:
+        """The counters as JSON-ready values (what ``cbfswarm agent --report`` writes)."""
+        messages_per_s, bytes_per_s = self.pose_message_rate_per_s()
+        return {
+            "steps": self.steps,
+            "infeasible": self.infeasible,
+            "goals_accepted": self.goals_accepted,
+            "goals_rejected": self.goals_rejected,
+            "central_timeouts": self.central_timeouts,
+            "step_errors": self.step_errors,
+            "stale_pose_steps": self.stale_pose_steps,
+            "stale_neighbor_steps": self.stale_neighbor_steps,
+            "uncooperative_steps": self.uncooperative_steps,
+            "agents_lost": dict(self.agents_lost),
+            "decode_errors": self.decode_errors,
+            "pose_messages": self.pose_messages,
+            "pose_messages_per_s": None if math.isnan(messages_per_s) else messages_per_s,
+            "pose_bytes_per_s": None if math.isnan(bytes_per_s) else bytes_per_s,
+            "last_error": self.last_error,
+        }
 
     def pose_message_rate_per_s(self) -> tuple[float, float]:
         """(messages, bytes) per second over the counted window (NaN without one)."""
@@ -549,6 +574,9 @@ class Agent:
         if goal is None:
             goal = position  # no goal yet: hold position
         self._trust = trust
+        if trust is not None:
+            self.report.stale_neighbor_steps += bool(trust.stale.any())
+            self.report.uncooperative_steps += bool(trust.uncooperative.any())
         if self.config.filter == "local":
             command = self.controller.step(
                 position,

@@ -33,6 +33,7 @@ COMMANDS: dict[str, str] = {
     "JSON/CSV and a Markdown report with plots",
     "suite": "run a seeded randomized suite of scenarios and measure how many finish",
     "security": "secured Zenoh profile: TLS, passwords and access control (init, router)",
+    "router": "run a Zenoh router (no zenohd needed): every swarm process connects as a client",
 }
 """Command -> its one-line help (module ``cbfswarm.cli.<command>``)."""
 

@@ -84,6 +84,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="realtime: step every period (timer) or as soon as a new pose/frame arrives "
         "(pose) [default: pose with frames or cells, timer with poses]",
     )
+    parser.add_argument(
+        "--report",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="write the agent's counters as JSON when it exits (steps, braking for a stale "
+        "own pose, stale and lost neighbours, agents lost, bad messages) [default: none]",
+    )
     safety = parser.add_argument_group(
         "stale data and lost agents (see docs/faults.md, cbfswarm.agent.staleness)"
     )
@@ -209,6 +217,15 @@ def _calibration(args: argparse.Namespace) -> Any:
     return load_kinematics_calibration(args.calibration)
 
 
+def _write_report(path: Path, report: dict[str, Any]) -> None:
+    import json
+
+    try:
+        path.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    except OSError as error:
+        print(f"cbfswarm agent: cannot write --report {path}: {error.strerror}", file=sys.stderr)
+
+
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
@@ -254,6 +271,8 @@ def run(args: argparse.Namespace) -> int:
         finally:
             options.close_session(session)
         messages_per_s, bytes_per_s = report.pose_message_rate_per_s()
+        if args.report is not None:
+            _write_report(args.report, report.to_dict())
         print(
             f"agent {args.robot}: {report.steps} steps, {report.infeasible} braked "
             f"(infeasible or no answer), {report.stale_pose_steps} braked for a stale own pose, "

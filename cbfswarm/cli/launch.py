@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from cbfswarm.cli import options
+from cbfswarm.errors import ConfigError
 
 HELP = "run a multi-process swarm on this machine and write metrics, trajectory and plots"
 DESCRIPTION = (
     "Starts the simulator, the coordinator and one agent process per robot on loopback "
-    "(Zenoh peers, no router), shows progress, collects telemetry, writes metrics.json, "
-    "trajectory.npz and plots like `cbfswarm sim`, and stops every process it started, "
-    "also on Ctrl-C or when a child fails."
+    "(Zenoh peers, no router; or clients of a router: --topology router, --router, "
+    "--secure), shows progress, collects telemetry, writes metrics.json, trajectory.npz "
+    "and plots like `cbfswarm sim`, and stops every process it started, also on Ctrl-C or "
+    "when a child fails. --secure runs every process as its role of a throw-away secured "
+    "profile (TLS, passwords, access control) through the profile's router."
 )
 
 
@@ -45,10 +49,56 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--topology",
         choices=("mesh", "router"),
-        default="mesh",
+        default=None,
         help="mesh: every process a Zenoh peer of every other; router: the launcher routes "
         "and every process is its client (N links instead of N^2/2: use it for large "
         "swarms) [default: mesh]",
+    )
+    group.add_argument(
+        "--router",
+        default=None,
+        metavar="ENDPOINT",
+        help="a running router (`cbfswarm router`, e.g. on a base station) that the "
+        "launcher and every process connect to as clients, e.g. tcp/192.0.2.10:7447 "
+        "[default: none]",
+    )
+    group.add_argument(
+        "--secure",
+        action="store_true",
+        help="generate a throw-away secured profile (TLS, mutual certificates, passwords, "
+        "access control) in a temporary folder removed at the end, run its router, and "
+        "run every process as its role through it (needs the secure extra)",
+    )
+    group.add_argument(
+        "--profile",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="secured: every process uses its role's config from this `cbfswarm security "
+        "init` folder; its router runs elsewhere (`cbfswarm security router`) [default: none]",
+    )
+    group.add_argument(
+        "--remote-agents",
+        action="store_true",
+        help="start no agent: write each robot's agent command line to "
+        "OUT/agent_commands.json and wait for the agents to join from elsewhere (needs "
+        "--router or --profile)",
+    )
+    group.add_argument(
+        "--start-timeout",
+        type=options.positive_float,
+        default=None,
+        metavar="S",
+        help="how long the simulator waits for every agent before tick 0 [default: the "
+        "simulator's 60]",
+    )
+    group.add_argument(
+        "--lost-timeout",
+        type=options.positive_float,
+        default=None,
+        metavar="S",
+        help="the simulator ends the run when no agent has been alive for this long "
+        "[default: the simulator's 10]",
     )
     group.add_argument(
         "--pose-source",
@@ -90,13 +140,12 @@ def run(args: argparse.Namespace) -> int:
     from cbfswarm.experiments.reporting import prepare_out_dir
     from cbfswarm.sim.runner import SimConfig
 
+    _check_network(args)
     scenario, config = options.scenario_and_config(args, SimConfig)
     prepare_out_dir(args.out)
     network: list[str] = []
     if args.lease_ms is not None:
         network += ["--lease-ms", str(args.lease_ms)]
-    if args.topology == "router":
-        network += ["--mode", "client"]
     agent: list[str] = []
     if args.trigger is not None:
         agent += ["--trigger", args.trigger]
@@ -108,3 +157,33 @@ def run(args: argparse.Namespace) -> int:
         faults=options.fault_flags(args),
     )
     return launch(args, scenario, config, flags)
+
+
+def _check_network(args: argparse.Namespace) -> None:
+    """Refuse flags that contradict each other, in one line."""
+    chosen = [
+        flag
+        for flag, given in (
+            ("--router", args.router is not None),
+            ("--secure", args.secure),
+            ("--profile", args.profile is not None),
+        )
+        if given
+    ]
+    if len(chosen) > 1:
+        raise ConfigError(f"{' and '.join(chosen)} exclude each other: choose one")
+    if chosen and args.topology == "mesh":
+        raise ConfigError(f"{chosen[0]} runs every process as a router's client: not a mesh")
+    if chosen and args.topology == "router":
+        raise ConfigError(
+            f"--topology router makes the launcher the router; {chosen[0]} uses another one"
+        )
+    if args.remote_agents and not (args.router or args.profile):
+        raise ConfigError(
+            "--remote-agents needs --router ENDPOINT or --profile DIR: an endpoint the "
+            "agents on other machines can reach"
+        )
+    if args.router is not None:
+        from cbfswarm.wire.session import make_config
+
+        make_config((), [args.router], mode="client")  # a malformed endpoint, in one line

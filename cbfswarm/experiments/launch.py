@@ -1,10 +1,29 @@
 """``cbfswarm launch``: a whole swarm on one machine, one process per robot.
 
-Starts the simulator, the coordinator and one agent per robot as separate processes on
-loopback. The launcher's own Zenoh session listens on a free 127.0.0.1 port and every
-child connects to it (and listens itself, so that the peers form a mesh); no router is
-needed. It collects the agents' telemetry, writes the same outputs as ``cbfswarm sim``,
-and stops every process it started: at the end, on Ctrl-C, and when any child fails.
+Starts the simulator, the coordinator and one agent per robot as separate processes. It
+collects the agents' telemetry, writes the same outputs as ``cbfswarm sim``, and stops
+every process it started: at the end, on Ctrl-C, and when any child fails.
+
+How the processes reach each other (:class:`Network`):
+
+``mesh`` (default)
+    The launcher's session listens on a free 127.0.0.1 port and every child connects to
+    it (and listens itself, so that the peers form a mesh).
+``router`` (``--topology router``)
+    The launcher's session is a router on that port; every child is its client.
+``external`` (``--router ENDPOINT``)
+    Someone else's router (``cbfswarm router`` on a base station): the launcher and
+    every child are its clients.
+``secured`` (``--secure``, ``--profile DIR``)
+    A secured profile (TLS, passwords, access control; :mod:`cbfswarm.wire.security`):
+    every process is a client of the profile's router with its own role's config.
+    ``--secure`` generates a throw-away profile in a temporary folder (removed at the
+    end) and runs its router as one more child; ``--profile`` uses an existing one whose
+    router runs elsewhere (``cbfswarm security router``).
+
+With ``--remote-agents`` the launcher starts no agent: it writes the command line of
+each robot's agent to ``agent_commands.json`` and waits for them to join from other
+machines (or network namespaces: :mod:`cbfswarm.experiments.netbed`).
 """
 
 from __future__ import annotations
@@ -14,11 +33,14 @@ import contextlib
 import json
 import logging
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -34,10 +56,12 @@ from cbfswarm.sim.trajectory import Trajectory
 from cbfswarm.wire.receive import Receiver
 from cbfswarm.wire.session import free_tcp_port, open_session
 
-__all__ = ["ChildFlags", "ChildProcess", "LaunchError", "launch"]
+__all__ = ["ChildFlags", "ChildProcess", "LaunchError", "Network", "launch"]
 
 STOP_GRACE_S = 5.0  # SIGTERM first (agents brake), SIGKILL after this
 MAX_RESTARTS = 3  # per agent with --restart-agents: more means a crash loop, give up
+ROUTER_START_S = 60.0  # --secure: how long the router may take to listen
+AGENT_COMMANDS = "agent_commands.json"
 
 
 class LaunchError(CbfSwarmError, RuntimeError):
@@ -94,6 +118,32 @@ class ChildProcess:
 
 
 @dataclass
+class _StatusCounts:
+    """What one robot's statuses said, as they arrived at the launcher."""
+
+    statuses: int = 0
+    stale_pose: int = 0
+    """Statuses ``stale_pose``: the robot braked, its own pose too old."""
+    stale_neighbors: int = 0
+    """Statuses with ``stale_neighbors > 0``: it kept a stale neighbour farther away."""
+    uncooperative: int = 0
+    """Statuses with ``uncooperative_neighbors > 0``: it took a lost or silent
+    neighbour's whole row."""
+    last_s: float | None = None
+    max_gap_s: float = 0.0
+    """Longest time without a status from it (its link or the router was down)."""
+
+    def add(self, status: wire.AgentStatus, now_s: float) -> None:
+        self.statuses += 1
+        self.stale_pose += status.filter_status == "stale_pose"
+        self.stale_neighbors += status.stale_neighbors > 0
+        self.uncooperative += status.uncooperative_neighbors > 0
+        if self.last_s is not None:
+            self.max_gap_s = max(self.max_gap_s, now_s - self.last_s)
+        self.last_s = now_s
+
+
+@dataclass
 class _Telemetry:
     """Agents' status reports, gathered by the launcher's session."""
 
@@ -101,6 +151,7 @@ class _Telemetry:
     lock: threading.Lock = field(default_factory=threading.Lock)
     latest: dict[str, wire.AgentStatus] = field(default_factory=dict)
     solve_times_s: list[float] = field(default_factory=list)
+    counts: dict[str, _StatusCounts] = field(default_factory=dict)
     receiver: Receiver = field(init=False)
 
     def __post_init__(self) -> None:
@@ -114,10 +165,35 @@ class _Telemetry:
         status = self.receiver.decode(sample, wire.AgentStatus, robot_key=True)
         if status is None:
             return
+        now_s = time.monotonic()
         with self.lock:
             self.latest[status.robot] = status
+            self.counts.setdefault(status.robot, _StatusCounts()).add(status, now_s)
             if status.filter_status != "idle":
                 self.solve_times_s.append(status.solve_time_s)
+
+    def summary(self) -> dict[str, Any]:
+        """Totals and per-robot counts of the statuses received (``metrics.json``)."""
+        with self.lock:
+            counts = {robot: self.counts.get(robot, _StatusCounts()) for robot in self.roster}
+        per_robot = {
+            robot: {
+                "statuses": c.statuses,
+                "stale_pose": c.stale_pose,
+                "stale_neighbors": c.stale_neighbors,
+                "uncooperative": c.uncooperative,
+                "max_gap_s": round(c.max_gap_s, 3),
+            }
+            for robot, c in counts.items()
+        }
+        return {
+            "statuses": sum(c.statuses for c in counts.values()),
+            "stale_pose_reports": sum(c.stale_pose for c in counts.values()),
+            "stale_neighbor_reports": sum(c.stale_neighbors for c in counts.values()),
+            "uncooperative_reports": sum(c.uncooperative for c in counts.values()),
+            "max_status_gap_s": round(max((c.max_gap_s for c in counts.values()), default=0), 3),
+            "robots": per_robot,
+        }
 
 
 @dataclass(frozen=True)
@@ -135,90 +211,254 @@ class ChildFlags:
     faults: list[str] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class Network:
+    """How the launcher and its children reach each other (see the module doc).
+
+    Attributes:
+        kind: ``mesh``, ``router`` (the launcher routes), ``external`` (someone else's
+            router at ``endpoint``) or ``secured`` (the clients of ``profile``'s router).
+        endpoint: What the children connect to (for ``secured``: the profile's).
+        profile: The secured profile, for ``secured``.
+        own_router: ``secured`` only: the launcher runs the profile's router as a child.
+    """
+
+    kind: str
+    endpoint: str
+    profile: Any = None
+    own_router: bool = False
+
+    def flags(self, role: str) -> list[str]:
+        """The Zenoh flags of a child of ``role`` (``simulator``, ``coordinator`` or a
+        robot id)."""
+        if self.profile is not None:
+            return ["--zenoh-config", str(self.config_of(role))]
+        if self.kind == "mesh":
+            return ["--connect", self.endpoint]
+        return ["--connect", self.endpoint, "--mode", "client"]
+
+    def config_of(self, role: str) -> Path:
+        profile = self.profile
+        assert profile is not None
+        if role == "simulator":
+            return Path(profile.simulator_config)
+        if role == "coordinator":
+            return Path(profile.coordinator_config)
+        return Path(profile.agent_config(role))
+
+    def open_launcher_session(self, lease_ms: int | None) -> Any:
+        """The launcher's own session (telemetry; for mesh and router, the hub)."""
+        if self.profile is not None:
+            # Reading statuses is every role's right; the coordinator's is the operator's.
+            return open_session((), (), self.profile.coordinator_config, lease_ms)
+        if self.kind == "external":
+            return open_session([], [self.endpoint], None, lease_ms, "client")
+        mode = "router" if self.kind == "router" else "peer"
+        return open_session([self.endpoint], (), None, lease_ms, mode)
+
+    def attach_hint(self) -> str:
+        if self.profile is not None:
+            return f"attach with --zenoh-config {self.profile.coordinator_config}"
+        if self.kind == "mesh":
+            return f"attach with --connect {self.endpoint}"
+        return f"attach with --connect {self.endpoint} --mode client"
+
+
+@contextlib.contextmanager
+def _network(args: argparse.Namespace, swarm: str, robots: tuple[str, ...]) -> Iterator[Network]:
+    """The :class:`Network` the flags ask for; a ``--secure`` profile's folder is removed
+    afterwards."""
+    from cbfswarm.wire.security import init_profile, load_profile
+
+    if getattr(args, "secure", False):
+        folder = Path(tempfile.mkdtemp(prefix="cbfswarm-secure-"))
+        try:
+            endpoint = f"tls/127.0.0.1:{free_tcp_port()}"
+            profile = init_profile(folder, robots, swarm=swarm, endpoint=endpoint, days=1)
+            yield Network("secured", endpoint, profile, own_router=True)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
+        return
+    profile_dir = getattr(args, "profile", None)
+    if profile_dir is not None:
+        profile = load_profile(profile_dir)
+        if profile.swarm != swarm:
+            raise CbfSwarmError(
+                f"--profile {profile_dir} is for swarm {profile.swarm!r}, not {swarm!r}"
+            )
+        missing = [robot for robot in robots if robot not in profile.robots]
+        if missing:
+            raise CbfSwarmError(
+                f"--profile {profile_dir} has no identity for {', '.join(missing)}: run "
+                "`cbfswarm security init` with every robot"
+            )
+        yield Network("secured", profile.endpoint, profile)
+        return
+    router = getattr(args, "router", None)
+    if router is not None:
+        yield Network("external", router)
+        return
+    kind = "router" if getattr(args, "topology", None) == "router" else "mesh"
+    yield Network(kind, f"tcp/127.0.0.1:{free_tcp_port()}")
+
+
 def launch(
     args: argparse.Namespace, scenario: Scenario, config: SimConfig, flags: ChildFlags
 ) -> int:
     """Run the multi-process swarm described by ``args``; returns the exit status."""
+    out: Path = args.out
+    (out / "logs").mkdir(parents=True, exist_ok=True)
+    swarm = wire.validate_id("swarm", args.swarm)
+    with _network(args, swarm, scenario.robot_ids) as network:
+        return _launch(args, scenario, config, flags, network)
+
+
+def _children(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    flags: ChildFlags,
+    network: Network,
+    swarm: str,
+) -> tuple[list[ChildProcess], dict[str, list[str]]]:
+    """The processes to start (router first, simulator, coordinator, agents) and every
+    agent's command line after ``cbfswarm``."""
+    out: Path = args.out
+    logs = out / "logs"
     faults = flags.faults
     pose_source = getattr(args, "pose_source", "frames")
     cell_flags = ["--cell-frames"] if pose_source == "cells" else []
-
-    out: Path = args.out
-    logs = out / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
-    swarm = wire.validate_id("swarm", args.swarm)
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     python = [sys.executable, "-m", "cbfswarm"]
-    common = ["--swarm", swarm, "--connect", endpoint, "--clock", args.clock]
-    children = [
+    common = ["--swarm", swarm, "--clock", args.clock]
+    simulator_flags: list[str] = []
+    for flag, name in (("--start-timeout", "start_timeout"), ("--lost-timeout", "lost_timeout")):
+        value = getattr(args, name, None)
+        if value is not None:
+            simulator_flags += [flag, str(value)]
+    children: list[ChildProcess] = []
+    if network.own_router:
+        children.append(
+            ChildProcess(
+                "router",
+                [
+                    *python,
+                    "security",
+                    "router",
+                    "--zenoh-config",
+                    str(network.profile.router_config),
+                ],
+                logs / "router.log",
+            )
+        )
+    children.append(
         ChildProcess(
             "simulator",
             [
                 *python,
                 "simulator",
                 *common,
+                *network.flags("simulator"),
                 "--out",
                 str(out),
                 *cell_flags,
+                *simulator_flags,
                 *flags.world,
                 *faults,
             ],
             logs / "simulator.log",
-        ),
+        )
+    )
+    children.append(
         ChildProcess(
             "coordinator",
-            [*python, "coordinator", *common, "--quiet", *flags.world],
-            logs / "coordinator.log",
-        ),
-    ]
-    children += [
-        ChildProcess(
-            f"agent-{robot}",
-            # The simulator publishes frames (every pose in one tick message): one
-            # delivery per agent per tick instead of one per robot.
             [
                 *python,
-                "agent",
-                "--id",
-                robot,
-                "--pose-source",
-                pose_source,
+                "coordinator",
                 *common,
-                *flags.agent,
-                *faults,
-                "--known-robots",
-                ",".join(scenario.robot_ids),
+                *network.flags("coordinator"),
+                "--quiet",
+                *flags.world,
             ],
-            logs / f"agent-{robot}.log",
+            logs / "coordinator.log",
         )
-        for robot in scenario.robot_ids
-    ]
-    telemetry = _Telemetry(scenario.robot_ids)
-    # Mesh: the launcher is one more peer (the others find each other through it);
-    # router: it routes for every child, each a client with one link.
-    router = getattr(args, "topology", "mesh") == "router"
-    session = open_session(
-        listen=[endpoint],
-        lease_ms=getattr(args, "lease_ms", None),
-        mode="router" if router else "peer",
     )
+    commands = {
+        # The simulator publishes frames (every pose in one tick message): one delivery
+        # per agent per tick instead of one per robot.
+        robot: [
+            "agent",
+            "--id",
+            robot,
+            "--pose-source",
+            pose_source,
+            *common,
+            *network.flags(robot),
+            *flags.agent,
+            *faults,
+            "--known-robots",
+            ",".join(scenario.robot_ids),
+        ]
+        for robot in scenario.robot_ids
+    }
+    if not getattr(args, "remote_agents", False):
+        children += [
+            ChildProcess(f"agent-{robot}", [*python, *argv], logs / f"agent-{robot}.log")
+            for robot, argv in commands.items()
+        ]
+    return children, commands
+
+
+def _launch(
+    args: argparse.Namespace,
+    scenario: Scenario,
+    config: SimConfig,
+    flags: ChildFlags,
+    network: Network,
+) -> int:
+    out: Path = args.out
+    swarm = wire.validate_id("swarm", args.swarm)
+    remote = bool(getattr(args, "remote_agents", False))
+    children, commands = _children(args, scenario, flags, network, swarm)
+    if remote:
+        (out / AGENT_COMMANDS).write_text(json.dumps(commands, indent=2) + "\n", encoding="utf-8")
+    telemetry = _Telemetry(scenario.robot_ids)
+    lease_ms = getattr(args, "lease_ms", None)
     interrupted = False
     terminated: list[bool] = []
     previous_sigterm = _sigterm_interrupts(terminated)
     failure: str | None = None
     started = time.monotonic()
+    session = None
     subscriber = None
     try:
-        subscriber = session.declare_subscriber(wire.status_key(swarm, "*"), telemetry.on_status)
-        print(
-            f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock {args.clock}; "
-            f"Zenoh endpoint {endpoint} (attach with --connect {endpoint})",
-            flush=True,
-        )
-        for child in children:
-            child.start()
-        _write_pids(out, children)
-        failure = _supervise(children, telemetry, scenario, config, args, out)
+        if network.own_router:
+            router = children[0]
+            router.start()
+            _write_pids(out, children)
+            failure = _await_router(router)
+        if failure is None:
+            session = network.open_launcher_session(lease_ms)
+            subscriber = session.declare_subscriber(
+                wire.status_key(swarm, "*"), telemetry.on_status
+            )
+            secured = " (secured: TLS, passwords, access control)" if network.profile else ""
+            print(
+                f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock "
+                f"{args.clock}; Zenoh endpoint {network.endpoint}{secured} "
+                f"({network.attach_hint()})",
+                flush=True,
+            )
+            if remote:
+                example = " ".join(["cbfswarm", *commands[scenario.robot_ids[0]]])
+                print(
+                    f"cbfswarm launch: waiting for {scenario.count} agents started elsewhere; "
+                    f"their command lines are in {out / AGENT_COMMANDS}, e.g. {example}",
+                    flush=True,
+                )
+            for child in children:
+                if child.process is None:
+                    child.start()
+            _write_pids(out, children)
+            failure = _supervise(children, telemetry, scenario, config, args, out)
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -226,7 +466,8 @@ def launch(
         _stop_all(children)
         if subscriber is not None:
             subscriber.undeclare()
-        session.close()
+        if session is not None:
+            session.close()
         if previous_sigterm is not None:
             signal.signal(signal.SIGTERM, previous_sigterm)
     if interrupted:
@@ -251,19 +492,22 @@ def launch(
         ),
         deadlock_events=deadlock_events,
     )
+    agents_rss = [c.max_rss_kib / 1024 for c in children if c.name.startswith("agent-")]
     result = {
         **metrics.to_dict(),
         "clock": args.clock,
         "wall_time_s": time.monotonic() - started,
+        "network": {
+            "kind": network.kind,
+            "endpoint": network.endpoint,
+            "secured": network.profile is not None,
+            "remote_agents": remote,
+        },
         "simulator": sim_report,
-        "agent_max_rss_mib": max(
-            (c.max_rss_kib for c in children if c.name.startswith("agent-")), default=0
-        )
-        / 1024,
-        "agent_mean_rss_mib": float(
-            np.mean([c.max_rss_kib for c in children if c.name.startswith("agent-")])
-        )
-        / 1024,
+        # Started elsewhere (--remote-agents): their memory is not known here.
+        "agent_max_rss_mib": max(agents_rss) if agents_rss else None,
+        "agent_mean_rss_mib": float(np.mean(agents_rss)) if agents_rss else None,
+        "telemetry": telemetry.summary(),
         "telemetry_decode_errors": telemetry.decode_errors,
         "agent_restarts": {c.name: c.restarts for c in children if c.restarts},
         # Each agent keeps its deadlock rule's state to itself; only detections are
@@ -289,8 +533,31 @@ def launch(
                 f"pose->command        median {1e3 * sim_report['latency_median_s']:.2f} ms, "
                 f"p99 {1e3 * sim_report['latency_p99_s']:.2f} ms"
             )
-        print(f"agent RSS            max {result['agent_max_rss_mib']:.1f} MiB")
+        summary = result["telemetry"]
+        print(
+            f"stale data           {summary['stale_neighbor_reports']} statuses with a stale "
+            f"neighbour, {summary['uncooperative_reports']} with a lost one, "
+            f"{summary['stale_pose_reports']} braked on a stale own pose"
+        )
+        if agents_rss:
+            print(f"agent RSS            max {result['agent_max_rss_mib']:.1f} MiB")
     return 0
+
+
+def _await_router(router: ChildProcess) -> str | None:
+    """Wait until the router child says it runs; a failure message if it does not."""
+    deadline = time.monotonic() + ROUTER_START_S
+    while time.monotonic() < deadline:
+        try:
+            if "running" in router.log_path.read_text(errors="replace"):
+                return None
+        except OSError:
+            pass
+        code = router.poll()
+        if code is not None:
+            return f"the router exited with status {code}:\n{router.log_tail()}"
+        time.sleep(0.05)
+    return f"the router did not start within {ROUTER_START_S:g} s:\n{router.log_tail()}"
 
 
 def _write_pids(out: Path, children: list[ChildProcess]) -> None:
@@ -319,7 +586,8 @@ def _supervise(
     """Wait for the simulator to finish; return a failure message if a child dies first
     (with ``--restart-agents``, a dead agent is started again instead, up to
     ``MAX_RESTARTS`` times)."""
-    simulator = children[0]
+    simulator = next(c for c in children if c.name == "simulator")
+    started = time.monotonic()
     update, close = progress_bar(scenario.count, "robots at goal", args.quiet, unit="robot")
     last_rss = 0.0
     deadline = None if args.timeout is None else time.monotonic() + args.timeout
@@ -332,7 +600,9 @@ def _supervise(
                     if code == 0
                     else f"the simulator exited with status {code}:\n{simulator.log_tail()}"
                 )
-            for child in children[1:]:
+            for child in children:
+                if child is simulator:
+                    continue
                 code = child.poll()
                 is_agent = child.name.startswith("agent-")
                 if (
@@ -362,6 +632,7 @@ def _supervise(
                 for child in children:
                     child.sample_rss()
                 last_rss = time.monotonic()
+                _write_progress(out, telemetry, config.goal_tolerance_m, started)
             if update is not None:
                 update(_robots_at_goal(telemetry, config.goal_tolerance_m))
             time.sleep(0.1)
@@ -369,6 +640,27 @@ def _supervise(
         for child in children:
             child.sample_rss()
         close()
+
+
+def _write_progress(out: Path, telemetry: _Telemetry, tolerance_m: float, started: float) -> None:
+    """``progress.json``, rewritten every second: who reports, who moves, who arrived (for
+    watching a run whose agents are elsewhere)."""
+    with telemetry.lock:
+        statuses = dict(telemetry.latest)
+        total = sum(c.statuses for c in telemetry.counts.values())
+    progress = {
+        "elapsed_s": round(time.monotonic() - started, 2),
+        "statuses": total,
+        "reporting": sorted(statuses),
+        "moving": sorted(
+            r for r, s in statuses.items() if s.goal_x_m is not None and s.filter_status != "idle"
+        ),
+        "at_goal": _robots_at_goal(telemetry, tolerance_m),
+    }
+    path = out / "progress.json"
+    temporary = path.with_suffix(".json.tmp")
+    temporary.write_text(json.dumps(progress) + "\n", encoding="utf-8")
+    temporary.replace(path)
 
 
 def _robots_at_goal(telemetry: _Telemetry, tolerance_m: float) -> int:
@@ -399,7 +691,13 @@ def _sigterm_interrupts(terminated: list[bool]) -> Any:
 
 
 def _stop_all(children: list[ChildProcess]) -> None:
-    """SIGTERM every running child (agents brake on it), then SIGKILL stragglers."""
+    """SIGTERM every running child (agents brake on it), then SIGKILL stragglers; the
+    router last, so that the others' last words (zero wheels) still get through."""
+    _stop(c for c in children if c.name != "router")
+    _stop(c for c in children if c.name == "router")
+
+
+def _stop(children: Iterator[ChildProcess]) -> None:
     running = [c for c in children if c.process is not None and c.poll() is None]
     for child in running:
         with contextlib.suppress(ProcessLookupError):

@@ -7,25 +7,14 @@ restores the previous signal handlers afterwards.
 
 from __future__ import annotations
 
-import signal
 import threading
 from typing import Any
+
+from cbfswarm.wire.router import serve_router
 
 __all__ = ["run_router"]
 
 
 def run_router(session: Any, stop: threading.Event | None = None) -> int:
     """Keep a router session open until SIGINT/SIGTERM (or ``stop``) arrives."""
-    stop = stop or threading.Event()
-    previous: dict[signal.Signals, Any] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            previous[sig] = signal.signal(sig, lambda *_: stop.set())
-    try:
-        print(f"cbfswarm security router: running as {session.zid()} (Ctrl-C stops)", flush=True)
-        while not stop.wait(0.5):
-            pass
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return 0
+    return serve_router(session, "cbfswarm security router", stop=stop)
