@@ -24,18 +24,20 @@ from tests.support.launching import (
 
 
 @pytest.mark.parametrize(
-    ("filter_name", "topology"), [("local", "mesh"), ("central", "mesh"), ("local", "router")]
+    ("filter_name", "topology"),
+    [("local", "mesh"), ("central", "mesh"), ("local", "router"), ("central", "secure")],
 )
 def test_lockstep_swarm_equals_the_in_process_run(
     tmp_path: Path, filter_name: str, topology: str
 ) -> None:
-    """Lockstep reproduces the in-process run, with every process a peer of a mesh or
-    a client of the launcher's router."""
+    """Lockstep reproduces the in-process run, with every process a peer of a mesh, a
+    client of the launcher's router, or (``--secure``) a client of a secured profile's
+    router with its own role's TLS certificate, password and access rules."""
     out = tmp_path / "lockstep"
+    network = ["--secure"] if topology == "secure" else ["--topology", topology]
     done = launch(
         out,
-        "--topology",
-        topology,
+        *network,
         "--filter",
         filter_name,
         "--agents",
@@ -64,6 +66,64 @@ def test_lockstep_swarm_equals_the_in_process_run(
     ).trajectory
     assert multi.positions.shape == single.positions.shape
     np.testing.assert_allclose(multi.positions, single.positions, atol=1e-9, rtol=0)
+    assert metrics["network"]["secured"] == (topology == "secure")
+
+
+def test_launch_secure_runs_every_process_as_its_role_and_removes_the_profile(
+    tmp_path: Path,
+) -> None:
+    """``--secure``: a throw-away profile, its router as one more child, every process a
+    TLS client with its role's config; afterwards nothing is left running and the
+    profile (private keys, passwords) is gone."""
+    out = tmp_path / "secure"
+    done = launch(
+        out, "--secure", "--agents", "3", "--clock", "realtime", "--no-plots", "--max-steps", "3000"
+    )
+    assert done.returncode == 0, done.stderr
+    assert_all_stopped(out)
+    first = done.stdout.splitlines()[0]
+    assert "tls/127.0.0.1:" in first and "secured: TLS, passwords, access control" in first
+    profile = Path(first.split("--zenoh-config ", 1)[1].split(")", 1)[0]).parent
+    assert profile.name.startswith("cbfswarm-secure-")
+    assert not profile.exists(), "the throw-away profile outlived the run"
+    processes = json.loads((out / "processes.json").read_text())["current"]
+    assert sorted(processes) == [
+        "agent-r0",
+        "agent-r1",
+        "agent-r2",
+        "coordinator",
+        "router",
+        "simulator",
+    ]
+    assert "cbfswarm security router: running" in (out / "logs" / "router.log").read_text()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["reached_all"] and metrics["collision_steps"] == 0
+    assert metrics["network"]["secured"] and metrics["network"]["endpoint"].startswith("tls/")
+    # The agents' statuses came through the router to the launcher, under the rules.
+    assert metrics["telemetry"]["statuses"] > 0 and metrics["telemetry_decode_errors"] == 0
+
+
+@pytest.mark.parametrize(
+    ("flags", "needle"),
+    [
+        (
+            ["--secure", "--router", "tcp/127.0.0.1:7447"],
+            "--router and --secure exclude each other",
+        ),
+        (["--secure", "--topology", "mesh"], "--secure runs every process as a router's client"),
+        (["--remote-agents"], "--remote-agents needs --router ENDPOINT or --profile DIR"),
+        (["--router", "garbage"], "Endpoints must be of the form"),
+        (["--profile", "/nonexistent"], "no security profile in /nonexistent"),
+    ],
+)
+def test_launch_network_flags_that_contradict_are_one_line_errors(
+    tmp_path: Path, flags: list[str], needle: str
+) -> None:
+    done = launch(tmp_path / "bad", "--agents", "2", *flags, timeout_s=60)
+    assert done.returncode == 2, done.stderr
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("cbfswarm launch: error: "), done.stderr
+    assert needle in lines[0]
 
 
 def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:

@@ -13,7 +13,7 @@ jitter reorders packets as netem's jitter does.
 One :class:`LinkEmulator` serves any number of network namespaces (one netlink socket
 bound in each, opened with ``setns``), each with an uplink queue (the namespace's
 ``OUTPUT``) and a downlink queue (its ``INPUT``). It is run as a process by
-:class:`cbfswarm.experiments.netbed.Bed` (``python -m cbfswarm.experiments.linkem``)
+:class:`cbfswarm.experiments.netbed.Bed` (``python -m cbfswarm.experiments.netbed.linkem``)
 and controlled with one JSON object per line on its standard input::
 
     {"op": "attach", "netns": "NS"}            -> "attached NS"
