@@ -55,6 +55,7 @@ FloatArray = NDArray[np.float64]
 Clock = Literal["lockstep", "realtime"]
 
 IDLE_STATUS_PERIOD_S = 0.2  # heartbeat status while no tick / no pose arrives
+MAX_EVENTS = 1000  # per kind in AgentReport: a flapping link must not grow it forever
 
 
 @dataclass(frozen=True)
@@ -150,6 +151,12 @@ class AgentReport:
     """Steps that took at least one neighbour's whole row (its agent lost or silent)."""
     agents_lost: dict[str, float] = field(default_factory=dict)
     """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
+    liveliness_events: list[tuple[str, str, float]] = field(default_factory=list)
+    """(robot, ``lost`` or ``back``, ``time.time()``): every neighbour's token withdrawn
+    and declared again, in order (the first :data:`MAX_EVENTS`)."""
+    stale_pose_episodes: list[list[float | None]] = field(default_factory=list)
+    """[start, end] (``time.time()``) of each stretch braked for a stale own pose; end
+    ``None`` while it lasts (the first :data:`MAX_EVENTS`)."""
     drops: DropLog = field(default_factory=lambda: DropLog(log), repr=False, compare=False)
     """Dropped bad messages per kind (``drops.counts``), logged at most once a second."""
 
@@ -173,6 +180,8 @@ class AgentReport:
             "stale_neighbor_steps": self.stale_neighbor_steps,
             "uncooperative_steps": self.uncooperative_steps,
             "agents_lost": dict(self.agents_lost),
+            "liveliness_events": [list(event) for event in self.liveliness_events],
+            "stale_pose_episodes": [list(episode) for episode in self.stale_pose_episodes],
             "decode_errors": self.decode_errors,
             "pose_messages": self.pose_messages,
             "pose_messages_per_s": None if math.isnan(messages_per_s) else messages_per_s,
@@ -264,6 +273,7 @@ class Agent:
         self._trust: NeighborTrust | None = None
         self._woken: asyncio.Event | None = None
         self._stale_pose_logged_s = -math.inf
+        self._lost: set[str] = set()  # robots whose token was withdrawn and not yet back
         self._next_status_s = -math.inf
         self._goal: FloatArray | None = None
         self._new_goal = False
@@ -359,9 +369,20 @@ class Agent:
             return
         alive = sample.kind == zenoh.SampleKind.PUT
         self.neighbors.set_alive(robot, alive, time.monotonic())
+        now_wall = time.time()
+        with self._lock:
+            # A token seen again after it was withdrawn: the robot rejoined.
+            changed = not alive or robot in self._lost
+            if alive:
+                self._lost.discard(robot)
+            else:
+                self._lost.add(robot)
+            events = self.report.liveliness_events
+            if changed and len(events) < MAX_EVENTS:
+                events.append((robot, "back" if alive else "lost", now_wall))
         if not alive:
             with self._lock:
-                self.report.agents_lost[robot] = time.time()
+                self.report.agents_lost[robot] = now_wall
             log.warning(
                 "%s: agent %s is gone (liveliness token withdrawn): full responsibility at "
                 "its last pose",
@@ -549,6 +570,9 @@ class Agent:
             self._publish_status(None)
             return
         self.report.stale_pose_steps += 1
+        episodes = self.report.stale_pose_episodes
+        if (not episodes or episodes[-1][1] is not None) and len(episodes) < MAX_EVENTS:
+            episodes.append([time.time(), None])
         now = time.monotonic()
         if now - self._stale_pose_logged_s >= 1.0:
             self._stale_pose_logged_s = now
@@ -574,6 +598,9 @@ class Agent:
         if goal is None:
             goal = position  # no goal yet: hold position
         self._trust = trust
+        episodes = self.report.stale_pose_episodes
+        if episodes and episodes[-1][1] is None:
+            episodes[-1][1] = time.time()  # a fresh own pose again: the braking ended
         if trust is not None:
             self.report.stale_neighbor_steps += bool(trust.stale.any())
             self.report.uncooperative_steps += bool(trust.uncooperative.any())

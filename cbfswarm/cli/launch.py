@@ -98,7 +98,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="S",
         help="the simulator ends the run when no agent has been alive for this long "
-        "[default: the simulator's 10]",
+        "[default: the simulator's 30]",
     )
     group.add_argument(
         "--pose-source",

@@ -419,7 +419,7 @@ def _launch(
     remote = bool(getattr(args, "remote_agents", False))
     children, commands = _children(args, scenario, flags, network, swarm)
     if remote:
-        (out / AGENT_COMMANDS).write_text(json.dumps(commands, indent=2) + "\n", encoding="utf-8")
+        _write_atomically(out / AGENT_COMMANDS, json.dumps(commands, indent=2) + "\n")
     telemetry = _Telemetry(scenario.robot_ids)
     lease_ms = getattr(args, "lease_ms", None)
     interrupted = False
@@ -657,9 +657,13 @@ def _write_progress(out: Path, telemetry: _Telemetry, tolerance_m: float, starte
         ),
         "at_goal": _robots_at_goal(telemetry, tolerance_m),
     }
-    path = out / "progress.json"
-    temporary = path.with_suffix(".json.tmp")
-    temporary.write_text(json.dumps(progress) + "\n", encoding="utf-8")
+    _write_atomically(out / "progress.json", json.dumps(progress) + "\n")
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` so that a reader never sees a partial file (others poll these)."""
+    temporary = path.with_name(path.name + ".tmp")
+    temporary.write_text(text, encoding="utf-8")
     temporary.replace(path)
 
 

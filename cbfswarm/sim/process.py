@@ -109,7 +109,8 @@ class SimulatorOptions:
         lost_timeout_s: How long no agent may hold its liveliness token before the run
             ends (``agents_lost``) (s). Meanwhile every robot brakes; lockstep waits
             for an agent before the next tick. A restarted Zenoh router withdraws every
-            token at once and the clients declare them again within seconds, so this is
+            token at once and the clients declare them again once it is back (measured on
+            a loaded 2-core machine: a Python router took up to 10 s to start), so this is
             not 0.
     """
 
@@ -121,7 +122,7 @@ class SimulatorOptions:
     wheel_timeout_s: float = 1.0
     faults: FaultConfig | None = None
     cell_size_m: float | None = None
-    lost_timeout_s: float = 10.0
+    lost_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
         validate_id("swarm", self.swarm)

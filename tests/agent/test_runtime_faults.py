@@ -118,6 +118,11 @@ async def test_a_neighbour_whose_agent_dies_is_avoided_with_full_responsibility(
         await until(lambda: bool(agent.neighbors.cooperative(("r1",), time.monotonic(), 0.0)[0]))
         command = await tick(tool, wheels, 2)
         assert (command.vx_mps, command.vy_mps) == (half[0], half[1])
+        # Its report says when r1 went and came back (what a rehearsal checks against
+        # the time a link went down).
+        events = agent.report.liveliness_events
+        assert [(robot, kind) for robot, kind, _ in events] == [("r1", "lost"), ("r1", "back")]
+        assert lost_at <= events[0][2] <= events[1][2] <= time.time()
         token.undeclare()
 
 
@@ -190,6 +195,7 @@ async def test_an_agent_that_loses_its_own_pose_brakes_and_says_so() -> None:
         assert moving.vx_mps is not None and moving.vx_mps > 0.0
         stop.set()
         await feeder
+        cut_at = time.time()
         status = await asyncio.to_thread(
             statuses.wait_for, lambda s: s.filter_status == "stale_pose"
         )
@@ -200,6 +206,16 @@ async def test_an_agent_that_loses_its_own_pose_brakes_and_says_so() -> None:
         latest = wheels.items[-1]
         assert (latest.vx_mps, latest.vy_mps, latest.left, latest.right) == (0.0, 0.0, 0.0, 0.0)
         assert agent.report.stale_pose_steps > 0
+        # Poses again: it moves again, and its report has the one braking stretch.
+        stop.clear()
+        feeder = asyncio.create_task(publish_poses(tool, ages, stop))
+        count = len(wheels.items)
+        await until(lambda: any((c.vx_mps or 0.0) > 0.0 for c in wheels.items[count:]))
+        stop.set()
+        await feeder
+        # It began when the last pose (sent up to 0.02 s before the cut) aged past 0.3 s.
+        [(start, end)] = agent.report.stale_pose_episodes
+        assert end is not None and cut_at + 0.25 <= start <= end <= time.time()
 
 
 @pytest.mark.asyncio

@@ -77,7 +77,7 @@ def test_launch_secure_runs_every_process_as_its_role_and_removes_the_profile(
     profile (private keys, passwords) is gone."""
     out = tmp_path / "secure"
     done = launch(
-        out, "--secure", "--agents", "3", "--clock", "realtime", "--no-plots", "--max-steps", "3000"
+        out, "--secure", "--agents", "3", "--radius", "0.5", "--clock", "realtime", "--no-plots"
     )
     assert done.returncode == 0, done.stderr
     assert_all_stopped(out)

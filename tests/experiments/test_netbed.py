@@ -11,6 +11,7 @@ checks that nothing it started is left running.
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 import time
@@ -67,6 +68,8 @@ def figures(result: RehearsalResult) -> dict[str, Any]:
         "watchdog_stops": sim.get("watchdog_stops"),
         "stale_neighbor_steps": sum(a["stale_neighbor_steps"] for a in result.agents.values()),
         "stale_pose_steps": sum(a["stale_pose_steps"] for a in result.agents.values()),
+        "stale_pose_reports": telemetry.get("stale_pose_reports"),
+        "stale_neighbor_reports": telemetry.get("stale_neighbor_reports"),
         "uncooperative_steps": sum(a["uncooperative_steps"] for a in result.agents.values()),
         "max_status_gap_s": telemetry.get("max_status_gap_s"),
         "min_pair_distance_m": metrics.get("min_pair_distance_m"),
@@ -228,6 +231,23 @@ def test_twenty_percent_loss_and_100ms_delay_on_every_robot_link(
     finish(rehearsal, bed)
 
 
+def braked_during(report: dict[str, Any], start: float, end: float) -> bool:
+    """Whether an agent's report has a stretch braked for a stale own pose that began
+    between ``start`` and ``end`` (wall clock) and ended (it drove on afterwards)."""
+    return any(
+        start <= began <= end and ended is not None
+        for began, ended in report["stale_pose_episodes"]
+    )
+
+
+def saw(report: dict[str, Any], robot: str, kind: str, start: float, end: float) -> bool:
+    """Whether an agent saw ``robot``'s liveliness token go (``lost``) or come back
+    (``back``) between ``start`` and ``end``."""
+    return any(
+        r == robot and k == kind and start <= t <= end for r, k, t in report["liveliness_events"]
+    )
+
+
 def test_a_robot_link_down_for_3_s_then_back(
     make_bed: MakeBed, tmp_path: Path, record_property: Callable[[str, object], None]
 ) -> None:
@@ -239,23 +259,29 @@ def test_a_robot_link_down_for_3_s_then_back(
     rehearsal.start()
     rehearsal.wait_moving()
     time.sleep(2.0)
+    down_at = time.time()
     bed.link_down("r3")
     try:
         assert "NO-CARRIER" in bed.run("r3", ["ip", "link", "show", "eth0"]).stdout
         time.sleep(3.0)
     finally:
+        up_at = time.time()
         bed.link_up("r3")
     result = rehearsal.wait(RUN_TIMEOUT_S)
     metrics = assert_safe_and_arrived(result)
-    telemetry = metrics["telemetry"]["robots"]
-    # r3 went unheard for the outage, then reported again (and arrived: reached_all).
-    assert telemetry["r3"]["max_gap_s"] >= 2.5
-    # It braked on its own: its pose stopped arriving.
-    assert result.agents["r3"]["stale_pose_steps"] >= 10
-    # The others lost it and took its whole row while it was away.
+    agents = result.agents
+    # r3 braked on its own (its poses stopped coming) and drove on after the outage.
+    assert braked_during(agents["r3"], down_at, up_at), agents["r3"]["stale_pose_episodes"]
+    # Every other agent lost r3 during the outage (the router's 1 s lease) and saw it
+    # come back after; meanwhile they took its whole row.
     others = [robot for robot in ROBOTS if robot != "r3"]
-    assert all("r3" in result.agents[robot]["agents_lost"] for robot in others)
+    for robot in others:
+        assert saw(agents[robot], "r3", "lost", down_at, up_at), (robot, agents[robot])
+        assert saw(agents[robot], "r3", "back", up_at, math.inf), (robot, agents[robot])
+    telemetry = metrics["telemetry"]["robots"]
     assert sum(telemetry[robot]["uncooperative"] for robot in others) > 0
+    # The launcher did not hear r3 for the outage, then did again (and it arrived).
+    assert telemetry["r3"]["max_gap_s"] >= 2.5
     found = figures(result)
     record_property("figures", found)
     print("bed, r3 down 3 s:", json.dumps(found))
@@ -268,19 +294,27 @@ def test_the_router_restarted_mid_run(
     """The base station's router goes away for 2 s and comes back: every agent brakes
     (no poses), every client reconnects, the run completes."""
     bed = make_bed(ROBOTS)
-    rehearsal = Rehearsal(bed, tmp_path / "run", FLAGS)
+    # A Python router took up to 10 s to start on a loaded machine: more grace than the
+    # simulator's 30 s default before it gives up on agents that are all gone.
+    rehearsal = Rehearsal(bed, tmp_path / "run", [*FLAGS, "--lost-timeout", "120"])
     rehearsal.start()
     rehearsal.wait_moving()
     time.sleep(2.0)
+    stopped_at = time.time()
     assert rehearsal.stop_router() == 0
     time.sleep(2.0)
+    started_at = time.time()
     rehearsal.start_router()
     result = rehearsal.wait(RUN_TIMEOUT_S)
     assert_safe_and_arrived(result)
     for robot, report in result.agents.items():
-        assert report["stale_pose_steps"] > 0, robot  # braked while the router was away
-    telemetry = result.metrics["telemetry"]["robots"]  # type: ignore[index]
-    assert all(telemetry[robot]["max_gap_s"] >= 1.5 for robot in ROBOTS), telemetry
+        # Braked while the router was away, drove on after it came back ...
+        assert braked_during(report, stopped_at, started_at), (robot, report)
+        # ... having lost every other robot's token with the router and seen it again.
+        for other in ROBOTS:
+            if other != robot:
+                assert saw(report, other, "lost", stopped_at, started_at), (robot, other)
+                assert saw(report, other, "back", started_at, math.inf), (robot, other)
     found = figures(result)
     record_property("figures", found)
     print("bed, router restarted:", json.dumps(found))

@@ -307,20 +307,27 @@ class Bed:
                 process.wait()
         return int(process.returncode)
 
-    def stop_all(self) -> None:
-        """Stop every process :meth:`start` started (SIGTERM all, then SIGKILL)."""
-        running = [p for p in self._processes if p.poll() is None]
-        for process in running:
-            with contextlib.suppress(ProcessLookupError):
-                process.send_signal(signal.SIGTERM)
+    @staticmethod
+    def stop_many(processes: Sequence[subprocess.Popen[Any]]) -> list[int]:
+        """:meth:`stop` for several at once (SIGTERM all, then SIGKILL whoever is left
+        after the grace); their exit statuses."""
+        for process in processes:
+            if process.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    process.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + STOP_GRACE_S
-        for process in running:
+        for process in processes:
             try:
                 process.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     process.kill()
                 process.wait()
+        return [int(process.returncode) for process in processes]
+
+    def stop_all(self) -> None:
+        """Stop every process :meth:`start` started (SIGTERM all, then SIGKILL)."""
+        self.stop_many([p for p in self._processes if p.poll() is None])
         self._processes = [p for p in self._processes if p.poll() is None]
 
     def processes_inside(self) -> dict[str, list[int]]:

@@ -213,7 +213,8 @@ class Rehearsal:
             raise BedError(f"the run did not end within {timeout_s:g} s") from None
         wall_s = time.monotonic() - self._started_s
         links = self.bed.link_stats()
-        codes = {robot: Bed.stop(process) for robot, process in self.agents.items()}
+        # All at once: an agent still running after the simulator ended brakes (no poses).
+        codes = dict(zip(self.agents, Bed.stop_many(list(self.agents.values())), strict=True))
         metrics_path = self.out / "metrics.json"
         metrics = None
         if returncode == 0 and metrics_path.exists():
