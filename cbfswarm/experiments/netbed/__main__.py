@@ -73,8 +73,9 @@ def _parser() -> Any:
         "rehearse",
         help="run a swarm on the bed and print the figures",
         description="Router and `cbfswarm launch --remote-agents` on the base host, one "
-        "agent per robot host; arguments after -- go to `cbfswarm launch` (default: "
-        "--clock realtime). Writes the launcher's outputs, logs/ and agents/ to --out.",
+        "agent per robot host; arguments after -- go to `cbfswarm launch` (--clock "
+        "realtime unless given). Writes the launcher's outputs, logs/, agents/ (each "
+        "agent's report) and rehearsal.json (the figures) to --out.",
     )
     common(rehearse)
     rehearse.add_argument("--out", type=Path, default=Path("results/netbed"), help="output folder")
@@ -112,9 +113,11 @@ def _rehearse(args: Any) -> int:
     robots = _robot_ids(args)
     faults = _faults_of(args)
     out: Path = args.out
-    launch_flags = args.launch or ["--clock", "realtime"]
+    launch_flags = list(args.launch)
+    if "--clock" not in launch_flags:
+        launch_flags = ["--clock", "realtime", *launch_flags]
     if "--no-plots" not in launch_flags:
-        launch_flags = [*launch_flags, "--no-gif"]
+        launch_flags.append("--no-gif")
     events = sorted(
         [(at, "down", robot, length) for robot, at, length in args.down]
         + ([(args.restart_router, "router", "", 2.0)] if args.restart_router is not None else [])
@@ -182,16 +185,18 @@ def _rehearse(args: Any) -> int:
         )
         return 1
     reach = summary["reach_time_s"]
+    telemetry = summary["telemetry"]
     print(
         f"netbed: reached all {summary['reached_all']}, collisions "
         f"{summary['collision_steps']}, min distance {summary['min_pair_distance_m']:.4f} m, "
         f"reach {'n/a' if reach is None else f'{reach:.1f} s'}; "
         f"{sim.get('tick_rate_hz', 0):.1f} Hz, pose->command median "
         f"{1e3 * (sim.get('latency_median_s') or 0):.0f} ms p99 "
-        f"{1e3 * (sim.get('latency_p99_s') or 0):.0f} ms; agents' steps with a stale "
-        f"neighbour {summary['agents']['stale_neighbor_steps']}, braked on a stale own pose "
-        f"{summary['agents']['stale_pose_steps']}, with a lost neighbour "
-        f"{summary['agents']['uncooperative_steps']}; details in {out / 'rehearsal.json'}"
+        f"{1e3 * (sim.get('latency_p99_s') or 0):.0f} ms; of {telemetry.get('statuses')} "
+        f"statuses, {telemetry.get('stale_neighbor_reports')} with a stale neighbour, "
+        f"{telemetry.get('uncooperative_reports')} with a lost one, "
+        f"{telemetry.get('stale_pose_reports')} braked on a stale own pose; details in "
+        f"{out / 'rehearsal.json'}"
     )
     return 0
 

@@ -41,6 +41,7 @@ import math
 import os
 import random
 import selectors
+import signal
 import socket
 import struct
 import sys
@@ -432,6 +433,9 @@ def _handle(emulator: LinkEmulator, line: str) -> str | None:
 
 def main() -> int:
     """Serve requests from standard input (see the module doc) until it closes."""
+    # Ctrl-C at the terminal is for the process that controls this one: it closes the
+    # input, and the held packets are released then.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     emulator = LinkEmulator()
     control = sys.stdin.fileno()
     os.set_blocking(control, False)

@@ -97,6 +97,10 @@ class Rehearsal:
         """Router, launcher, then one agent per robot host."""
         self.logs.mkdir(parents=True, exist_ok=True)
         (self.out / "agents").mkdir(exist_ok=True)
+        # A previous run's files must not be taken for this one's (they are polled).
+        stale = ["agent_commands.json", "progress.json", "metrics.json", "processes.json"]
+        for path in [*(self.out / name for name in stale), *(self.out / "agents").glob("*.json")]:
+            path.unlink(missing_ok=True)
         if self.secure:
             from cbfswarm.wire.security import init_profile
 
