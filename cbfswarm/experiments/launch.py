@@ -281,7 +281,8 @@ def _network(args: argparse.Namespace, swarm: str, robots: tuple[str, ...]) -> I
         return
     profile_dir = getattr(args, "profile", None)
     if profile_dir is not None:
-        profile = load_profile(profile_dir)
+        # Absolute: the agents' command lines (agent_commands.json) name their files.
+        profile = load_profile(Path(profile_dir).resolve())
         if profile.swarm != swarm:
             raise CbfSwarmError(
                 f"--profile {profile_dir} is for swarm {profile.swarm!r}, not {swarm!r}"

@@ -19,10 +19,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from cbfswarm.experiments.netbed import (
     PREFIX,
     SUBNET,
     Bed,
+    BedError,
     LinkFaults,
     Rehearsal,
     RehearsalResult,
@@ -85,6 +88,19 @@ def finish(rehearsal: Rehearsal, bed: Bed) -> None:
 
 
 # ------------------------------------------------------------------ the bed itself
+def test_bad_hosts_and_faults_are_refused_before_anything_is_built() -> None:
+    for names in (["sw"], ["a b"], ["r0", "r0"], ["base"]):
+        with pytest.raises(BedError):
+            Bed(names)
+    for bad in ({"loss": 1.0}, {"loss": -0.1}, {"delay_ms": float("nan")}, {"jitter_ms": -1}):
+        with pytest.raises(ValueError):
+            LinkFaults(**bad)
+    assert LinkFaults(loss=0.2, delay_ms=100, jitter_ms=20).describe() == (
+        "loss 20% delay 100ms 20ms"
+    )
+    assert not LinkFaults().active and LinkFaults().describe() == "none"
+
+
 def _echo_server(bed: Bed) -> subprocess.Popen[bytes]:
     code = (
         "import socket\n"

@@ -9,13 +9,14 @@ import contextlib
 import itertools
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -30,7 +31,6 @@ __all__ = [
     "Bed",
     "BedError",
     "Host",
-    "bed",
     "bed_unavailable",
     "remove_leftovers",
 ]
@@ -53,6 +53,7 @@ LINKEM = [
 ]
 
 _beds = itertools.count()
+_HOST_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 class BedError(CbfSwarmError, RuntimeError):
@@ -76,11 +77,9 @@ class Host:
     port: str
 
 
-def _run(argv: Sequence[str], *, check: bool = True, stdin: str | None = None) -> str:
+def _run(argv: Sequence[str], *, check: bool = True) -> str:
     """Run a setup command; BedError with its stderr when it fails."""
-    done = subprocess.run(
-        list(argv), input=stdin, capture_output=True, text=True, timeout=30, check=False
-    )
+    done = subprocess.run(list(argv), capture_output=True, text=True, timeout=30, check=False)
     if check and done.returncode != 0:
         reason = (done.stderr or done.stdout).strip().splitlines()
         raise BedError(f"{' '.join(argv)}: {reason[-1] if reason else f'exit {done.returncode}'}")
@@ -101,7 +100,7 @@ def _alive(pid: int) -> bool:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:
+    except PermissionError:  # someone else's process: alive
         return True
     return True
 
@@ -178,6 +177,11 @@ class Bed:
         names = [BASE, *robots, *extra]
         if len(set(names)) != len(names):
             raise BedError(f"host names must be unique, got {names}")
+        bad = [n for n in names if not _HOST_NAME.fullmatch(n) or n == SWITCH]
+        if bad:
+            raise BedError(
+                f"host names must match [A-Za-z0-9_-]{{1,64}} and not be {SWITCH!r}: {bad}"
+            )
         if len(robots) + len(extra) > 200:
             raise BedError("at most 200 robot and extra hosts fit the bed's /24")
         self.tag = f"{PREFIX}-{os.getpid()}x{next(_beds)}"
@@ -436,10 +440,3 @@ class Bed:
             emulator.wait()
         if emulator.stdout is not None:
             emulator.stdout.close()
-
-
-@contextlib.contextmanager
-def bed(robots: Sequence[str], extra: Sequence[str] = ()) -> Iterator[Bed]:
-    """A :class:`Bed`, destroyed afterwards whatever happens."""
-    with Bed(robots, extra) as created:
-        yield created
