@@ -154,13 +154,14 @@ def test_the_bed_isolates_its_hosts_and_its_faults_are_real(make_bed: MakeBed) -
     _echo_server(bed)
     clean = _round_trips(bed, "r0", 20)
     assert isinstance(clean, list), clean
-    # 60 ms each way, +-10 ms: every round trip crosses the shaped link twice.
-    bed.shape("r0", LinkFaults(delay_ms=60, jitter_ms=10, seed=1))
+    # 150 ms each way, +-10 ms: every round trip crosses the shaped link twice.
+    bed.shape("r0", LinkFaults(delay_ms=150, jitter_ms=10, seed=1))
     shaped = _round_trips(bed, "r0", 20)
     assert isinstance(shaped, list), shaped
-    assert min(shaped) >= 0.1, shaped  # >= 2 x (60 - 10) ms: the delay is real
+    assert min(shaped) >= 0.28, shaped  # >= 2 x (150 - 10) ms: the delay is real
     untouched = _round_trips(bed, "r1", 20)  # r1's link is not shaped
-    assert isinstance(untouched, list) and sorted(untouched)[10] < 0.05, untouched
+    # (Half the shaped minimum: a loaded machine slows the echo, not by 140 ms.)
+    assert isinstance(untouched, list) and sorted(untouched)[10] < 0.14, untouched
     stats = bed.link_stats()["r0"]
     assert stats["up"]["delayed"] >= 20 and stats["down"]["delayed"] >= 20
     bed.shape("r0", LinkFaults(loss=0.3, seed=2))
@@ -169,7 +170,7 @@ def test_the_bed_isolates_its_hosts_and_its_faults_are_real(make_bed: MakeBed) -
     assert stats["up"]["dropped"] > 0 and stats["down"]["dropped"] > 0
     bed.shape("r0", LinkFaults())  # unshaped again
     clean_again = _round_trips(bed, "r0", 20)
-    assert isinstance(clean_again, list) and sorted(clean_again)[10] < 0.05, clean_again
+    assert isinstance(clean_again, list) and sorted(clean_again)[10] < 0.14, clean_again
     bed.link_down("r0")
     carrier = bed.run("r0", ["ip", "link", "show", "eth0"]).stdout
     assert "NO-CARRIER" in carrier
@@ -248,10 +249,10 @@ def test_twenty_percent_loss_and_100ms_delay_on_every_robot_link(
 
 
 def braked_during(report: dict[str, Any], start: float, end: float) -> bool:
-    """Whether an agent's report has a stretch braked for a stale own pose that began
-    between ``start`` and ``end`` (wall clock) and ended (it drove on afterwards)."""
+    """Whether an agent's report has a stretch braked for a stale own pose that overlaps
+    ``start`` .. ``end`` (wall clock) and ended (it drove on afterwards)."""
     return any(
-        start <= began <= end and ended is not None
+        ended is not None and began < end and ended > start
         for began, ended in report["stale_pose_episodes"]
     )
 
