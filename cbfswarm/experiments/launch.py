@@ -85,12 +85,15 @@ class ChildProcess:
         # Append: a restarted child keeps the log of its previous life.
         log = self.log_path.open("ab")
         try:
-            self.process = subprocess.Popen(
-                self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
-            )
+            # A Ctrl-C or SIGTERM between the fork and Popen's return would unwind the
+            # launcher with the new child unrecorded: never stopped, never listed.
+            with _interrupts_deferred():
+                self.process = subprocess.Popen(
+                    self.argv, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL
+                )
+                self.pids.append(self.process.pid)
         finally:
             log.close()
-        self.pids.append(self.process.pid)
 
     @property
     def pid(self) -> int:
@@ -115,6 +118,28 @@ class ChildProcess:
             return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
         except OSError:
             return ""
+
+
+@contextlib.contextmanager
+def _interrupts_deferred() -> Iterator[None]:
+    """SIGINT and SIGTERM that arrive inside the block take effect at its end (raised
+    again once the previous handlers are back), so the block is never cut short. Only on
+    the main thread (elsewhere signals are not delivered to Python code anyway)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {
+        sig: signal.signal(sig, lambda signum, _: pending.append(signum)) for sig in signals
+    }
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, signal.SIG_DFL if handler is None else handler)
+        for signum in dict.fromkeys(pending):
+            signal.raise_signal(signum)
 
 
 @dataclass

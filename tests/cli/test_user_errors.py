@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import signal
 import socket
 import subprocess
@@ -18,7 +19,7 @@ from cbfswarm.cli import COMMANDS, build_parser, main
 from cbfswarm.cli.options import default_text
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.sim.trajectory import Trajectory
-from tests.support.launching import CLI, assert_all_stopped, kill_everything
+from tests.support.launching import CLI, assert_all_stopped, kill_everything, processes_running
 
 
 def one_line_error(err: str, command: str) -> str:
@@ -182,15 +183,21 @@ def test_ctrl_c_during_the_suite_stops_the_workers_without_tracebacks(tmp_path: 
 
 def test_ctrl_c_while_the_swarm_starts_stops_everything(tmp_path: Path) -> None:
     out = tmp_path / "swarm"
+    # A swarm id of its own: a child the launcher failed to record still carries it.
+    swarm = f"ctrlc{os.getpid()}"
     try:
         code, err = _interrupt_after(
-            ["launch", "--agents", "3", "--clock", "realtime", "--out", str(out)], "endpoint"
+            ["launch", "--agents", "3", "--clock", "realtime", "--swarm", swarm, "--out", str(out)],
+            "endpoint",
         )
         assert code == 130, err
         assert "Traceback" not in err and "interrupted" in err
         assert_all_stopped(out)
+        assert processes_running("--swarm", swarm) == []
     finally:
         kill_everything(out)
+        for pid in processes_running("--swarm", swarm):
+            os.kill(pid, signal.SIGKILL)
 
 
 def _closed_port() -> int:

@@ -8,10 +8,12 @@ import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from cbfswarm.experiments.launch import ChildProcess
 from cbfswarm.sim.runner import SimConfig, simulate
 from cbfswarm.sim.scenarios import circle_swap
 from cbfswarm.sim.trajectory import Trajectory
@@ -162,6 +164,35 @@ def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:
     assert launcher.returncode == 1
     assert "agent-r1" in stderr and "every process stopped" in stderr
     assert_all_stopped(out)
+
+
+def test_an_interrupt_while_a_child_starts_still_records_the_child(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C landing between the fork and Popen's return: the launcher still unwinds
+    (KeyboardInterrupt), but only after the child is recorded, so it gets stopped (an
+    unrecorded one outlived a launcher interrupted while starting its swarm)."""
+    real_popen = subprocess.Popen
+    started: list[subprocess.Popen[bytes]] = []
+
+    def interrupted(*args: Any, **kwargs: Any) -> subprocess.Popen[bytes]:
+        process = real_popen(*args, **kwargs)
+        started.append(process)
+        signal.raise_signal(signal.SIGINT)  # before Popen has returned
+        return process
+
+    monkeypatch.setattr(subprocess, "Popen", interrupted)
+    child = ChildProcess(
+        "sleeper", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "log"
+    )
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            child.start()
+        assert child.process is started[0] and child.pids == [started[0].pid]
+    finally:
+        for process in started:
+            process.kill()
+            process.wait()
 
 
 def test_ctrl_c_on_the_launcher_stops_everything(tmp_path: Path) -> None:

@@ -58,6 +58,23 @@ def kill_everything(out: Path) -> None:
                 break
 
 
+def processes_running(*words: str) -> list[int]:
+    """PIDs of running processes whose command line has every one of ``words`` as an
+    argument (finds children nobody recorded, e.g. by a unique ``--swarm`` id)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit() or int(entry) == os.getpid():
+            continue
+        try:
+            with open(f"/proc/{entry}/cmdline", "rb") as cmdline:
+                argv = cmdline.read().decode(errors="replace").split("\0")
+        except OSError:
+            continue
+        if all(word in argv for word in words) and alive(int(entry)):
+            found.append(int(entry))
+    return found
+
+
 def assert_all_stopped(out: Path) -> None:
     """Every process the launcher ever started (restarted agents included) is gone."""
     pids = json.loads((out / "processes.json").read_text())["all"]
