@@ -22,7 +22,10 @@ import zenoh
 
 from cbfswarm import wire
 from tests.support import messages, waiting
+from tests.support.netbed import make_bed
 from tests.support.zenoh import session_pair
+
+__all__ = ["make_bed"]  # the network-namespace test bed fixture (tests/support/netbed.py)
 
 # --------------------------------------------------------------------------------------
 # Zenoh sessions on loopback

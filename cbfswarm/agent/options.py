@@ -6,17 +6,19 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 from cbfswarm import wire
 from cbfswarm.wire.faults import FaultConfig
 from cbfswarm.wire.receive import DropLog
 
-__all__ = ["AgentOptions", "AgentReport", "Clock"]
+__all__ = ["MAX_EVENTS", "AgentOptions", "AgentReport", "Clock"]
 
 log = logging.getLogger("cbfswarm.agent")
 
 Clock = Literal["lockstep", "realtime"]
+
+MAX_EVENTS = 1000  # per kind in AgentReport: a flapping link must not grow it forever
 
 
 @dataclass(frozen=True)
@@ -106,8 +108,18 @@ class AgentReport:
     """Steps that raised unexpectedly: the robot braked, the loop went on."""
     stale_pose_steps: int = 0
     """Realtime steps braked because the robot's own pose was missing or too old."""
+    stale_neighbor_steps: int = 0
+    """Steps that kept an inflated distance from at least one stale neighbour."""
+    uncooperative_steps: int = 0
+    """Steps that took at least one neighbour's whole row (its agent lost or silent)."""
     agents_lost: dict[str, float] = field(default_factory=dict)
     """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
+    liveliness_events: list[tuple[str, str, float]] = field(default_factory=list)
+    """(robot, ``lost`` or ``back``, ``time.time()``): every neighbour's token withdrawn
+    and declared again, in order (the first :data:`MAX_EVENTS`)."""
+    stale_pose_episodes: list[list[float | None]] = field(default_factory=list)
+    """[start, end] (``time.time()``) of each stretch braked for a stale own pose; end
+    ``None`` while it lasts (the first :data:`MAX_EVENTS`)."""
     drops: DropLog = field(default_factory=lambda: DropLog(log), repr=False, compare=False)
     """Dropped bad messages per kind (``drops.counts``), logged at most once a second."""
 
@@ -116,6 +128,29 @@ class AgentReport:
         """Messages dropped as bad input: rejected by the decoder or by the receiver's
         checks (:mod:`cbfswarm.wire.receive`, :mod:`cbfswarm.agent.bad_input`)."""
         return self.drops.total
+
+    def to_dict(self) -> dict[str, Any]:
+        """The counters as JSON-ready values (what ``cbfswarm agent --report`` writes)."""
+        messages_per_s, bytes_per_s = self.pose_message_rate_per_s()
+        return {
+            "steps": self.steps,
+            "infeasible": self.infeasible,
+            "goals_accepted": self.goals_accepted,
+            "goals_rejected": self.goals_rejected,
+            "central_timeouts": self.central_timeouts,
+            "step_errors": self.step_errors,
+            "stale_pose_steps": self.stale_pose_steps,
+            "stale_neighbor_steps": self.stale_neighbor_steps,
+            "uncooperative_steps": self.uncooperative_steps,
+            "agents_lost": dict(self.agents_lost),
+            "liveliness_events": [list(event) for event in self.liveliness_events],
+            "stale_pose_episodes": [list(episode) for episode in self.stale_pose_episodes],
+            "decode_errors": self.decode_errors,
+            "pose_messages": self.pose_messages,
+            "pose_messages_per_s": None if math.isnan(messages_per_s) else messages_per_s,
+            "pose_bytes_per_s": None if math.isnan(bytes_per_s) else bytes_per_s,
+            "last_error": self.last_error,
+        }
 
     def pose_message_rate_per_s(self) -> tuple[float, float]:
         """(messages, bytes) per second over the counted window (NaN without one)."""

@@ -35,7 +35,7 @@ from cbfswarm.agent.central_client import CentralClient
 from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.agent.drivers.sim import SimWheelDriver
 from cbfswarm.agent.neighbors import NeighborPose, NeighborTable
-from cbfswarm.agent.options import AgentOptions, AgentReport
+from cbfswarm.agent.options import MAX_EVENTS, AgentOptions, AgentReport
 from cbfswarm.agent.pipeline import RobotController, StepCommand
 from cbfswarm.agent.pose_sources import PoseSource, SourceLink, make_pose_source
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
@@ -131,6 +131,7 @@ class Agent:
         self._trust: NeighborTrust | None = None
         self._woken: asyncio.Event | None = None
         self._stale_pose_logged_s = -math.inf
+        self._lost: set[str] = set()  # robots whose token was withdrawn and not yet back
         self._next_status_s = -math.inf
         self._goal: FloatArray | None = None
         self._new_goal = False
@@ -226,9 +227,20 @@ class Agent:
             return
         alive = sample.kind == zenoh.SampleKind.PUT
         self.neighbors.set_alive(robot, alive, time.monotonic())
+        now_wall = time.time()
+        with self._lock:
+            # A token seen again after it was withdrawn: the robot rejoined.
+            changed = not alive or robot in self._lost
+            if alive:
+                self._lost.discard(robot)
+            else:
+                self._lost.add(robot)
+            events = self.report.liveliness_events
+            if changed and len(events) < MAX_EVENTS:
+                events.append((robot, "back" if alive else "lost", now_wall))
         if not alive:
             with self._lock:
-                self.report.agents_lost[robot] = time.time()
+                self.report.agents_lost[robot] = now_wall
             log.warning(
                 "%s: agent %s is gone (liveliness token withdrawn): full responsibility at "
                 "its last pose",
@@ -416,6 +428,9 @@ class Agent:
             self._publish_status(None)
             return
         self.report.stale_pose_steps += 1
+        episodes = self.report.stale_pose_episodes
+        if (not episodes or episodes[-1][1] is not None) and len(episodes) < MAX_EVENTS:
+            episodes.append([time.time(), None])
         now = time.monotonic()
         if now - self._stale_pose_logged_s >= 1.0:
             self._stale_pose_logged_s = now
@@ -441,6 +456,12 @@ class Agent:
         if goal is None:
             goal = position  # no goal yet: hold position
         self._trust = trust
+        episodes = self.report.stale_pose_episodes
+        if episodes and episodes[-1][1] is None:
+            episodes[-1][1] = time.time()  # a fresh own pose again: the braking ended
+        if trust is not None:
+            self.report.stale_neighbor_steps += bool(trust.stale.any())
+            self.report.uncooperative_steps += bool(trust.uncooperative.any())
         if self.config.filter == "local":
             command = self.controller.step(
                 position,

@@ -36,6 +36,7 @@ COMMANDS: dict[str, str] = {
     "record": "record every message of a live swarm (simulated or real robots) into an MCAP file",
     "report": "metrics, plots and the filter's decisions of a recorded run (MCAP file)",
     "view": "watch a live swarm in the browser, or replay a recording",
+    "router": "run a Zenoh router (no zenohd needed): every swarm process connects as a client",
 }
 """Command -> its one-line help (module ``cbfswarm.cli.<command>``)."""
 

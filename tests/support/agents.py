@@ -96,6 +96,13 @@ class FakeAgents:
         if token is not None:
             token.undeclare()
 
+    def rejoin(self, robot: str) -> None:
+        """The agent of ``robot`` is back (its token declared again)."""
+        if robot not in self.tokens:
+            self.tokens[robot] = self.session.liveliness().declare_token(
+                alive_key(self.swarm, robot)
+            )
+
     def close(self) -> None:
         for subscriber in self.subscribers:
             subscriber.undeclare()
