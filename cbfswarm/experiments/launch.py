@@ -470,7 +470,7 @@ def _launch(
             )
             if getattr(args, "record", None) is not None:
                 # Subscribed before any child starts: the recording misses nothing.
-                recorder = _recorder(session, args, scenario, config).start()
+                recorder = _recorder(session, args, scenario, config, network).start()
             secured = " (secured: TLS, passwords, access control)" if network.profile else ""
             print(
                 f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock "
@@ -579,8 +579,15 @@ def _launch(
     return 0
 
 
-def _recorder(session: Any, args: argparse.Namespace, scenario: Scenario, config: SimConfig) -> Any:
-    """A recorder of this run, with what the report needs to know of it."""
+def _recorder(
+    session: Any,
+    args: argparse.Namespace,
+    scenario: Scenario,
+    config: SimConfig,
+    network: Network,
+) -> Any:
+    """A recorder of this run, with what the report needs to know of it (every value a
+    string: MCAP metadata has no null)."""
     from cbfswarm.experiments.record import SwarmRecorder, parse_topics
 
     run_info = {
@@ -589,8 +596,8 @@ def _recorder(session: Any, args: argparse.Namespace, scenario: Scenario, config
         "scenario": scenario.name,
         "robot_ids": json.dumps(list(scenario.robot_ids)),
         "config": json.dumps(asdict(config)),
-        "topology": getattr(args, "topology", "mesh"),
-        "pose_source": getattr(args, "pose_source", "frames"),
+        "topology": network.kind,
+        "pose_source": getattr(args, "pose_source", None) or "frames",
     }
     topics = parse_topics(getattr(args, "record_topics", None))
     return SwarmRecorder(session, args.record, args.swarm, run_info, topics=topics)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from cbfswarm.cli import main
-from tests.cli.test_user_errors import one_line_error
+from tests.support.launching import one_line_error
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -19,16 +19,13 @@ from cbfswarm.cli import COMMANDS, build_parser, main
 from cbfswarm.cli.options import default_text
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.sim.trajectory import Trajectory
-from tests.support.launching import CLI, assert_all_stopped, kill_everything, processes_running
-
-
-def one_line_error(err: str, command: str) -> str:
-    """The single error line a command printed (and no traceback)."""
-    assert "Traceback" not in err, err
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert lines, "no error printed"
-    assert lines[-1].startswith(f"cbfswarm {command}: error: "), err
-    return lines[-1]
+from tests.support.launching import (
+    CLI,
+    assert_all_stopped,
+    kill_everything,
+    one_line_error,
+    processes_running,
+)
 
 
 @pytest.mark.parametrize(

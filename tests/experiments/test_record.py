@@ -34,7 +34,7 @@ from cbfswarm.experiments.report import load_run
 from cbfswarm.sim.runner import RunMetrics, SimConfig, simulate
 from cbfswarm.sim.scenarios import circle_swap
 from cbfswarm.sim.trajectory import Trajectory
-from tests.support.launching import CLI, DS, assert_all_stopped, running_swarm
+from tests.support.launching import CLI, DS, assert_all_stopped, endpoint_of_running, running_swarm
 from tests.support.messages import pose
 from tests.support.recording import AGENTS
 from tests.support.waiting import wait_until
@@ -211,14 +211,6 @@ def test_stopping_the_recorder_leaves_a_readable_file(
     assert opened.metadata[RECORDER_METADATA]["dropped"] == "0"
     run = load_run(opened, SimConfig(), lone_baseline=False)
     assert run.mode == "realtime" and run.trajectory.steps > 0
-
-
-def endpoint_of_running(out: Path) -> str:
-    """The endpoint of the launcher started by ``running_swarm`` (its stdout is read
-    there); taken from its processes' command lines."""
-    processes = json.loads((out / "processes.json").read_text())["current"]
-    argv = Path(f"/proc/{processes['simulator']}/cmdline").read_bytes().split(b"\0")
-    return argv[argv.index(b"--connect") + 1].decode()
 
 
 def test_a_killed_recorder_leaves_a_truncated_file_that_says_so(tmp_path: Path) -> None:

@@ -134,3 +134,20 @@ def running_swarm(
             launcher.kill()
             launcher.wait()
             kill_everything(out)
+
+
+def one_line_error(err: str, command: str) -> str:
+    """The single error line a command printed (and no traceback)."""
+    assert "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert lines, "no error printed"
+    assert lines[-1].startswith(f"cbfswarm {command}: error: "), err
+    return lines[-1]
+
+
+def endpoint_of_running(out: Path) -> str:
+    """The endpoint of the launcher started by ``running_swarm`` (its stdout is read
+    there); taken from its processes' command lines."""
+    processes = json.loads((out / "processes.json").read_text())["current"]
+    argv = Path(f"/proc/{processes['simulator']}/cmdline").read_bytes().split(b"\0")
+    return argv[argv.index(b"--connect") + 1].decode()

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 
 from cbfswarm.wire import MESSAGE_TYPES, AgentStatus, Message, Pose, SimTick, WheelCommand
 from cbfswarm.wire.messages import message_json_schema, message_type_of_key
-from tests.wire.test_messages import messages
+from tests.support.wire_strategies import messages
 
 SETTINGS = settings(derandomize=True, max_examples=100, deadline=None)
 

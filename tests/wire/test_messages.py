@@ -34,126 +34,14 @@ from cbfswarm.wire import (
     parse_robot_key,
 )
 from tests.support.messages import msgpack_values
+from tests.support.wire_strategies import (
+    goals,
+    ids,
+    messages,
+    robot_ids,
+)
 
 SETTINGS = settings(derandomize=True, max_examples=150, deadline=None)
-
-# --------------------------------------------------------------------------------------
-# Strategies
-# --------------------------------------------------------------------------------------
-
-ids = st.from_regex(r"[A-Za-z0-9_-]{1,64}", fullmatch=True)
-robot_ids = ids.filter(lambda s: s != "sim")
-tokens = st.from_regex(r"[A-Za-z0-9_./-]{1,64}", fullmatch=True)
-texts = st.text(max_size=MAX_TEXT_LEN)
-finite = st.floats(allow_nan=False, allow_infinity=False)
-positions = st.floats(min_value=-proto.MAX_ABS_POSITION_M, max_value=proto.MAX_ABS_POSITION_M)
-non_negative = st.floats(min_value=0.0, allow_nan=False, allow_infinity=False)
-duty = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False)
-counts = st.integers(min_value=0, max_value=proto.MAX_INT)
-ticks = st.none() | counts
-
-poses = st.builds(
-    Pose,
-    robot=robot_ids,
-    stamp_s=non_negative,
-    frame=tokens,
-    x_m=positions,
-    y_m=positions,
-    theta_rad=finite,
-    source=st.sampled_from(sorted(proto.POSE_SOURCES)),
-    tick=ticks,
-)
-wheel_commands = st.builds(
-    WheelCommand,
-    robot=robot_ids,
-    stamp_s=non_negative,
-    left=duty,
-    right=duty,
-    v_mps=finite,
-    omega_radps=finite,
-    tick=ticks,
-)
-goals = st.builds(
-    Goal,
-    robot=robot_ids,
-    x_m=positions,
-    y_m=positions,
-    heading_rad=st.none() | finite,
-    stamp_s=non_negative,
-    issuer=ids,
-)
-goal_acks = st.builds(
-    GoalAck,
-    robot=robot_ids,
-    accepted=st.booleans(),
-    reason=texts,
-    stamp_s=non_negative,
-    issuer=ids,
-    goal_stamp_s=st.none() | non_negative,
-)
-agent_statuses = st.builds(
-    AgentStatus,
-    robot=robot_ids,
-    stamp_s=non_negative,
-    tick=counts,
-    filter_status=tokens,
-    active_constraints=counts,
-    solve_time_s=non_negative,
-    neighbors_seen=counts,
-    last_error=st.none() | texts,
-    desired_vx_mps=finite,
-    desired_vy_mps=finite,
-    safe_vx_mps=finite,
-    safe_vy_mps=finite,
-    wheel_left=duty,
-    wheel_right=duty,
-    infeasible_count=counts,
-    dropped_messages=counts,
-    decode_errors=counts,
-    pose_age_s=st.none() | non_negative,
-    x_m=st.none() | finite,
-    y_m=st.none() | finite,
-    theta_rad=st.none() | finite,
-    goal_x_m=st.none() | finite,
-    goal_y_m=st.none() | finite,
-    min_neighbor_distance_m=st.none() | non_negative,
-    min_barrier=st.none() | finite,
-    uptime_s=non_negative,
-)
-desired_velocities = st.builds(
-    DesiredVelocity,
-    robot=robot_ids,
-    stamp_s=non_negative,
-    tick=counts,
-    vx_mps=finite,
-    vy_mps=finite,
-)
-safe_velocities = st.builds(
-    SafeVelocity,
-    robot=robot_ids,
-    stamp_s=non_negative,
-    tick=counts,
-    vx_mps=finite,
-    vy_mps=finite,
-    status=tokens,
-)
-sim_ticks = st.builds(
-    SimTick,
-    tick=counts,
-    sim_time_s=non_negative,
-    stamp_s=non_negative,
-    poses=st.lists(poses, max_size=8, unique_by=lambda p: p.robot).map(tuple),
-)
-messages: st.SearchStrategy[Message] = st.one_of(
-    poses,
-    wheel_commands,
-    goals,
-    goal_acks,
-    agent_statuses,
-    desired_velocities,
-    safe_velocities,
-    sim_ticks,
-)
 
 
 def _valid_pose() -> Pose:

@@ -21,9 +21,8 @@ from cbfswarm import wire
 from cbfswarm.experiments.observe import STATUS_COLOURS
 from cbfswarm.sim.trajectory import Trajectory
 from cbfswarm.wire.session import open_session
-from tests.experiments.test_record import endpoint_of_running
 from tests.support.browser import ViewProcess, chromium_page
-from tests.support.launching import CLI, assert_all_stopped, running_swarm
+from tests.support.launching import CLI, assert_all_stopped, endpoint_of_running, running_swarm
 from tests.support.recording import AGENTS
 
 SWARM_16 = 16
