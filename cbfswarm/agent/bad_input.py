@@ -4,9 +4,12 @@ The decoders of :mod:`cbfswarm.wire` reject malformed payloads (types, NaN / inf
 ranges, sizes, version). A decoded message can still be wrong *for this receiver*: a
 pose published on robot X's key that names robot Y, a stamp from the future, a safe
 velocity for another robot or faster than any filter answer can be, a tick whose nested
-poses disagree with it. The functions here return the reason such a message must be
-dropped (``None`` if it is fine); :class:`~cbfswarm.wire.receive.Receiver` counts the
-drops per kind and logs them without flooding the log.
+poses disagree with it. The per-field range rules (stamps within the clock-skew bound,
+positions within the arena, speeds within the configured limit) are
+:class:`~cbfswarm.wire.receive.Limits`, applied by the receiver to every message; the
+functions here add what only an agent checks and return the reason such a message must
+be dropped (``None`` if it is fine); :class:`~cbfswarm.wire.receive.Receiver` counts the
+drops per kind and rule and logs them without flooding the log.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ __all__ = [
     "SPEED_TOLERANCE",
     "Check",
     "GoalPayload",
+    "Problem",
     "pose_problem",
     "safe_velocity_problem",
     "tick_problem",
@@ -32,10 +36,14 @@ MAX_SAFE_VELOCITY_TICKS_AHEAD = 10
 agent's last step is dropped: it cannot answer a request, and a huge tick would evict
 the genuine answers (the agent keeps only the newest ones)."""
 
-SPEED_TOLERANCE = 1e-3
-"""Relative slack on the speed bound of a safe velocity (solver tolerances)."""
+from cbfswarm.wire.receive import (  # noqa: E402 - the receivers' types and rules
+    SPEED_TOLERANCE,
+    Check,
+    Limits,
+    Problem,
+)
 
-from cbfswarm.wire.receive import Check  # noqa: E402 - the receivers' check type
+_SKEW = Limits()  # the clock-skew bound alone
 
 
 class GoalPayload:
@@ -50,16 +58,7 @@ class GoalPayload:
         return wire.Goal.decode_for_reply(payload)
 
 
-def _stamp_problem(what: str, stamp_s: float, now_s: float) -> str | None:
-    if stamp_s > now_s + wire.MAX_FUTURE_STAMP_S:
-        return (
-            f"{what} stamp {stamp_s:.3f} s is {stamp_s - now_s:.3g} s ahead of this clock "
-            f"(limit {wire.MAX_FUTURE_STAMP_S} s)"
-        )
-    return None
-
-
-def pose_problem(pose: wire.Pose, key_robot: str | None, now_s: float) -> str | None:
+def pose_problem(pose: wire.Pose, key_robot: str | None, now_s: float) -> str | Problem | None:
     """Why ``pose``, received on the pose key of ``key_robot``, must be dropped, or None.
 
     Args:
@@ -69,26 +68,25 @@ def pose_problem(pose: wire.Pose, key_robot: str | None, now_s: float) -> str | 
         now_s: The receiver's wall clock (``time.time()``).
     """
     if key_robot != pose.robot:
-        return f"pose names robot {pose.robot!r} but came on the key of {key_robot!r}"
-    return _stamp_problem("pose", pose.stamp_s, now_s)
+        return Problem(
+            "key", f"pose names robot {pose.robot!r} but came on the key of {key_robot!r}"
+        )
+    return _SKEW.problem(pose, now_s)
 
 
-def tick_problem(tick: wire.SimTick, now_s: float) -> str | None:
+def tick_problem(tick: wire.SimTick, now_s: float) -> str | Problem | None:
     """Why a :class:`~cbfswarm.wire.SimTick` (lockstep tick or realtime frame) must be
     dropped, or None: a stamp from the future, or a nested pose of another tick.
 
     Distinct, valid robot ids are already guaranteed by the decoder.
     """
-    problem = _stamp_problem("tick", tick.stamp_s, now_s)
-    if problem is not None:
-        return problem
     for pose in tick.poses:
         if pose.tick is not None and pose.tick != tick.tick:
-            return f"pose of {pose.robot!r} is for tick {pose.tick}, the tick is {tick.tick}"
-        problem = _stamp_problem(f"pose of {pose.robot!r}", pose.stamp_s, now_s)
-        if problem is not None:
-            return problem
-    return None
+            return Problem(
+                "tick_mismatch",
+                f"pose of {pose.robot!r} is for tick {pose.tick}, the tick is {tick.tick}",
+            )
+    return _SKEW.problem(tick, now_s)
 
 
 _FILTER_STATUSES = frozenset(status.value for status in FilterStatus)
@@ -100,7 +98,7 @@ def safe_velocity_problem(
     max_speed_mps: float,
     last_tick: int,
     now_s: float | None = None,
-) -> str | None:
+) -> str | Problem | None:
     """Why a coordinator's answer must be dropped, or None: another robot's, an unknown
     filter status, faster than the speed bound, for a tick far ahead, or stamped in the
     future.
@@ -114,15 +112,18 @@ def safe_velocity_problem(
         now_s: The receiver's wall clock (default ``time.time()``).
     """
     if answer.robot != robot:
-        return f"safe velocity names robot {answer.robot!r} but came on the key of {robot!r}"
+        return Problem(
+            "key", f"safe velocity names robot {answer.robot!r} but came on the key of {robot!r}"
+        )
     if answer.status not in _FILTER_STATUSES:
-        return f"unknown filter status {answer.status!r} (known: {sorted(_FILTER_STATUSES)})"
-    limit = max_speed_mps * (1.0 + SPEED_TOLERANCE) + 1e-9
-    if abs(answer.vx_mps) > limit or abs(answer.vy_mps) > limit:
-        return (
-            f"safe velocity ({answer.vx_mps:.3g}, {answer.vy_mps:.3g}) m/s exceeds the "
-            f"speed bound {max_speed_mps} m/s"
+        return Problem(
+            "status",
+            f"unknown filter status {answer.status!r} (known: {sorted(_FILTER_STATUSES)})",
         )
     if answer.tick > last_tick + MAX_SAFE_VELOCITY_TICKS_AHEAD:
-        return f"safe velocity for tick {answer.tick}, but the last step was tick {last_tick}"
-    return _stamp_problem("safe velocity", answer.stamp_s, time.time() if now_s is None else now_s)
+        return Problem(
+            "tick_ahead",
+            f"safe velocity for tick {answer.tick}, but the last step was tick {last_tick}",
+        )
+    limits = Limits(max_speed_mps=max_speed_mps)
+    return limits.problem(answer, time.time() if now_s is None else now_s)

@@ -2,7 +2,17 @@
 
 Zenoh delivers poses on its own threads while the control loop reads the table, so
 every access takes a lock. A pose older than the one stored (by ``stamp_s``) is an
-out-of-order delivery and is dropped; the table counts such drops.
+out-of-order delivery and is dropped; the table counts such drops, once per message.
+
+A pose that puts its robot farther from its stored pose than physics allows (the
+*jump check*: more than ``jump_speed_mps`` times the time between the two, plus
+:data:`JUMP_MARGIN_M`) is suspect: a spoofed or corrupted pose. It is not stored (the
+previous track is kept) and the caller counts and reports it. The time between two poses
+is what they claim (tick difference times the tick period, else stamp difference), but
+never more than the time between their arrivals plus :data:`JUMP_SLACK_S`: a spoofed
+pose cannot buy itself room by claiming a far tick or stamp. A robot that really was
+moved (picked up) is accepted again once that much time has passed since its last
+stored pose.
 """
 
 from __future__ import annotations
@@ -16,7 +26,22 @@ from numpy.typing import NDArray
 
 from cbfswarm.wire import Pose
 
-__all__ = ["NeighborPose", "NeighborTable", "NeighborView"]
+__all__ = [
+    "JUMP_MARGIN_M",
+    "JUMP_SLACK_S",
+    "FrameUpdate",
+    "NeighborPose",
+    "NeighborTable",
+    "NeighborView",
+]
+
+JUMP_MARGIN_M = 0.05
+"""Displacement any two poses of one robot may differ by beyond its motion (m):
+measurement noise and rounding."""
+
+JUMP_SLACK_S = 0.1
+"""How much longer than the time between their arrivals two poses may claim to be
+apart (s): network jitter and bursts of delayed poses."""
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -80,17 +105,45 @@ class NeighborView:
     ages_s: FloatArray
 
 
-class NeighborTable:
-    """Latest pose per robot, shared between Zenoh callbacks and the control loop."""
+@dataclass(frozen=True)
+class FrameUpdate:
+    """What :meth:`NeighborTable.update_all` did with the poses of one message.
 
-    def __init__(self) -> None:
+    Attributes:
+        older: Poses not stored because a newer one of their robot was.
+        jumped: Robots whose pose failed the jump check (not stored).
+    """
+
+    older: int
+    jumped: tuple[str, ...]
+
+
+class NeighborTable:
+    """Latest pose per robot, shared between Zenoh callbacks and the control loop.
+
+    Args:
+        jump_speed_mps: Fastest a robot can move (m/s) for the jump check; ``None``:
+            no jump check.
+        tick_period_s: Simulated time per tick (s), to time poses that carry ticks.
+    """
+
+    def __init__(
+        self, jump_speed_mps: float | None = None, tick_period_s: float | None = None
+    ) -> None:
         self._lock = threading.Lock()
         self._poses: dict[str, NeighborPose] = {}
         self._first_seen_s: dict[str, float] = {}
         self._alive: set[str] = set()
         self._lost_s: dict[str, float] = {}
+        self.jump_speed_mps = jump_speed_mps
+        self.tick_period_s = tick_period_s
         self.out_of_order = 0
         """Poses dropped because a newer one was already stored."""
+        self.out_of_order_messages = 0
+        """Messages (a pose, a frame, a tick) of which some pose was dropped because a
+        newer one was already stored: each counts once however many poses it carries."""
+        self.jumps = 0
+        """Poses not stored because they failed the jump check."""
 
     # ------------------------------------------------------------- liveliness
     def set_alive(self, robot: str, alive: bool, now_s: float) -> None:
@@ -138,16 +191,47 @@ class NeighborTable:
             )
 
     def update(self, pose: Pose, received_s: float) -> bool:
-        """Store ``pose`` unless a newer pose of that robot is already known."""
-        entry = NeighborPose.of(pose, received_s)
+        """Store ``pose`` unless a newer pose of that robot is already known or it fails
+        the jump check (counted as one message)."""
+        result = self.update_all((pose,), received_s)
+        return not result.older and not result.jumped
+
+    def update_all(self, poses: tuple[Pose, ...], received_s: float) -> FrameUpdate:
+        """Store the poses of one message (a pose, a frame or a tick), each unless a newer
+        pose of its robot is known or it fails the jump check."""
+        older = 0
+        jumped: list[str] = []
         with self._lock:
-            known = self._poses.get(pose.robot)
-            if known is not None and pose.stamp_s < known.stamp_s:
-                self.out_of_order += 1
-                return False
-            self._poses[pose.robot] = entry
-            self._first_seen_s.setdefault(pose.robot, received_s)
-            return True
+            for pose in poses:
+                known = self._poses.get(pose.robot)
+                if known is not None and pose.stamp_s < known.stamp_s:
+                    older += 1
+                    continue
+                if known is not None and self._jumps(known, pose, received_s):
+                    jumped.append(pose.robot)
+                    continue
+                self._poses[pose.robot] = NeighborPose.of(pose, received_s)
+                self._first_seen_s.setdefault(pose.robot, received_s)
+            self.out_of_order += older
+            self.out_of_order_messages += int(older > 0)
+            self.jumps += len(jumped)
+        return FrameUpdate(older, tuple(jumped))
+
+    def _jumps(self, known: NeighborPose, pose: Pose, received_s: float) -> bool:
+        """Whether ``pose`` is farther from ``known`` than its robot can have moved."""
+        if self.jump_speed_mps is None:
+            return False
+        if known.tick is not None and pose.tick is not None and self.tick_period_s is not None:
+            claimed_s = (pose.tick - known.tick) * self.tick_period_s
+        else:
+            claimed_s = pose.stamp_s - known.stamp_s
+        elapsed_s = max(0.0, min(claimed_s, received_s - known.received_s + JUMP_SLACK_S))
+        reach_m = self.jump_speed_mps * elapsed_s + JUMP_MARGIN_M
+        moved_m = math.hypot(
+            pose.x_m - float(known.position_in_world[0]),
+            pose.y_m - float(known.position_in_world[1]),
+        )
+        return moved_m > reach_m
 
     def get(self, robot: str) -> NeighborPose | None:
         """The latest pose of ``robot``, or ``None`` if never heard of."""

@@ -79,8 +79,12 @@ class SourceLink:
             lambda p: bad_input.pose_problem(p, p.robot, time.time()),
             robot_key=True,
         )
-        if pose is not None:
-            self.neighbors.update(pose, time.monotonic())
+        if pose is None:
+            return None
+        update = self.neighbors.update_all((pose,), time.monotonic())
+        if update.jumped:
+            self.report_jump("pose", update.jumped, sample)
+            return None
         return pose
 
     def take_frame(self, sample: zenoh.Sample) -> wire.SimTick | None:
@@ -88,12 +92,23 @@ class SourceLink:
         frame = self.receiver.decode(sample, wire.SimTick, self.frame_problem)
         if frame is None:
             return None
-        now = time.monotonic()
-        for pose in frame.poses:
-            self.neighbors.update(pose, now)
+        update = self.neighbors.update_all(frame.poses, time.monotonic())
+        if update.jumped:
+            # The other poses are plausible and stored; the suspect ones keep their track.
+            self.report_jump("sim_tick", update.jumped, sample)
         return frame
 
-    def frame_problem(self, frame: wire.SimTick) -> str | None:
+    def report_jump(self, kind: str, robots: tuple[str, ...], sample: zenoh.Sample) -> None:
+        """Count and log poses that failed the jump check (their previous track is kept)."""
+        self.receiver.drop(
+            kind,
+            f"pose of {list(robots)[:5]} farther from the last than it can have moved "
+            "(kept the previous)",
+            sample.key_expr,
+            "jump",
+        )
+
+    def frame_problem(self, frame: wire.SimTick) -> str | bad_input.Problem | None:
         """Why a frame or tick must be dropped, or None."""
         return bad_input.tick_problem(frame, time.time()) or self.receiver.stranger(
             [p.robot for p in frame.poses]

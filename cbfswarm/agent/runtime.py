@@ -44,7 +44,7 @@ from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, default_cell_size_m
-from cbfswarm.wire.receive import Receiver
+from cbfswarm.wire.receive import Limits, Receiver
 
 __all__ = ["Agent", "AgentOptions", "AgentReport"]
 
@@ -53,6 +53,23 @@ log = logging.getLogger("cbfswarm.agent")
 FloatArray = NDArray[np.float64]
 
 IDLE_STATUS_PERIOD_S = 0.2  # heartbeat status while no tick / no pose arrives
+
+JUMP_SPEED_FACTOR = 2.0
+"""The jump check allows a robot this many times the fastest it can drive: its box
+speed sqrt(2) alpha, times Algorithm 1's forward gain when that is larger than 1."""
+
+
+def receiver_limits(options: AgentOptions, config: SwarmConfig) -> Limits:
+    """An agent's per-field range rules: stamps within the clock-skew bound, goals within
+    its arena, robots' positions within the arena plus its sensing radius (a robot just
+    outside can still be in range of one inside), speeds within alpha."""
+    sensing = config.effective_sensing_radius_m()
+    arena = options.arena_half_size_m
+    return Limits(
+        arena_half_size_m=arena,
+        position_margin_m=sensing if math.isfinite(sensing) else arena,
+        max_speed_mps=config.max_speed_mps,
+    )
 
 
 class Agent:
@@ -70,6 +87,7 @@ class Agent:
         self.session = session
         self.robot = wire.validate_id("robot", options.robot)
         self.swarm = wire.validate_id("swarm", options.swarm)
+        self._goal_key = wire.goal_key(self.swarm, self.robot)
         sensing = config.effective_sensing_radius_m()
         cell_size_m = options.cell_size_m or (
             default_cell_size_m(sensing) if math.isfinite(sensing) else math.inf
@@ -94,10 +112,17 @@ class Agent:
             options.motion_horizon_s,
         )
         self.controller = RobotController(config, self.robot, compiled=options.compiled_kernels)
-        self.neighbors = NeighborTable()
+        top_speed = math.sqrt(2.0) * config.max_speed_mps * max(1.0, config.gain_v)
+        self.neighbors = NeighborTable(JUMP_SPEED_FACTOR * top_speed, config.dt_s)
         self.report = AgentReport()
         self._lock = threading.Lock()
-        self.receiver = Receiver(self.robot, log, options.known_robots, self._note_drop)
+        self.receiver = Receiver(
+            self.robot,
+            log,
+            options.known_robots,
+            self._note_drop,
+            receiver_limits(options, config),
+        )
         self.report.drops = self.receiver.drops
         self.source: PoseSource | None = None
         # Lockstep steps on the simulator's ticks; per-robot poses still feed the table
@@ -133,6 +158,7 @@ class Agent:
         self._stale_pose_logged_s = -math.inf
         self._next_status_s = -math.inf
         self._goal: FloatArray | None = None
+        self._goal_from: tuple[float, str] | None = None  # (stamp_s, issuer) of the goal
         self._new_goal = False
         self._started = time.monotonic()
         self._last: StepCommand | None = None
@@ -150,33 +176,42 @@ class Agent:
     def _on_goal(self, sample: zenoh.Sample) -> None:
         # A goal that fails strict validation is still answered (rejected, with the
         # decoder's reason) when its issuer can be read; otherwise it is only dropped.
+        if str(sample.key_expr) != self._goal_key:
+            # A put on a wildcard key (cbfswarm/S/*/goal, cbfswarm/S/**) reaches every
+            # matching subscriber: it is nobody's goal.
+            self.receiver.drop(
+                "goal", f"not this robot's goal key {self._goal_key!r}", sample.key_expr, "key"
+            )
+            return
         reply = self.receiver.decode(sample, bad_input.GoalPayload)
         if reply is None:
             return
         goal = reply.goal
-        limit = self.options.arena_half_size_m
+        accepted, reason = False, ""
         if goal is None:
-            accepted, reason = False, f"invalid goal: {reply.reason}"
-            self.receiver.drop("goal", reason)
+            reason = f"invalid goal: {reply.reason}"
+            self.receiver.drop("goal", reason, category="decode")
         elif goal.robot != self.robot:
-            accepted, reason = False, f"goal is for {goal.robot!r}, this is {self.robot!r}"
-        elif abs(goal.x_m) > limit or abs(goal.y_m) > limit:
-            accepted, reason = (
-                False,
-                f"goal ({goal.x_m}, {goal.y_m}) is outside the arena (+/-{limit} m)",
-            )
+            reason = f"goal is for {goal.robot!r}, this is {self.robot!r}"
         else:
-            accepted, reason = True, ""
+            problem = self.receiver.limits.problem(goal)
+            if problem is not None:  # answered, not counted as bad input
+                reason = f"goal ({goal.x_m}, {goal.y_m}): {problem.text}"
+            else:
+                accepted, reason = self._supersedes(goal)
         reason = reason[: wire.MAX_TEXT_LEN]
         with self._lock:
             if accepted:
                 assert goal is not None
-                self._goal = np.array([goal.x_m, goal.y_m])
-                self._new_goal = True
+                if self._goal_from != (goal.stamp_s, goal.issuer):
+                    self._goal = np.array([goal.x_m, goal.y_m])
+                    self._goal_from = (goal.stamp_s, goal.issuer)
+                    self._new_goal = True
                 self.report.goals_accepted += 1
             else:
                 self.report.goals_rejected += 1
-                self.report.last_error = reason
+                if not reason.startswith(wire.GOAL_SUPERSEDED):
+                    self.report.last_error = reason
         ack = wire.GoalAck(
             robot=self.robot,
             accepted=accepted,
@@ -187,13 +222,26 @@ class Agent:
         )
         self.session.put(wire.goal_ack_key(self.swarm, self.robot), ack.encode())
 
+    def _supersedes(self, goal: wire.Goal) -> tuple[bool, str]:
+        """(accepted, reason): the newest goal (largest stamp) wins, from any issuer; a
+        repeat of the current goal (same stamp and issuer: a retry) is accepted again."""
+        with self._lock:
+            current = self._goal_from
+        if current is None or goal.stamp_s > current[0] or (goal.stamp_s, goal.issuer) == current:
+            return True, ""
+        stamp_s, issuer = current
+        return False, (
+            f"{wire.GOAL_SUPERSEDED}: following a newer goal (stamp {stamp_s:.3f} s from "
+            f"{issuer!r}) than this one (stamp {goal.stamp_s:.3f} s)"
+        )
+
     def _on_tick(self, sample: zenoh.Sample) -> None:
         tick = self.receiver.decode(sample, wire.SimTick, self._frame_problem)
         if tick is None or self._loop is None or self._ticks is None:
             return
         self._loop.call_soon_threadsafe(self._ticks.put_nowait, tick)
 
-    def _frame_problem(self, frame: wire.SimTick) -> str | None:
+    def _frame_problem(self, frame: wire.SimTick) -> str | bad_input.Problem | None:
         return bad_input.tick_problem(frame, time.time()) or self.receiver.stranger(
             [p.robot for p in frame.poses]
         )
@@ -305,16 +353,30 @@ class Agent:
 
     async def _step_from_tick(self, tick: wire.SimTick) -> None:
         now = time.monotonic()
+        update = self.neighbors.update_all(tick.poses, now)
+        if update.jumped:
+            self.receiver.drop(
+                "sim_tick",
+                f"tick {tick.tick}: pose of {list(update.jumped)[:5]} farther from the last "
+                "than it can have moved (kept the previous)",
+                category="jump",
+            )
+        if self.robot in update.jumped:
+            return  # not this robot's tick: the genuine one is answered
         own: NeighborPose | None = None
         others = []
         ids = []
         for pose in tick.poses:
-            self.neighbors.update(pose, now)
             if pose.robot == self.robot:
                 own = NeighborPose.of(pose, now)
-            else:
-                others.append((pose.x_m, pose.y_m))
-                ids.append(pose.robot)
+                continue
+            kept = self.neighbors.get(pose.robot) if pose.robot in update.jumped else None
+            others.append(
+                (pose.x_m, pose.y_m)
+                if kept is None
+                else (float(kept.position_in_world[0]), float(kept.position_in_world[1]))
+            )
+            ids.append(pose.robot)
         if own is None:
             self._note_error(f"tick {tick.tick} has no pose of {self.robot}")
             return
@@ -536,7 +598,7 @@ class Agent:
             safety_distance_m=self.config.safety_distance_m,
             neighbors_seen=max(0, len(self.neighbors.robots()) - (own_entry is not None)),
             infeasible_count=self.report.infeasible,
-            dropped_messages=self.neighbors.out_of_order,
+            dropped_messages=self.neighbors.out_of_order_messages,
             decode_errors=self.report.decode_errors,
             last_error=last_error,
             uptime_s=time.monotonic() - self._started,

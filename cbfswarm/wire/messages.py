@@ -12,19 +12,29 @@ from collections.abc import Mapping
 from types import MappingProxyType
 from typing import Any, NamedTuple, TypeAlias
 
+import msgpack
+
 from cbfswarm.errors import DecodeError
 from cbfswarm.wire.keys import is_valid_id
 from cbfswarm.wire.schema import (
+    ANGLE,
+    BARRIER,
+    DISTANCE,
+    DURATION,
     DUTY,
-    FINITE,
+    GOAL_POSITION,
     ISSUER,
     MAX_CONTAINERS,
     MAX_TEXT_LEN,
-    NON_NEGATIVE,
     POSITION,
     ROBOT,
+    SPEED,
+    STAMP,
+    TURN_RATE,
+    CheckInfo,
     FieldError,
     MessageBase,
+    _register,
     bool_check,
     check_version,
     choice,
@@ -40,6 +50,7 @@ from cbfswarm.wire.schema import (
 )
 
 __all__ = [
+    "GOAL_SUPERSEDED",
     "MAX_SIM_TICK_PAYLOAD_BYTES",
     "MAX_SIM_TICK_POSES",
     "MESSAGE_TYPES",
@@ -55,6 +66,7 @@ __all__ = [
     "SimTick",
     "WheelCommand",
     "decode_any",
+    "sim_tick_payload_limit",
 ]
 
 MAX_SIM_TICK_PAYLOAD_BYTES = 4 << 20
@@ -65,6 +77,11 @@ MAX_SIM_TICK_POSES = 10_000
 
 POSE_SOURCES = frozenset({"sim", "mocap", "odometry"})
 """Allowed values of :attr:`Pose.source`."""
+
+GOAL_SUPERSEDED = "superseded"
+"""How the ``why`` of a :class:`GoalAck` starts when the agent did not take the goal
+because it already follows a newer one (a larger ``stamp_s``, from any issuer): not an
+error, a live goal change. An issuer that sees it stops sending that robot goals."""
 
 
 @message("pose")
@@ -83,11 +100,11 @@ class Pose(MessageBase):
     """
 
     robot: str = wire_field("r", ROBOT)
-    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    stamp_s: float = wire_field("s", STAMP)
     frame: str = wire_field("f", token)
     x_m: float = wire_field("x", POSITION)
     y_m: float = wire_field("y", POSITION)
-    theta_rad: float = wire_field("th", FINITE)
+    theta_rad: float = wire_field("th", ANGLE)
     source: str = wire_field("src", choice(POSE_SOURCES))
     tick: int | None = wire_field("k", optional(int_check), default=None)
 
@@ -115,15 +132,15 @@ class WheelCommand(MessageBase):
     """
 
     robot: str = wire_field("r", ROBOT)
-    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    stamp_s: float = wire_field("s", STAMP)
     left: float = wire_field("dl", DUTY)
     right: float = wire_field("dr", DUTY)
-    v_mps: float = wire_field("lin", FINITE)
-    omega_radps: float = wire_field("ang", FINITE)
+    v_mps: float = wire_field("lin", SPEED)
+    omega_radps: float = wire_field("ang", TURN_RATE)
     tick: int | None = wire_field("k", optional(int_check), default=None)
-    vx_mps: float | None = wire_field("vx", optional(FINITE), default=None)
-    vy_mps: float | None = wire_field("vy", optional(FINITE), default=None)
-    pose_stamp_s: float | None = wire_field("ps", optional(NON_NEGATIVE), default=None)
+    vx_mps: float | None = wire_field("vx", optional(SPEED), default=None)
+    vy_mps: float | None = wire_field("vy", optional(SPEED), default=None)
+    pose_stamp_s: float | None = wire_field("ps", optional(STAMP), default=None)
 
 
 @message("goal")
@@ -141,10 +158,10 @@ class Goal(MessageBase):
     """
 
     robot: str = wire_field("r", ROBOT)
-    x_m: float = wire_field("x", POSITION)
-    y_m: float = wire_field("y", POSITION)
-    heading_rad: float | None = wire_field("h", optional(FINITE))
-    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    x_m: float = wire_field("x", GOAL_POSITION)
+    y_m: float = wire_field("y", GOAL_POSITION)
+    heading_rad: float | None = wire_field("h", optional(ANGLE))
+    stamp_s: float = wire_field("s", STAMP)
     issuer: str = wire_field("i", ISSUER)
 
     @classmethod
@@ -172,7 +189,7 @@ class Goal(MessageBase):
             if not is_valid_id(issuer):
                 raise error from None
             try:
-                stamp_s: float | None = NON_NEGATIVE(data.get("s"))
+                stamp_s: float | None = STAMP(data.get("s"))
             except FieldError:
                 stamp_s = None
             return GoalReply(None, str(issuer), stamp_s, str(error)[:MAX_TEXT_LEN])
@@ -213,9 +230,9 @@ class GoalAck(MessageBase):
     robot: str = wire_field("r", ROBOT)
     accepted: bool = wire_field("ok", bool_check)
     reason: str = wire_field("why", text)
-    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    stamp_s: float = wire_field("s", STAMP)
     issuer: str = wire_field("i", ISSUER)
-    goal_stamp_s: float | None = wire_field("gs", optional(NON_NEGATIVE), default=None)
+    goal_stamp_s: float | None = wire_field("gs", optional(STAMP), default=None)
 
 
 @message("status", kw_only=True)
@@ -266,31 +283,31 @@ class AgentStatus(MessageBase):
     """
 
     robot: str = wire_field("r", ROBOT)
-    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    stamp_s: float = wire_field("s", STAMP)
     tick: int = wire_field("k", int_check)
     filter_status: str = wire_field("fs", token)
     active_constraints: int = wire_field("ac", int_check, default=0)
-    solve_time_s: float = wire_field("st", NON_NEGATIVE, default=0.0)
+    solve_time_s: float = wire_field("st", DURATION, default=0.0)
     neighbors_seen: int = wire_field("nb", int_check, default=0)
     last_error: str | None = wire_field("err", optional(text), default=None)
-    desired_vx_mps: float = wire_field("dvx", FINITE, default=0.0)
-    desired_vy_mps: float = wire_field("dvy", FINITE, default=0.0)
-    safe_vx_mps: float = wire_field("svx", FINITE, default=0.0)
-    safe_vy_mps: float = wire_field("svy", FINITE, default=0.0)
+    desired_vx_mps: float = wire_field("dvx", SPEED, default=0.0)
+    desired_vy_mps: float = wire_field("dvy", SPEED, default=0.0)
+    safe_vx_mps: float = wire_field("svx", SPEED, default=0.0)
+    safe_vy_mps: float = wire_field("svy", SPEED, default=0.0)
     wheel_left: float = wire_field("wl", DUTY, default=0.0)
     wheel_right: float = wire_field("wr", DUTY, default=0.0)
     infeasible_count: int = wire_field("inf", int_check, default=0)
     dropped_messages: int = wire_field("drop", int_check, default=0)
     decode_errors: int = wire_field("derr", int_check, default=0)
-    pose_age_s: float | None = wire_field("pa", optional(NON_NEGATIVE), default=None)
-    x_m: float | None = wire_field("x", optional(FINITE), default=None)
-    y_m: float | None = wire_field("y", optional(FINITE), default=None)
-    theta_rad: float | None = wire_field("th", optional(FINITE), default=None)
-    goal_x_m: float | None = wire_field("gx", optional(FINITE), default=None)
-    goal_y_m: float | None = wire_field("gy", optional(FINITE), default=None)
-    min_neighbor_distance_m: float | None = wire_field("dmin", optional(NON_NEGATIVE), default=None)
-    min_barrier: float | None = wire_field("hmin", optional(FINITE), default=None)
-    uptime_s: float = wire_field("up", NON_NEGATIVE, default=0.0)
+    pose_age_s: float | None = wire_field("pa", optional(DURATION), default=None)
+    x_m: float | None = wire_field("x", optional(POSITION), default=None)
+    y_m: float | None = wire_field("y", optional(POSITION), default=None)
+    theta_rad: float | None = wire_field("th", optional(ANGLE), default=None)
+    goal_x_m: float | None = wire_field("gx", optional(GOAL_POSITION), default=None)
+    goal_y_m: float | None = wire_field("gy", optional(GOAL_POSITION), default=None)
+    min_neighbor_distance_m: float | None = wire_field("dmin", optional(DISTANCE), default=None)
+    min_barrier: float | None = wire_field("hmin", optional(BARRIER), default=None)
+    uptime_s: float = wire_field("up", DURATION, default=0.0)
     deadlock_events: int = wire_field("dl", int_check, default=0)
     stale_neighbors: int = wire_field("stn", int_check, default=0)
     uncooperative_neighbors: int = wire_field("unc", int_check, default=0)
@@ -310,10 +327,10 @@ class DesiredVelocity(MessageBase):
     """
 
     robot: str = wire_field("r", ROBOT)
-    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    stamp_s: float = wire_field("s", STAMP)
     tick: int = wire_field("k", int_check)
-    vx_mps: float = wire_field("vx", FINITE)
-    vy_mps: float = wire_field("vy", FINITE)
+    vx_mps: float = wire_field("vx", SPEED)
+    vy_mps: float = wire_field("vy", SPEED)
 
 
 @message("safe_velocity")
@@ -332,13 +349,40 @@ class SafeVelocity(MessageBase):
     """
 
     robot: str = wire_field("r", ROBOT)
-    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    stamp_s: float = wire_field("s", STAMP)
     tick: int = wire_field("k", int_check)
-    vx_mps: float = wire_field("vx", FINITE)
-    vy_mps: float = wire_field("vy", FINITE)
+    vx_mps: float = wire_field("vx", SPEED)
+    vy_mps: float = wire_field("vy", SPEED)
     status: str = wire_field("fs", token)
     active_rows: int = wire_field("ac", int_check, default=0)
-    solve_time_s: float = wire_field("st", NON_NEGATIVE, default=0.0)
+    solve_time_s: float = wire_field("st", DURATION, default=0.0)
+
+
+def _worst_pose_item_bytes() -> int:
+    """Largest msgpack size of one pose inside a :class:`SimTick` (longest strings,
+    9-byte numbers)."""
+    worst = {
+        "r": "r" * 64,
+        "s": 1.5,
+        "f": "f" * 64,
+        "x": 1.5,
+        "y": 1.5,
+        "th": 1.5,
+        "src": max(POSE_SOURCES, key=len),
+        "k": (1 << 63) - 1,
+    }
+    return len(msgpack.packb(worst))
+
+
+SIM_TICK_HEADER_BYTES = 128
+"""Bound on a :class:`SimTick`'s bytes besides its poses (header, tick, times)."""
+
+
+def sim_tick_payload_limit(n_poses: int) -> int:
+    """Largest valid :class:`SimTick` payload with at most ``n_poses`` poses (bytes): a
+    receiver that knows the swarm's roster drops bigger frames before decoding them, so
+    a hostile frame costs it microseconds, never the time its own pose needs."""
+    return min(MAX_SIM_TICK_PAYLOAD_BYTES, SIM_TICK_HEADER_BYTES + n_poses * _POSE_ITEM_BYTES)
 
 
 def _check_poses(value: object) -> tuple[Pose, ...]:
@@ -380,6 +424,11 @@ def _poses_from_wire(value: object) -> tuple[Pose, ...]:
     return tuple(poses)
 
 
+_POSE_ITEM_BYTES = _worst_pose_item_bytes()
+
+_register(_check_poses, CheckInfo("array of maps", f"at most {MAX_SIM_TICK_POSES} poses"))
+
+
 def _poses_to_wire(poses: tuple[Pose, ...]) -> list[dict[str, Any]]:
     return [pose.to_wire() for pose in poses]
 
@@ -402,8 +451,8 @@ class SimTick(MessageBase):
     """
 
     tick: int = wire_field("k", int_check)
-    sim_time_s: float = wire_field("st", NON_NEGATIVE)
-    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    sim_time_s: float = wire_field("st", DURATION)
+    stamp_s: float = wire_field("s", STAMP)
     poses: tuple[Pose, ...] = wire_field(
         "p", _check_poses, default=(), from_wire=_poses_from_wire, to_wire=_poses_to_wire
     )

@@ -39,18 +39,24 @@ from cbfswarm.wire.keys import (
 
 __all__ = [
     "DEFAULT_ARENA_HALF_SIZE_M",
+    "MAX_ABS_ANGLE_RAD",
     "MAX_ABS_POSITION_M",
+    "MAX_ABS_SPEED_MPS",
+    "MAX_ABS_TURN_RATE_RADPS",
     "MAX_CONTAINERS",
     "MAX_FUTURE_STAMP_S",
     "MAX_INT",
     "MAX_PAYLOAD_BYTES",
+    "MAX_STAMP_S",
     "MAX_TEXT_LEN",
     "MAX_TOKEN_LEN",
     "PROTOCOL_VERSION",
     "TOKEN_PATTERN",
+    "CheckInfo",
     "FieldError",
     "MessageBase",
     "WireField",
+    "describe",
     "message",
     "unpack",
     "wire_field",
@@ -82,11 +88,26 @@ MAX_CONTAINERS = 8
 which may hold one more per pose). Bounds the memory and time a hostile payload costs:
 1 MiB of empty maps would otherwise become a million Python dicts."""
 
-MAX_FUTURE_STAMP_S = 2.0
-"""Receiver rule: an agent drops a message stamped more than this many seconds ahead
-of its own wall clock (clocks of one swarm must agree to better than that, e.g. NTP).
-A pose from the future would otherwise shadow every genuine later pose of its robot
-(receivers keep the newest stamp). Sim-time stamps are always in the past."""
+MAX_STAMP_S = 1e10
+"""Largest accepted stamp or duration (s): wall-clock time until the year 2286."""
+
+MAX_ABS_ANGLE_RAD = 1e6
+"""Largest accepted ``|angle|`` (rad): headings need not be wrapped, but not absurd."""
+
+MAX_ABS_SPEED_MPS = 10.0
+"""Largest accepted ``|speed|`` of any velocity field (m/s): far beyond any robot of the
+project; a receiver also holds speeds to its own configured limit."""
+
+MAX_ABS_TURN_RATE_RADPS = 100.0
+"""Largest accepted ``|yaw rate|`` (rad/s)."""
+
+MAX_FUTURE_STAMP_S = 0.25
+"""Receiver rule (the clock-skew bound): a message stamped more than this many seconds
+ahead of the receiver's wall clock is dropped (clocks of one swarm must agree to better
+than that, e.g. NTP). A pose from the future shadows every genuine later pose of its
+robot for as long as it is ahead (receivers keep the newest stamp), so the bound is
+kept below an agent's own-pose timeout (0.5 s): a stamp within it cannot make an agent
+brake. Sim-time stamps are always in the past."""
 
 DEFAULT_ARENA_HALF_SIZE_M = 100.0
 """Default arena of an agent: it rejects goals with ``|x|`` or ``|y|`` beyond this (m)."""
@@ -114,6 +135,51 @@ class FieldError(Exception):
 Check: TypeAlias = Callable[[Any], Any]
 
 
+@dataclasses.dataclass(frozen=True, slots=True)
+class CheckInfo:
+    """What a field check accepts, as ``docs/protocol.md`` states it (a test compares).
+
+    Attributes:
+        type_name: msgpack type: ``float``, ``int``, ``str``, ``bool``, ``array of maps``
+            (``?`` appended when nil is accepted too).
+        constraint: The rule: an interval such as ``[0, 1e10]``, a string kind (``id``,
+            ``token``, ``text``), ``one of `a`, `b```, or empty.
+        role: Which receiver limit applies on top (:class:`cbfswarm.wire.receive.Limits`):
+            ``stamp`` (clock-skew bound), ``position`` (pose within the arena and the
+            sensing margin), ``goal`` (goal within the arena), ``speed`` (the configured
+            speed limit), or ``None``.
+    """
+
+    type_name: str
+    constraint: str
+    role: str | None = None
+
+
+_INFO: dict[Any, CheckInfo] = {}
+
+
+def _register(check: Check, info: CheckInfo) -> Check:
+    _INFO[check] = info
+    return check
+
+
+def describe(check: Check) -> CheckInfo:
+    """The :class:`CheckInfo` of a field check (``?`` type and no constraint if unknown)."""
+    return _INFO.get(check, CheckInfo("?", ""))
+
+
+def format_number(value: float) -> str:
+    """A bound as the protocol document writes it: ``0``, ``-1``, ``1e6``, ``0.5``."""
+    if value == 0:
+        return "0"
+    if float(value).is_integer() and abs(value) < 1000:
+        return str(int(value))
+    exponent = math.log10(abs(value))
+    if exponent.is_integer():
+        return f"{'-' if value < 0 else ''}1e{int(exponent)}"
+    return repr(float(value))
+
+
 def type_name(value: object) -> str:
     return type(value).__name__
 
@@ -135,9 +201,12 @@ def _as_float(value: object) -> float:
     return value_f
 
 
-def float_check(lo: float | None = None, hi: float | None = None) -> Check:
-    """A finite float, optionally within ``[lo, hi]``."""
-    if lo is None and hi is None:
+def float_check(
+    lo: float | None = None, hi: float | None = None, *, role: str | None = None
+) -> Check:
+    """A finite float, optionally within ``[lo, hi]``; ``role`` names the receiver limit
+    that applies on top (see :class:`CheckInfo`)."""
+    if lo is None and hi is None and role is None:
         return _as_float
 
     lo_v = -math.inf if lo is None else lo
@@ -149,13 +218,22 @@ def float_check(lo: float | None = None, hi: float | None = None) -> Check:
     else:
         bounds = f"in [{lo_v}, {hi_v}]"
 
+    if lo is not None and hi is not None:
+        constraint = f"[{format_number(lo)}, {format_number(hi)}]"
+    elif lo is not None:
+        constraint = f">= {format_number(lo)}"
+    elif hi is not None:
+        constraint = f"<= {format_number(hi)}"
+    else:
+        constraint = "finite"
+
     def check(value: object) -> float:
         value_f = _as_float(value)
         if not lo_v <= value_f <= hi_v:
             raise FieldError(f"must be {bounds}, got {value_f!r}")
         return value_f
 
-    return check
+    return _register(check, CheckInfo("float", constraint, role))
 
 
 def int_check(value: object) -> int:
@@ -181,7 +259,8 @@ def optional(check: Check) -> Check:
     def optional_check(value: object) -> object:
         return None if value is None else check(value)
 
-    return optional_check
+    inner = describe(check)
+    return _register(optional_check, CheckInfo(f"{inner.type_name}?", inner.constraint, inner.role))
 
 
 def identifier(*, robot: bool) -> Check:
@@ -196,7 +275,7 @@ def identifier(*, robot: bool) -> Check:
             raise FieldError(f"{value!r} is reserved")
         return str(value)
 
-    return check
+    return _register(check, CheckInfo("str", "id"))
 
 
 def token(value: object) -> str:
@@ -225,15 +304,39 @@ def choice(options: frozenset[str]) -> Check:
             raise FieldError(f"must be one of {sorted(options)}, got {value!r}"[:200])
         return str(value)
 
-    return check
+    listed = ", ".join(f"`{option}`" for option in sorted(options))
+    return _register(check, CheckInfo("str", f"one of {listed}"))
 
+
+_register(int_check, CheckInfo("int", "[0, 2^63-1]"))
+_register(bool_check, CheckInfo("bool", ""))
+_register(token, CheckInfo("str", "token"))
+_register(text, CheckInfo("str", "text"))
 
 ROBOT = identifier(robot=True)
 ISSUER = identifier(robot=False)
 FINITE = float_check()
+"""Any finite float (no field of the protocol uses it: each has a range)."""
 NON_NEGATIVE = float_check(0.0)
+"""Any finite float >= 0 (no field of the protocol uses it: each has a range)."""
 DUTY = float_check(-1.0, 1.0)
-POSITION = float_check(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M)
+POSITION = float_check(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M, role="position")
+"""A robot's position (m); receivers hold it to their arena (+ sensing margin)."""
+GOAL_POSITION = float_check(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M, role="goal")
+"""A goal's position (m); agents hold it to their arena."""
+STAMP = float_check(0.0, MAX_STAMP_S, role="stamp")
+"""A time stamp (s); receivers drop stamps beyond their clock-skew bound."""
+DURATION = float_check(0.0, MAX_STAMP_S)
+"""A duration or simulated time (s)."""
+ANGLE = float_check(-MAX_ABS_ANGLE_RAD, MAX_ABS_ANGLE_RAD)
+SPEED = float_check(-MAX_ABS_SPEED_MPS, MAX_ABS_SPEED_MPS, role="speed")
+"""A velocity component or forward speed (m/s); receivers that act on it hold it to
+their configured speed limit."""
+TURN_RATE = float_check(-MAX_ABS_TURN_RATE_RADPS, MAX_ABS_TURN_RATE_RADPS)
+DISTANCE = float_check(0.0, 1e7)
+"""A distance between two positions (m; at most 2.83e6 within the position bound)."""
+BARRIER = float_check(-1e14, 1e14)
+"""A barrier value h = d^2 - Ds^2 (m^2; squared distances within the position bound)."""
 
 
 def _identity(value: object) -> object:

@@ -59,11 +59,19 @@ FUZZ = settings(
 def test_pose_problem() -> None:
     now = 1000.0
     assert bad_input.pose_problem(pose("r1", 0, 0, stamp=now), "r1", now) is None
-    assert bad_input.pose_problem(pose("r1", 0, 0, stamp=now + 1.9), "r1", now) is None
-    assert "key of 'r2'" in (bad_input.pose_problem(pose("r1", 0, 0, stamp=now), "r2", now) or "")
-    assert "key of None" in (bad_input.pose_problem(pose("r1", 0, 0, stamp=now), None, now) or "")
+    # Within the clock-skew bound (kept below the own-pose timeout), not beyond it: a
+    # frame 1.9 s ahead made agents brake before the bound was 0.25 s.
+    assert bad_input.pose_problem(pose("r1", 0, 0, stamp=now + 0.2), "r1", now) is None
+    ahead = bad_input.pose_problem(pose("r1", 0, 0, stamp=now + 1.9), "r1", now)
+    assert isinstance(ahead, bad_input.Problem) and ahead.category == "future_stamp"
+    assert "key of 'r2'" in str(
+        bad_input.pose_problem(pose("r1", 0, 0, stamp=now), "r2", now) or ""
+    )
+    assert "key of None" in str(
+        bad_input.pose_problem(pose("r1", 0, 0, stamp=now), None, now) or ""
+    )
     future = bad_input.pose_problem(pose("r1", 0, 0, stamp=now + 60.0), "r1", now)
-    assert future is not None and "ahead of this clock" in future
+    assert future is not None and "ahead of this clock" in str(future)
 
 
 def test_tick_problem() -> None:
@@ -71,11 +79,11 @@ def test_tick_problem() -> None:
     good = wire.SimTick(3, 0.1, now, (pose("a", 0, 0, 3, now), pose("b", 1, 0, None, now)))
     assert bad_input.tick_problem(good, now) is None
     other_tick = wire.SimTick(3, 0.1, now, (pose("a", 0, 0, 4, now),))
-    assert "for tick 4, the tick is 3" in (bad_input.tick_problem(other_tick, now) or "")
+    assert "for tick 4, the tick is 3" in str(bad_input.tick_problem(other_tick, now) or "")
     future_pose = wire.SimTick(3, 0.1, now, (pose("a", 0, 0, 3, now + 100),))
-    assert "ahead" in (bad_input.tick_problem(future_pose, now) or "")
+    assert "ahead" in str(bad_input.tick_problem(future_pose, now) or "")
     future_tick = wire.SimTick(3, 0.1, now + 100, ())
-    assert "ahead" in (bad_input.tick_problem(future_tick, now) or "")
+    assert "ahead" in str(bad_input.tick_problem(future_tick, now) or "")
 
 
 def test_safe_velocity_problem() -> None:
@@ -85,11 +93,11 @@ def test_safe_velocity_problem() -> None:
     check = bad_input.safe_velocity_problem
     assert check(answer(), "r0", 0.2, 4) is None
     assert check(answer(vx=-0.2 * (1 + 1e-4)), "r0", 0.2, 4) is None  # solver slack
-    assert "names robot 'r9'" in (check(answer("r9"), "r0", 0.2, 4) or "")
-    assert "exceeds the speed bound" in (check(answer(vx=0.3), "r0", 0.2, 4) or "")
+    assert "names robot 'r9'" in str(check(answer("r9"), "r0", 0.2, 4) or "")
+    assert "exceeds the speed limit" in str(check(answer(vx=0.3), "r0", 0.2, 4) or "")
     assert check(answer(tick=4 + bad_input.MAX_SAFE_VELOCITY_TICKS_AHEAD), "r0", 0.2, 4) is None
     too_far = answer(tick=5 + bad_input.MAX_SAFE_VELOCITY_TICKS_AHEAD)
-    assert "but the last step was tick 4" in (check(too_far, "r0", 0.2, 4) or "")
+    assert "but the last step was tick 4" in str(check(too_far, "r0", 0.2, 4) or "")
 
 
 def test_drop_log_rate_limits_per_kind(caplog: pytest.LogCaptureFixture) -> None:
@@ -101,14 +109,15 @@ def test_drop_log_rate_limits_per_kind(caplog: pytest.LogCaptureFixture) -> None
             now[0] += 0.01  # 50 drops in 0.5 s: one warning
         drops.drop("r0", "goal", "nan")  # another kind has its own budget
         now[0] = 1.2
-        drops.drop("r0", "pose", "still bad")
+        drops.drop("r0", "pose", "still bad", "future_stamp")
     lines = [r.getMessage() for r in caplog.records]
     assert lines == [
-        "r0: dropped a pose message: bad",
-        "r0: dropped a goal message: nan",
-        "r0: dropped a pose message: still bad (+49 more pose drops not logged since the "
-        "last warning)",
+        "r0: dropped a pose message [invalid]: bad",
+        "r0: dropped a goal message [invalid]: nan",
+        "r0: dropped a pose message [future_stamp]: still bad (+49 more pose drops not "
+        "logged since the last warning)",
     ]
+    assert drops.reasons == {"pose/invalid": 50, "goal/invalid": 1, "pose/future_stamp": 1}
     assert drops.counts == {"pose": 51, "goal": 1} and drops.total == 52 and drops.warnings == 3
 
 
@@ -473,14 +482,14 @@ def test_goto_reports_the_rejection_reason_and_validates_first(
     # The agent's arena (5 m) is smaller than the one goto checks: the agent rejects it.
     assert goto.send_goal(goto_args(ROBOT, "7", "0", "--arena", "10"), rig.tool) == 1
     err = capsys.readouterr().err.strip()
-    assert (
-        err
-        == f"{ROBOT} rejected goal (7.00, 0.00): goal (7.0, 0.0) is outside the arena (+/-5.0 m)"
+    assert err == (
+        f"{ROBOT} rejected goal (7.00, 0.00): goal (7.0, 0.0): field 'x' (x_m) = 7 m is "
+        "outside the arena (+/-5 m)"
     )
-    # Outside goto's own arena: refused before anything is sent.
+    # Outside goto's own arena (when given): refused before anything is sent.
     before = _counters(rig.fuzzed)
     with pytest.raises(InvalidParameterError, match="outside the arena"):
-        goto.send_goal(goto_args(ROBOT, "0", "250"), rig.tool)
+        goto.send_goal(goto_args(ROBOT, "0", "250", "--arena", "100"), rig.tool)
     with pytest.raises(SystemExit):
         goto_args(ROBOT, "nan", "0")
     with GoalIssuer(rig.tool, "fz", "checker") as issuer:

@@ -47,7 +47,12 @@ tokens = st.from_regex(r"[A-Za-z0-9_./-]{1,64}", fullmatch=True)
 texts = st.text(max_size=MAX_TEXT_LEN)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 positions = st.floats(min_value=-proto.MAX_ABS_POSITION_M, max_value=proto.MAX_ABS_POSITION_M)
-non_negative = st.floats(min_value=0.0, allow_nan=False, allow_infinity=False)
+non_negative = st.floats(min_value=0.0, max_value=proto.MAX_STAMP_S)  # stamps, durations
+angles = st.floats(min_value=-proto.MAX_ABS_ANGLE_RAD, max_value=proto.MAX_ABS_ANGLE_RAD)
+speeds = st.floats(min_value=-proto.MAX_ABS_SPEED_MPS, max_value=proto.MAX_ABS_SPEED_MPS)
+rates = st.floats(min_value=-proto.MAX_ABS_TURN_RATE_RADPS, max_value=proto.MAX_ABS_TURN_RATE_RADPS)
+distances = st.floats(min_value=0.0, max_value=1e7)
+barriers = st.floats(min_value=-1e14, max_value=1e14)
 duty = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False)
 counts = st.integers(min_value=0, max_value=proto.MAX_INT)
 ticks = st.none() | counts
@@ -59,7 +64,7 @@ poses = st.builds(
     frame=tokens,
     x_m=positions,
     y_m=positions,
-    theta_rad=finite,
+    theta_rad=angles,
     source=st.sampled_from(sorted(proto.POSE_SOURCES)),
     tick=ticks,
 )
@@ -69,8 +74,8 @@ wheel_commands = st.builds(
     stamp_s=non_negative,
     left=duty,
     right=duty,
-    v_mps=finite,
-    omega_radps=finite,
+    v_mps=speeds,
+    omega_radps=rates,
     tick=ticks,
 )
 goals = st.builds(
@@ -78,7 +83,7 @@ goals = st.builds(
     robot=robot_ids,
     x_m=positions,
     y_m=positions,
-    heading_rad=st.none() | finite,
+    heading_rad=st.none() | angles,
     stamp_s=non_negative,
     issuer=ids,
 )
@@ -101,23 +106,23 @@ agent_statuses = st.builds(
     solve_time_s=non_negative,
     neighbors_seen=counts,
     last_error=st.none() | texts,
-    desired_vx_mps=finite,
-    desired_vy_mps=finite,
-    safe_vx_mps=finite,
-    safe_vy_mps=finite,
+    desired_vx_mps=speeds,
+    desired_vy_mps=speeds,
+    safe_vx_mps=speeds,
+    safe_vy_mps=speeds,
     wheel_left=duty,
     wheel_right=duty,
     infeasible_count=counts,
     dropped_messages=counts,
     decode_errors=counts,
     pose_age_s=st.none() | non_negative,
-    x_m=st.none() | finite,
-    y_m=st.none() | finite,
-    theta_rad=st.none() | finite,
-    goal_x_m=st.none() | finite,
-    goal_y_m=st.none() | finite,
-    min_neighbor_distance_m=st.none() | non_negative,
-    min_barrier=st.none() | finite,
+    x_m=st.none() | positions,
+    y_m=st.none() | positions,
+    theta_rad=st.none() | angles,
+    goal_x_m=st.none() | positions,
+    goal_y_m=st.none() | positions,
+    min_neighbor_distance_m=st.none() | distances,
+    min_barrier=st.none() | barriers,
     uptime_s=non_negative,
 )
 desired_velocities = st.builds(
@@ -125,16 +130,16 @@ desired_velocities = st.builds(
     robot=robot_ids,
     stamp_s=non_negative,
     tick=counts,
-    vx_mps=finite,
-    vy_mps=finite,
+    vx_mps=speeds,
+    vy_mps=speeds,
 )
 safe_velocities = st.builds(
     SafeVelocity,
     robot=robot_ids,
     stamp_s=non_negative,
     tick=counts,
-    vx_mps=finite,
-    vy_mps=finite,
+    vx_mps=speeds,
+    vy_mps=speeds,
     status=tokens,
 )
 sim_ticks = st.builds(
@@ -292,15 +297,30 @@ def test_large_sim_tick_round_trips() -> None:
     assert SimTick.decode(payload) == tick
 
 
-def test_worst_case_sim_tick_fits_in_its_limit() -> None:
+def _worst_case_sim_tick(count: int) -> SimTick:
     long_frame = "f" * proto.MAX_TOKEN_LEN
     far = proto.MAX_ABS_POSITION_M
+    stamp = proto.MAX_STAMP_S
+    angle = -proto.MAX_ABS_ANGLE_RAD
     pose_list = tuple(
-        Pose("r" * 59 + f"{i:05d}", 1e300, long_frame, -far, far, 1e300, "odometry", 2**62)
-        for i in range(MAX_SIM_TICK_POSES)
+        Pose("r" * 59 + f"{i:05d}", stamp, long_frame, -far, far, angle, "odometry", proto.MAX_INT)
+        for i in range(count)
     )
-    payload = SimTick(2**62, 1e300, 1e300, pose_list).encode()
+    return SimTick(proto.MAX_INT, stamp, stamp, pose_list)
+
+
+def test_worst_case_sim_tick_fits_in_its_limit() -> None:
+    payload = _worst_case_sim_tick(MAX_SIM_TICK_POSES).encode()
     assert len(payload) <= proto.MAX_SIM_TICK_PAYLOAD_BYTES
+
+
+@pytest.mark.parametrize("count", [0, 1, 16, 500])
+def test_worst_case_frame_of_a_roster_fits_the_roster_limit(count: int) -> None:
+    # A receiver that knows the roster drops bigger frames before decoding them: the
+    # limit must never cut a valid frame of that many robots.
+    payload = _worst_case_sim_tick(count).encode()
+    assert len(payload) <= proto.sim_tick_payload_limit(count)
+    assert proto.sim_tick_payload_limit(count) < len(payload) + 400 + 10 * count
 
 
 # --------------------------------------------------------------------------------------
@@ -575,7 +595,7 @@ _DELETE = object()
         (_pose_wire(k=7.0), "field 'k' (tick): must be an int, got float"),
         (_pose_wire(k=-1), "field 'k' (tick): must be in [0, 2**63 - 1]"),
         (_pose_wire(k=2**64 - 1), "field 'k' (tick): must be in [0, 2**63 - 1]"),
-        (_pose_wire(s=-0.5), "field 's' (stamp_s): must be >= 0.0"),
+        (_pose_wire(s=-0.5), "field 's' (stamp_s): must be in [0.0, "),
         (_pose_wire(r="db/01"), "field 'r' (robot): 'db/01' does not match"),
         (_pose_wire(r="*"), "field 'r' (robot): '*' does not match"),
         (_pose_wire(r="x" * 65), "does not match"),
