@@ -71,6 +71,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "more memory [default: numpy]",
     )
     parser.add_argument(
+        "--arena",
+        type=options.positive_float,
+        default=d.arena_half_size_m,
+        metavar="M",
+        help="half size of the arena: goals with |x| or |y| beyond it are rejected, and so "
+        "are poses beyond it plus the sensing radius (dropped as bad input) "
+        f"[default: {d.arena_half_size_m:g}]",
+    )
+    parser.add_argument(
         "--known-robots",
         default=None,
         metavar="ID,ID,...",
@@ -223,6 +232,7 @@ def run(args: argparse.Namespace) -> int:
         swarm=args.swarm,
         clock=args.clock,
         rate_hz=args.rate,
+        arena_half_size_m=args.arena,
         pose_source=args.pose_source,
         stale_after_s=args.stale_after,
         static_after_s=args.static_after,

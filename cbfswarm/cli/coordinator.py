@@ -62,6 +62,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --filter central: serve the simulator's ticks (lockstep) or solve on a "
         "timer of period dt (realtime) [default: realtime]",
     )
+    group.add_argument(
+        "--issued-at",
+        type=options.non_negative_float,
+        default=None,
+        metavar="S",
+        help="stamp of the first goals (wall-clock s since the epoch): agents follow the goal "
+        "with the largest stamp, so a live goal sent after this time wins over the plan "
+        "(cbfswarm launch passes its start) [default: when they are sent]",
+    )
     group.add_argument("--quiet", action="store_true", help="no progress lines, no summary")
     options.add_scenario_options(parser)
     options.add_config_options(parser, SimConfig)
@@ -156,7 +165,10 @@ def coordinate(args: argparse.Namespace, scenario: Scenario | None, session: Any
             print(progress.describe(), flush=True)
             last_print_s = now_s
 
-    with Coordinator(session, args.swarm, plan, tolerance_m) as coordinator:
+    issued_at_s = getattr(args, "issued_at", None)
+    with Coordinator(
+        session, args.swarm, plan, tolerance_m, issued_at_s=issued_at_s
+    ) as coordinator:
         report = coordinator.run(timeout_s=args.timeout, on_progress=None if quiet else on_progress)
     for rejected in report.rejected:
         reason = rejected.reason or "no reason given"
@@ -168,9 +180,14 @@ def coordinate(args: argparse.Namespace, scenario: Scenario | None, session: Any
         )
     if report.outcome == "completed":
         if not quiet:
+            handed = (
+                f" ({len(report.handed_over)} follow live goals: {', '.join(report.handed_over)})"
+                if report.handed_over
+                else ""
+            )
             print(
                 f"all {report.robot_count} robots reached their last waypoint "
-                f"in {report.elapsed_s:.1f} s"
+                f"in {report.elapsed_s:.1f} s{handed}"
             )
         return 0
     if report.outcome in ("timeout", "stopped"):

@@ -11,7 +11,8 @@ DESCRIPTION = (
     "Starts the simulator, the coordinator and one agent process per robot on loopback "
     "(Zenoh peers, no router), shows progress, collects telemetry, writes metrics.json, "
     "trajectory.npz and plots like `cbfswarm sim`, and stops every process it started, "
-    "also on Ctrl-C or when a child fails."
+    "also on Ctrl-C or when a child fails. It ends when every robot is at its current goal "
+    "(goals changed live, e.g. with `cbfswarm goto`, count), or with --hold when stopped."
 )
 
 
@@ -32,7 +33,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=options.positive_float,
         default=None,
         metavar="S",
-        help="give up after this many seconds of wall time [default: none]",
+        help="stop after this many seconds of wall time, write the outputs so far and exit "
+        "with status 1 [default: none]",
+    )
+    group.add_argument(
+        "--hold",
+        action="store_true",
+        help="keep the swarm running after every robot reached its goal, until stopped "
+        "(Ctrl-C / SIGTERM: outputs are then written, exit status 0): a live swarm for "
+        "integration work; --max-steps does not apply",
+    )
+    group.add_argument(
+        "--arena",
+        type=options.positive_float,
+        default=None,
+        metavar="M",
+        help="half size of the agents' arena in m: goals with |x| or |y| beyond it are "
+        "rejected [default: the scenario's extent + 1]",
     )
     group.add_argument(
         "--lease-ms",

@@ -71,6 +71,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="seconds to wait for every agent (liveliness token + status with a goal) before "
         f"tick 0 [default: {defaults.start_timeout_s:g}]",
     )
+    group.add_argument(
+        "--hold",
+        action="store_true",
+        help="keep running after every robot reached its goal (and past --max-steps) until "
+        "stopped (SIGINT/SIGTERM), for integration work",
+    )
     options.add_scenario_options(parser)
     options.add_config_options(parser, SimConfig)
     options.add_zenoh_options(parser)
@@ -100,6 +106,7 @@ def serve(args: argparse.Namespace, scenario: Any, config: Any, session: Any) ->
         start_timeout_s=args.start_timeout,
         out_dir=prepare_out_dir(args.out),
         wheel_timeout_s=args.wheel_timeout,
+        hold=args.hold,
         faults=options.faults_from_args(args),
         cell_size_m=(
             (args.cell_size or default_cell_size_m(config.effective_sensing_radius_m()))
@@ -127,6 +134,7 @@ def serve(args: argparse.Namespace, scenario: Any, config: Any, session: Any) ->
         f"simulator: {report.ticks} ticks ({report.end_reason}) at "
         f"{report.tick_rate_hz:.1f} Hz, reached all: {report.reached_all} ({reach}), "
         f"timeouts {report.timeouts}, missed {report.missed_ticks}, decode errors "
-        f"{report.decode_errors}; outputs in {simulator_options.out_dir}"
+        f"{report.decode_errors}, saturated commands {report.saturated_commands}, goal "
+        f"changes {report.goal_changes}; outputs in {simulator_options.out_dir}"
     )
     return 0

@@ -113,6 +113,7 @@ class GoalIssuer:
         retry_s: float = DEFAULT_RETRY_S,
         on_ack: Callable[[GoalAck], None] | None = None,
         arena_half_size_m: float | None = None,
+        on_other_ack: Callable[[GoalAck], None] | None = None,
     ) -> None:
         """
         Args:
@@ -124,6 +125,8 @@ class GoalIssuer:
                 keep it short. Exceptions it raises are logged and dropped.
             arena_half_size_m: If given, :meth:`send` refuses goals with ``|x|`` or
                 ``|y|`` beyond it (m) instead of sending what the agents would reject.
+            on_other_ack: Called (on a Zenoh thread) with every accepted ack of another
+                issuer's goal: that robot now follows someone else's goal.
 
         Raises:
             InvalidParameterError: invalid swarm or issuer id, ``retry_s`` <= 0 or
@@ -137,6 +140,7 @@ class GoalIssuer:
         )
         self._session = session
         self._on_ack_callback = on_ack
+        self._on_other_ack = on_other_ack
         self._cond = threading.Condition()
         # Serializes publications so a replaced goal is never put after its successor.
         # Reentrant: a local subscriber may answer synchronously inside put().
@@ -155,8 +159,20 @@ class GoalIssuer:
 
     # -- public API --------------------------------------------------------------------
 
-    def send(self, robot: str, x_m: float, y_m: float, heading_rad: float | None = None) -> Goal:
+    def send(
+        self,
+        robot: str,
+        x_m: float,
+        y_m: float,
+        heading_rad: float | None = None,
+        *,
+        stamp_s: float | None = None,
+    ) -> Goal:
         """Publish a new goal for ``robot`` now and keep re-publishing it until acked.
+
+        ``stamp_s`` is the goal's time of issue (default now, wall clock): agents follow
+        the goal with the largest stamp, so a plan decided earlier (a launch's scenario)
+        may be stamped with that earlier time and a goal sent since then wins.
 
         Raises:
             InvalidParameterError: invalid robot id, a coordinate or heading that is not
@@ -179,7 +195,7 @@ class GoalIssuer:
             with self._cond:
                 self._check_open()
                 previous = self._goals.get(robot)
-                stamp_s = time.time()
+                stamp_s = time.time() if stamp_s is None else float(stamp_s)
                 if previous is not None and stamp_s <= previous.goal.stamp_s:
                     stamp_s = math.nextafter(previous.goal.stamp_s, math.inf)
                 goal = Goal(robot, x_m, y_m, heading_rad, stamp_s, self.issuer)
@@ -308,6 +324,11 @@ class GoalIssuer:
         ack = self.receiver.decode(sample, GoalAck, robot_key=True)
         if ack is None:
             return
+        if ack.issuer != self.issuer and ack.accepted and self._on_other_ack is not None:
+            try:
+                self._on_other_ack(ack)
+            except Exception:
+                log.exception("on_other_ack callback failed")
         with self._cond:
             entry = self._goals.get(ack.robot)
             if (

@@ -5,6 +5,12 @@ It walks every robot through a list of waypoints: it issues the first one (throu
 the next waypoint once a robot is within the tolerance of its current one, until every
 robot has reached its last waypoint. It only declares subscribers on the session it is
 given and undeclares them in ``close()``; the session belongs to the caller.
+
+Live goals: a goal another issuer sends (``cbfswarm goto``, an integrator's client) that
+the agent accepts is that robot's goal for the rest of the run. The coordinator sees it
+(the agent's accepted ack for another issuer, or its own goal answered ``superseded``),
+stops sending that robot waypoints and reports it *handed over*; if it saw the goal
+itself, it follows that robot to it and sends it again to a restarted agent.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from types import MappingProxyType, TracebackType
-from typing import Literal, Self
+from typing import Any, Literal, Self
 
 import zenoh
 
@@ -24,8 +30,12 @@ from cbfswarm.coordinator.goals import DEFAULT_RETRY_S, GoalIssuer, positive, ro
 from cbfswarm.coordinator.waypoints import Point
 from cbfswarm.errors import DecodeError, InvalidParameterError
 from cbfswarm.wire import (
+    GOAL_SUPERSEDED,
+    Goal,
+    GoalAck,
     Pose,
     alive_key,
+    goal_key,
     parse_robot_key,
     pose_key,
     validate_id,
@@ -96,6 +106,8 @@ class Progress:
             (its last index once it has arrived).
         waypoint_count: Per robot, the number of waypoints in its plan.
         rejected: Goals the agents rejected (those robots stop there).
+        handed_over: Robots that follow another issuer's goal (a live goal change): no
+            longer this coordinator's to drive, sorted.
     """
 
     elapsed_s: float
@@ -104,6 +116,7 @@ class Progress:
     waypoint_index: Mapping[str, int]
     waypoint_count: Mapping[str, int]
     rejected: tuple[RejectedGoal, ...]
+    handed_over: tuple[str, ...]
 
     @property
     def n_at_goal(self) -> int:
@@ -112,14 +125,16 @@ class Progress:
 
     @property
     def all_at_goal(self) -> bool:
-        """Whether every robot reached its last waypoint."""
-        return len(self.at_goal) == self.robot_count
+        """Whether every robot reached its last waypoint (or was handed over)."""
+        return len(set(self.at_goal) | set(self.handed_over)) == self.robot_count
 
     def describe(self) -> str:
         """One progress line: ``robots at goal 5/8, t=12.3 s``."""
         text = f"robots at goal {self.n_at_goal}/{self.robot_count}, t={self.elapsed_s:.1f} s"
         if self.rejected:
             text += f", {len(self.rejected)} rejected"
+        if self.handed_over:
+            text += f", {len(self.handed_over)} following live goals"
         return text
 
 
@@ -128,7 +143,8 @@ class CoordinatorReport(Progress):
     """Final state of a coordinator run.
 
     Attributes:
-        outcome: ``"completed"`` (every robot at its last waypoint), ``"rejected"``
+        outcome: ``"completed"`` (every robot at its last waypoint or handed over to
+            another issuer's goal), ``"rejected"``
             (every robot finished or had a goal rejected, at least one rejected),
             ``"timeout"`` or ``"stopped"`` (the ``stop`` event was set).
         goals_sent: Goal publications of the current goals (first sends and retries).
@@ -190,8 +206,14 @@ class Coordinator:
         *,
         issuer: str = "coordinator",
         retry_s: float = DEFAULT_RETRY_S,
+        issued_at_s: float | None = None,
     ) -> None:
         """
+        Args:
+            issued_at_s: Stamp of the plan's first goals (wall clock, s; default: when
+                they are sent). ``cbfswarm launch`` passes its start, so that a goal an
+                operator sends after the launch began is newer and wins.
+
         Raises:
             InvalidParameterError: invalid swarm / robot / issuer id, empty plan or
                 waypoint list, non-finite waypoint, ``tolerance_m`` or ``retry_s`` <= 0.
@@ -213,11 +235,25 @@ class Coordinator:
         self._started = False
         self._rejoined: set[str] = set()
         self._gone: set[str] = set()
+        self._reported_handed: set[str] = set()
         self.rejoins = 0
         """Agents that came back (a new liveliness token) and were sent their goal again."""
-        self._issuer = GoalIssuer(session, swarm, issuer, retry_s=retry_s, on_ack=self._wake)
+        self.issued_at_s = issued_at_s
+        self._handed: dict[str, tuple[float, float] | None] = {}
+        self._others_goals: dict[tuple[str, str, float], tuple[float, float]] = {}
+        self._issuer = GoalIssuer(
+            session,
+            swarm,
+            issuer,
+            retry_s=retry_s,
+            on_ack=self._wake,
+            on_other_ack=self._on_other_ack,
+        )
+        self._goal_subscriber: Any = None
         try:
             self._subscriber = session.declare_subscriber(pose_key(swarm, "*"), self._on_pose)
+            # Goals other issuers send, to follow a robot handed over to one of them.
+            self._goal_subscriber = session.declare_subscriber(goal_key(swarm, "*"), self._on_goal)
             # A restarted agent knows no goal: a token that comes back after it was
             # withdrawn means "send it again" (first appearances get theirs from run()).
             self._alive_subscriber = session.liveliness().declare_subscriber(
@@ -270,7 +306,7 @@ class Coordinator:
         outcome: Outcome
         try:
             for robot in self.plan:
-                self._send(robot)
+                self._send(robot, self.issued_at_s)
             while True:
                 changed = self._step()
                 now_s = time.monotonic()
@@ -279,7 +315,9 @@ class Coordinator:
                 ):
                     on_progress(self._progress(now_s - start_s))
                     last_progress_s = now_s
-                if len(self._finished) + len(self._rejected) == len(self.plan):
+                if len(self._finished | self._rejected.keys() | self._handed.keys()) == len(
+                    self.plan
+                ):
                     outcome = "rejected" if self._rejected else "completed"
                     break
                 if stop is not None and stop.is_set():
@@ -303,6 +341,7 @@ class Coordinator:
             waypoint_index=progress.waypoint_index,
             waypoint_count=progress.waypoint_count,
             rejected=progress.rejected,
+            handed_over=progress.handed_over,
             outcome=outcome,
             goals_sent=self._issuer.goals_sent,
             decode_errors=self.decode_errors,
@@ -313,7 +352,7 @@ class Coordinator:
         if self._closed:
             return
         self._closed = True
-        for subscriber in (self._subscriber, self._alive_subscriber):
+        for subscriber in (self._subscriber, self._alive_subscriber, self._goal_subscriber):
             try:
                 subscriber.undeclare()
             except Exception as error:
@@ -369,9 +408,37 @@ class Coordinator:
                 self._dirty = True
                 self._cond.notify_all()
 
-    def _send(self, robot: str) -> None:
+    def _on_goal(self, sample: zenoh.Sample) -> None:
+        # Zenoh thread: never raise. Only other issuers' goals are of interest.
+        goal = self._receiver.decode(sample, Goal, robot_key=True)
+        if goal is None or goal.issuer == self._issuer.issuer or goal.robot not in self.plan:
+            return
+        with self._cond:
+            self._others_goals[(goal.robot, goal.issuer, goal.stamp_s)] = (goal.x_m, goal.y_m)
+            while len(self._others_goals) > 64 * len(self.plan):  # bounded memory
+                del self._others_goals[next(iter(self._others_goals))]
+
+    def _on_other_ack(self, ack: GoalAck) -> None:
+        # Zenoh thread: the agent accepted another issuer's goal: it is that robot's now.
+        if ack.robot not in self.plan:
+            return
+        with self._cond:
+            known = self._others_goals.get((ack.robot, ack.issuer, ack.goal_stamp_s or -1.0))
+            if ack.robot not in self._handed or known is not None:
+                self._handed[ack.robot] = known
+            self._dirty = True
+            self._cond.notify_all()
+
+    def _send(self, robot: str, stamp_s: float | None = None) -> None:
+        with self._cond:
+            handed = self._handed.get(robot)
+        if handed is not None:  # a restarted agent: the live goal it followed
+            self._issuer.send(robot, *handed)
+            return
+        if robot in self._handed:
+            return
         x_m, y_m = self.plan[robot][self._index[robot]]
-        self._issuer.send(robot, x_m, y_m)
+        self._issuer.send(robot, x_m, y_m, stamp_s=stamp_s)
 
     def _step(self) -> bool:
         """Advance robots near their waypoint and record rejections; True if changed."""
@@ -384,8 +451,17 @@ class Coordinator:
                 log.info("agent %s (re)joined: sending its current goal again", robot)
                 self.rejoins += 1
                 self._send(robot)
+        with self._cond:
+            handed = dict(self._handed)
         for robot, waypoints in self.plan.items():
             if robot in self._finished or robot in self._rejected:
+                continue
+            if robot in handed:
+                if robot not in self._reported_handed:
+                    self._reported_handed.add(robot)
+                    self._issuer.cancel(robot)
+                    log.info("%s follows another issuer's goal: handed over", robot)
+                    changed = True
                 continue
             pose = poses.get(robot)
             index = start = self._index[robot]
@@ -408,6 +484,13 @@ class Coordinator:
             if robot in self._finished:
                 continue
             ack = self._issuer.ack(robot)
+            if ack is not None and not ack.accepted and ack.reason.startswith(GOAL_SUPERSEDED):
+                # The agent follows a newer goal of someone else's.
+                with self._cond:
+                    self._handed.setdefault(robot, None)
+                    self._dirty = True
+                changed = True
+                continue
             if ack is not None and not ack.accepted:
                 x_m, y_m = waypoints[index]
                 self._rejected[robot] = RejectedGoal(robot, index, x_m, y_m, ack.reason)
@@ -422,4 +505,5 @@ class Coordinator:
             waypoint_index=MappingProxyType(dict(self._index)),
             waypoint_count=MappingProxyType({r: len(w) for r, w in self.plan.items()}),
             rejected=tuple(self._rejected[r] for r in sorted(self._rejected)),
+            handed_over=tuple(sorted(self._reported_handed)),
         )

@@ -5,6 +5,12 @@ loopback. The launcher's own Zenoh session listens on a free 127.0.0.1 port and 
 child connects to it (and listens itself, so that the peers form a mesh); no router is
 needed. It collects the agents' telemetry, writes the same outputs as ``cbfswarm sim``,
 and stops every process it started: at the end, on Ctrl-C, and when any child fails.
+
+The run ends when every robot is at its *current* goal (the simulator follows live goal
+changes), or, with ``--hold``, only when stopped (Ctrl-C / SIGTERM); a ``--timeout``
+also stops it with its outputs written. The agents' arena is the scenario's extent plus
+:data:`ARENA_MARGIN_M` unless ``--arena`` says otherwise. Once the simulator's
+``cbfswarm/<swarm>/sim/ready`` token appears, a line says the swarm is ready.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from cbfswarm import wire
 from cbfswarm.errors import CbfSwarmError
@@ -34,10 +41,27 @@ from cbfswarm.sim.trajectory import Trajectory
 from cbfswarm.wire.receive import Receiver
 from cbfswarm.wire.session import free_tcp_port, open_session
 
-__all__ = ["ChildFlags", "ChildProcess", "LaunchError", "launch"]
+__all__ = ["ARENA_MARGIN_M", "ChildFlags", "ChildProcess", "LaunchError", "arena_of", "launch"]
 
 STOP_GRACE_S = 5.0  # SIGTERM first (agents brake), SIGKILL after this
+SIMULATOR_WRITE_S = 60.0  # a stopped simulator writes its outputs within this
 MAX_RESTARTS = 3  # per agent with --restart-agents: more means a crash loop, give up
+
+ARENA_MARGIN_M = 1.0
+"""The default arena reaches this far beyond every start and goal of the scenario (m)."""
+
+
+def arena_of(scenario: Scenario) -> float:
+    """Half size of the arena a launched swarm's agents accept goals in (m): the
+    scenario's extent plus :data:`ARENA_MARGIN_M`."""
+    extent = float(
+        np.max(np.abs(np.concatenate([scenario.start_positions, scenario.goals])), initial=0.0)
+    )
+    return extent + ARENA_MARGIN_M
+
+
+class _TimedOutError(Exception):
+    """The launch's --timeout passed."""
 
 
 class LaunchError(CbfSwarmError, RuntimeError):
@@ -150,6 +174,10 @@ def launch(
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     python = [sys.executable, "-m", "cbfswarm"]
     common = ["--swarm", swarm, "--connect", endpoint, "--clock", args.clock]
+    hold = bool(getattr(args, "hold", False))
+    arena_m = getattr(args, "arena", None) or arena_of(scenario)
+    # The scenario's goals were decided now: a live goal sent from now on is newer.
+    issued_at = f"{time.time():.6f}"
     children = [
         ChildProcess(
             "simulator",
@@ -160,6 +188,7 @@ def launch(
                 "--out",
                 str(out),
                 *cell_flags,
+                *(["--hold"] if hold else []),
                 *flags.world,
                 *faults,
             ],
@@ -167,7 +196,7 @@ def launch(
         ),
         ChildProcess(
             "coordinator",
-            [*python, "coordinator", *common, "--quiet", *flags.world],
+            [*python, "coordinator", *common, "--quiet", "--issued-at", issued_at, *flags.world],
             logs / "coordinator.log",
         ),
     ]
@@ -186,6 +215,8 @@ def launch(
                 *common,
                 *flags.agent,
                 *faults,
+                "--arena",
+                repr(arena_m),
                 "--known-robots",
                 ",".join(scenario.robot_ids),
             ],
@@ -203,13 +234,21 @@ def launch(
         mode="router" if router else "peer",
     )
     interrupted = False
+    timed_out = False
     terminated: list[bool] = []
     previous_sigterm = _sigterm_interrupts(terminated)
     failure: str | None = None
     started = time.monotonic()
-    subscriber = None
+    declared: list[Any] = []
     try:
-        subscriber = session.declare_subscriber(wire.status_key(swarm, "*"), telemetry.on_status)
+        declared.append(
+            session.declare_subscriber(wire.status_key(swarm, "*"), telemetry.on_status)
+        )
+        declared.append(
+            session.liveliness().declare_subscriber(
+                wire.sim_ready_key(swarm), _ReadyLine(swarm, scenario.count), history=True
+            )
+        )
         print(
             f"cbfswarm launch: swarm '{swarm}', {scenario.count} agents, clock {args.clock}; "
             f"Zenoh endpoint {endpoint} (attach with --connect {endpoint})",
@@ -221,21 +260,86 @@ def launch(
         failure = _supervise(children, telemetry, scenario, config, args, out)
     except KeyboardInterrupt:
         interrupted = True
+    except _TimedOutError:
+        timed_out = True
     finally:
         _write_pids(out, children)  # also when interrupted while starting them
+        # Stopped on purpose (--hold, --timeout): the simulator writes its outputs first.
+        graceful = (hold and interrupted) or timed_out
+        written = _stop_simulator(children) if graceful else False
         _stop_all(children)
-        if subscriber is not None:
-            subscriber.undeclare()
+        for entity in declared:
+            with contextlib.suppress(Exception):
+                entity.undeclare()
         session.close()
         if previous_sigterm is not None:
             signal.signal(signal.SIGTERM, previous_sigterm)
-    if interrupted:
+    if interrupted and not (hold and written):
         what = "terminated" if terminated else "interrupted"
         print(f"cbfswarm launch: {what}; every process stopped", file=sys.stderr)
         return 128 + signal.SIGTERM if terminated else 130
+    if timed_out and not written:
+        failure = f"timed out after {args.timeout} s, and the simulator wrote no outputs"
     if failure is not None:
         print(f"cbfswarm launch: {failure}; every process stopped", file=sys.stderr)
         return 1
+    code = _write_results(args, out, children, telemetry, scenario, config, started)
+    if timed_out:
+        print(
+            f"cbfswarm launch: timed out after {args.timeout} s; outputs written to {out}; "
+            "every process stopped",
+            file=sys.stderr,
+        )
+        return 1
+    if interrupted:
+        print(f"cbfswarm launch: held swarm stopped; outputs written to {out}", file=sys.stderr)
+    return code
+
+
+class _ReadyLine:
+    """Prints one line when the simulator's ready token appears (Zenoh thread)."""
+
+    def __init__(self, swarm: str, count: int) -> None:
+        self.swarm = swarm
+        self.count = count
+        self.printed = False
+
+    def __call__(self, sample: Any) -> None:
+        if self.printed or sample.kind != zenoh.SampleKind.PUT:
+            return
+        self.printed = True
+        print(
+            f"cbfswarm launch: swarm '{self.swarm}' ready: all {self.count} agents up with a "
+            f"goal (token {wire.sim_ready_key(self.swarm)})",
+            flush=True,
+        )
+
+
+def _stop_simulator(children: list[ChildProcess]) -> bool:
+    """SIGTERM the simulator and wait for it to write its outputs; whether it did."""
+    simulator = children[0]
+    if simulator.process is None:
+        return False
+    if simulator.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            simulator.process.send_signal(signal.SIGTERM)
+        try:
+            simulator.process.wait(timeout=SIMULATOR_WRITE_S)
+        except subprocess.TimeoutExpired:
+            return False
+    return simulator.poll() == 0
+
+
+def _write_results(
+    args: argparse.Namespace,
+    out: Path,
+    children: list[ChildProcess],
+    telemetry: _Telemetry,
+    scenario: Scenario,
+    config: SimConfig,
+    started: float,
+) -> int:
+    """metrics.json, plots and the summary from what the simulator wrote."""
     trajectory = Trajectory.load(out / "trajectory.npz")
     sim_report = json.loads((out / "sim_report.json").read_text())
     with telemetry.lock:
@@ -357,7 +461,7 @@ def _supervise(
                         f"{child.log_tail()}"
                     )
             if deadline is not None and time.monotonic() > deadline:
-                return f"timed out after {args.timeout} s"
+                raise _TimedOutError
             if time.monotonic() - last_rss > 1.0:
                 for child in children:
                     child.sample_rss()

@@ -17,8 +17,9 @@ from typing import TypeVar
 
 import zenoh
 
+from cbfswarm.sim.saturation import WheelLimits
 from cbfswarm.wire import ALIVE_TOPIC, AgentStatus, WheelCommand
-from cbfswarm.wire.receive import Receiver
+from cbfswarm.wire.receive import Problem, Receiver
 
 __all__ = ["NAN_VELOCITIES", "STOP_POLL_S", "Inbox", "VelocityRow", "status_velocities"]
 
@@ -50,9 +51,13 @@ class Inbox:
         robot_ids: The scenario's robots, in index order; samples of other robots are
             dropped (after their key and payload were checked).
         planar: Single-integrator robots: a wheel command must carry ``vx``/``vy``.
+        limits: The robots' motor limits: commands beyond are counted (``saturated``)
+            and logged here, cut to the limits where they are applied.
     """
 
-    def __init__(self, robot_ids: tuple[str, ...], *, planar: bool) -> None:
+    def __init__(
+        self, robot_ids: tuple[str, ...], *, planar: bool, limits: WheelLimits | None = None
+    ) -> None:
         self.cond = threading.Condition()
         self.count = len(robot_ids)
         self.index = {robot: i for i, robot in enumerate(robot_ids)}
@@ -68,6 +73,16 @@ class Inbox:
         self.latest_status: dict[int, AgentStatus] = {}
         self.statuses: dict[tuple[int, int], VelocityRow] = {}
         self.latencies: list[float] = []
+        self.limits = limits
+        self.saturated = 0
+        """Wheel commands beyond the robots' limits (cut to them when applied)."""
+        self._saturation_logged_s = -math.inf
+        self.goals: dict[int, tuple[float, float]] = {}
+        """Each robot's current goal, as its agent last reported it."""
+        self.goal_updates: list[tuple[int, tuple[float, float], int]] = []
+        """(robot index, new goal, status tick) not yet taken by the loop."""
+        self.status_ticks: dict[int, int] = {}
+        """Each robot's latest status tick."""
 
     # ------------------------------------------------------------------ callbacks
 
@@ -75,7 +90,7 @@ class Inbox:
         self,
         sample: zenoh.Sample,
         kind: type[_Message],
-        check: Callable[[_Message], str | None] | None = None,
+        check: Callable[[_Message], str | Problem | None] | None = None,
     ) -> tuple[int, _Message] | None:
         """(robot index, message) of a sample; None when it was dropped (a payload that
         does not decode, names another robot than its key, or fails ``check``: counted)
@@ -86,7 +101,7 @@ class Inbox:
         index = self.index.get(message.robot)
         return None if index is None else (index, message)
 
-    def _check_planar(self, command: WheelCommand) -> str | None:
+    def _check_planar(self, command: WheelCommand) -> str | Problem | None:
         if self.planar and (command.vx_mps is None or command.vy_mps is None):
             return "single-integrator robot: vx/vy must be set"
         return None
@@ -98,6 +113,10 @@ class Inbox:
         if decoded is None:
             return
         index, command = decoded
+        if self.limits is not None:
+            beyond = self.limits.beyond(command, self.planar)
+            if beyond is not None:
+                self._note_saturated(command.robot, beyond)
         with self.cond:
             if self.running and command.pose_stamp_s is not None:
                 self.latencies.append(received_s - command.pose_stamp_s)
@@ -107,13 +126,45 @@ class Inbox:
                 self.tick_commands[index] = command
                 self.cond.notify_all()
 
+    def _note_saturated(self, robot: str, beyond: str) -> None:
+        with self.cond:
+            self.saturated += 1
+            now = time.monotonic()
+            if now - self._saturation_logged_s < 1.0:
+                return
+            self._saturation_logged_s = now
+            count = self.saturated
+        log.warning(
+            "%s's wheel command: %s: saturated to the limit (%d such commands so far)",
+            robot,
+            beyond,
+            count,
+        )
+
+    def _status_problem(self, status: AgentStatus) -> Problem | None:
+        # An agent's tick is at most the simulator's (the one it last saw); a status
+        # far ahead is not from one of this run's agents.
+        ahead = max(self.current_tick, 0) + 1
+        if status.tick > ahead:
+            return Problem(
+                "tick_ahead", f"status for tick {status.tick}, the simulator is at {ahead - 1}"
+            )
+        return None
+
     def on_status(self, sample: zenoh.Sample) -> None:
         """Callback of the ``status`` subscriber."""
-        decoded = self._decode(sample, AgentStatus)
+        decoded = self._decode(sample, AgentStatus, self._status_problem)
         if decoded is None:
             return
         index, status = decoded
         with self.cond:
+            self.status_ticks[index] = max(status.tick, self.status_ticks.get(index, -1))
+            self.cond.notify_all()
+            if status.goal_x_m is not None and status.goal_y_m is not None:
+                goal = (status.goal_x_m, status.goal_y_m)
+                if self.goals.get(index) != goal:
+                    self.goals[index] = goal
+                    self.goal_updates.append((index, goal, status.tick))
             if status.goal_x_m is not None and index not in self.has_goal:
                 self.has_goal.add(index)
                 self.cond.notify_all()
@@ -220,6 +271,29 @@ class Inbox:
                     watchdog_stops += 1
             statuses = [self.latest_status.get(i) for i in range(self.count)]
         return commands, statuses, watchdog_stops
+
+    def take_goal_updates(self) -> list[tuple[int, tuple[float, float], int]]:
+        """The goal changes reported since the last call: (robot index, goal, tick)."""
+        with self.cond:
+            updates, self.goal_updates = self.goal_updates, []
+        return updates
+
+    def reported_since(self, tick: int) -> bool:
+        """Whether every live agent has reported a status of ``tick`` or later (so the
+        goals it reported are the ones it followed then)."""
+        with self.cond:
+            return all(self.status_ticks.get(i, -1) >= tick for i in self.alive)
+
+    def await_reports(self, tick: int, timeout_s: float, stop: threading.Event) -> bool:
+        """Lockstep: wait up to ``timeout_s`` until :meth:`reported_since` ``tick``."""
+        deadline = time.monotonic() + timeout_s
+        with self.cond:
+            self._wait(
+                lambda: all(self.status_ticks.get(i, -1) >= tick for i in self.alive),
+                deadline,
+                stop,
+            )
+        return self.reported_since(tick)
 
     def latency_and_errors(self) -> tuple[list[float], int]:
         """(every pose-to-command latency measured, payloads rejected so far)."""

@@ -20,7 +20,16 @@ Startup handshake (both clocks): until every robot of the scenario has a livelin
 on its ``alive`` key and has published an :class:`~cbfswarm.wire.AgentStatus` with a
 goal, the initial poses are published every 0.1 s (``tick`` nil), so agents can see their
 own pose and report their goal. The handshake also proves that Zenoh delivers in both
-directions, so tick 0 is not lost.
+directions, so tick 0 is not lost. Then the simulator declares the liveliness token
+``cbfswarm/<swarm>/sim/ready`` (the swarm is running: goals sent now reach every agent)
+and keeps it until the run ends.
+
+Goals are the agents' own: each status carries the robot's current goal, and a goal
+changed live (``cbfswarm goto``, any issuer) replaces the scenario's for the rest of the
+run. The run ends when every robot is at its *current* goal (as its agent reported it
+after reaching it), is recorded with every goal change, and runs on without end with
+``hold``. Wheel commands beyond the robots' limits are cut to them, as a motor driver
+saturates, and counted.
 
 What the agents send is stored by :class:`cbfswarm.sim.inbox.Inbox` (the Zenoh
 callbacks' state); what the run integrates is kept by
@@ -29,6 +38,7 @@ callbacks' state); what the run integrates is kept by
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import math
@@ -46,6 +56,7 @@ from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.inbox import NAN_VELOCITIES, Inbox, status_velocities
 from cbfswarm.sim.recorder import Recorder
 from cbfswarm.sim.runner import SimConfig
+from cbfswarm.sim.saturation import WheelLimits
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
 from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
@@ -57,6 +68,7 @@ from cbfswarm.wire import (
     alive_key,
     pose_key,
     sim_cell_key,
+    sim_ready_key,
     sim_tick_key,
     status_key,
     validate_id,
@@ -106,6 +118,8 @@ class SimulatorOptions:
         cell_size_m: Also publish one frame per grid cell of this size at every tick
             (agents with ``--pose-source cells`` hear only their own cell's, see
             :mod:`cbfswarm.wire.cells`); ``None`` for none (m).
+        hold: Keep running after every robot reached its goal (and past ``max_steps``)
+            until stopped: a swarm for integration work (``cbfswarm launch --hold``).
     """
 
     swarm: str = DEFAULT_SWARM
@@ -116,6 +130,7 @@ class SimulatorOptions:
     wheel_timeout_s: float = 1.0
     faults: FaultConfig | None = None
     cell_size_m: float | None = None
+    hold: bool = False
 
     def __post_init__(self) -> None:
         validate_id("swarm", self.swarm)
@@ -159,6 +174,8 @@ class SimulatorReport:
             was older than ``wheel_timeout_s`` (the driver-side watchdog).
         faults: Fault-injection counters (offered, dropped, delayed, reordered, failed)
             when faults were injected, else ``None``.
+        saturated_commands: Wheel commands beyond the robots' limits (cut to them).
+        goal_changes: Live goal changes recorded (a robot's goal replaced during the run).
     """
 
     ticks: int
@@ -176,6 +193,8 @@ class SimulatorReport:
     end_reason: str
     watchdog_stops: int = 0
     faults: dict[str, int] | None = None
+    saturated_commands: int = 0
+    goal_changes: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (non-finite floats become None)."""
@@ -215,6 +234,8 @@ class SimulatorProcess:
         self._tick_key = sim_tick_key(swarm)
         self._faults = FaultInjector(options.faults) if options.faults is not None else None
         self._watchdog_stops = 0
+        self._limits = WheelLimits.from_config(config)
+        self._goal_changes = 0
 
     def _put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
         """Publish, through the fault injector when there is one."""
@@ -244,7 +265,9 @@ class SimulatorProcess:
         stop = stop if stop is not None else threading.Event()
         started_at = time.monotonic()
         swarm = self.options.swarm
-        inbox = Inbox(self.scenario.robot_ids, planar=self.config.dynamics == "single")
+        inbox = Inbox(
+            self.scenario.robot_ids, planar=self.config.dynamics == "single", limits=self._limits
+        )
         subscribers: list[Any] = []
         publishers: list[zenoh.Publisher] = []
         try:
@@ -298,9 +321,47 @@ class SimulatorProcess:
             report = self._report(inbox, 0, 0, 0, 0, 0.0, None, started_at, False, end)
             self._write(None, report)
             return report
+        # Every agent is alive, subscribed and has a goal: the swarm is running.
+        ready = self.session.liveliness().declare_token(sim_ready_key(self.options.swarm))
+        try:
+            if self.options.clock == "lockstep":
+                return self._run_lockstep(inbox, positions, headings, stop, started_at)
+            return self._run_realtime(inbox, positions, headings, stop, started_at)
+        finally:
+            try:
+                ready.undeclare()
+            except Exception as error:  # closing must not hide the real outcome
+                log.warning("undeclare failed: %s", error)
+
+    def _follow_goals(self, inbox: Inbox, record: Recorder) -> None:
+        """Take the goal changes the agents reported into the record."""
+        dt = self.config.dt_s
+        for index, goal, tick in inbox.take_goal_updates():
+            if record.set_goal(index, goal, max(0, min(tick, record.steps)) * dt):
+                self._goal_changes += 1
+                log.info(
+                    "%s follows a new goal (%.3f, %.3f) from tick %d",
+                    self.scenario.robot_ids[index],
+                    goal[0],
+                    goal[1],
+                    tick,
+                )
+
+    def _done(self, inbox: Inbox, record: Recorder, stop: threading.Event) -> bool:
+        """Every robot is at its current goal, as its agent reported after the state in
+        which they all were there (so a goal changed meanwhile is not missed); never
+        with ``hold``."""
+        self._follow_goals(inbox, record)
+        if self.options.hold or not record.finished():
+            return False
+        assert record.reach_step is not None
         if self.options.clock == "lockstep":
-            return self._run_lockstep(inbox, positions, headings, stop, started_at)
-        return self._run_realtime(inbox, positions, headings, stop, started_at)
+            # The statuses of the last tick follow its commands by a moment.
+            inbox.await_reports(record.steps - 1, STATUS_GRACE_S, stop)
+        elif not inbox.reported_since(record.reach_step):
+            return False
+        self._follow_goals(inbox, record)
+        return record.finished()
 
     # ----------------------------------------------------------------------------------
 
@@ -397,19 +458,18 @@ class SimulatorProcess:
         """One step with the given commands (None = brake), as ``simulate()`` does."""
         count = self.scenario.count
         dt = self.config.dt_s
+        limits = self._limits  # a motor driver saturates: commands beyond are cut
         if self.config.dynamics == "single":
             velocities = np.zeros((count, 2), dtype=np.float64)
             for i, command in enumerate(commands):
                 if command is not None and command.vx_mps is not None:
-                    velocities[i, 0] = command.vx_mps
-                    velocities[i, 1] = command.vy_mps
+                    velocities[i] = limits.planar(command.vx_mps, command.vy_mps or 0.0)
             return integrate_single_integrator(positions, velocities, dt), headings
         v = np.zeros(count, dtype=np.float64)
         omega = np.zeros(count, dtype=np.float64)
         for i, command in enumerate(commands):
             if command is not None:
-                v[i] = command.v_mps
-                omega[i] = command.omega_radps
+                v[i], omega[i] = limits.unicycle(command.v_mps, command.omega_radps)
         return integrate_unicycle(positions, headings, v, omega, dt)
 
     # ----------------------------------------------------------------------------------
@@ -427,8 +487,9 @@ class SimulatorProcess:
         timeouts = 0
         end = "max_steps"
         loop_start = time.monotonic()
-        for step in range(self.config.max_steps):
-            if record.finished():
+        steps_allowed = itertools.count() if self.options.hold else range(self.config.max_steps)
+        for step in steps_allowed:
+            if self._done(inbox, record, stop):
                 end = "reached"
                 break
             if not inbox.anyone_alive():
@@ -480,10 +541,10 @@ class SimulatorProcess:
         last_step_at = loop_start
         stamp_s = self._publish_tick(inbox, 0, positions, headings)
         while True:
-            if record.finished():
+            if self._done(inbox, record, stop):
                 end = "reached"
                 break
-            if record.steps >= self.config.max_steps:
+            if record.steps >= self.config.max_steps and not self.options.hold:
                 end = "max_steps"
                 break
             target = anchor + (record.steps + 1) * dt  # drift-free schedule
@@ -588,6 +649,8 @@ class SimulatorProcess:
             end_reason=end,
             watchdog_stops=self._watchdog_stops,
             faults=None if self._faults is None else asdict(self._faults.stats),
+            saturated_commands=inbox.saturated,
+            goal_changes=self._goal_changes,
         )
 
     def _write(self, trajectory: Trajectory | None, report: SimulatorReport) -> None:

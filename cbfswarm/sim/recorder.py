@@ -2,7 +2,8 @@
 
 :class:`Recorder` collects what :class:`~cbfswarm.sim.process.SimulatorProcess`
 integrates, step by step, shaped like the logs of :func:`cbfswarm.sim.runner.simulate`,
-and notes the step at which every robot was at its goal.
+notes the step at which every robot was at its goal, and follows live goal changes (a
+goal accepted from any issuer replaces the scenario's for the rest of the run).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from numpy.typing import NDArray
 
 from cbfswarm.sim.runner import SimConfig, all_reached
 from cbfswarm.sim.scenarios import Scenario
-from cbfswarm.sim.trajectory import Trajectory
+from cbfswarm.sim.trajectory import GoalChange, Trajectory
 
 __all__ = ["Recorder"]
 
@@ -25,7 +26,8 @@ FloatArray = NDArray[np.float64]
 
 class Recorder:
     """Positions and headings per step (the start included), desired and safe
-    velocities per step, and the first step at which every robot was at its goal.
+    velocities per step, each robot's current goal with every change, and the first step
+    at which every robot was at its current goal.
 
     Args:
         scenario: Goals, robot ids and name of the run.
@@ -48,7 +50,27 @@ class Recorder:
         self.headings: list[FloatArray] = [headings.copy()]
         self.desired: list[FloatArray] = []
         self.safe: list[FloatArray] = []
+        self.goal_changes: list[GoalChange] = []
         self.reach_step: int | None = 0 if all_reached(positions, self._goals, config) else None
+
+    @property
+    def goals(self) -> FloatArray:
+        """(N, 2) each robot's current goal (m)."""
+        return self._goals.copy()
+
+    def set_goal(self, index: int, goal: tuple[float, float], time_s: float) -> bool:
+        """Robot ``index`` follows ``goal`` from ``time_s`` on (s); True if it changed.
+
+        The reach step is then that of the new goals: None until all are reached again.
+        """
+        if (self._goals[index, 0], self._goals[index, 1]) == goal:
+            return False
+        self._goals[index] = goal
+        self.goal_changes.append(GoalChange(time_s, index, goal[0], goal[1]))
+        self.reach_step = (
+            self.steps if all_reached(self.positions[-1], self._goals, self.config) else None
+        )
+        return True
 
     @property
     def steps(self) -> int:
@@ -83,8 +105,10 @@ class Recorder:
             headings_rad=np.array(self.headings),
             desired=np.array(self.desired, dtype=np.float64).reshape(steps, count, 2),
             safe=np.array(self.safe, dtype=np.float64).reshape(steps, count, 2),
-            goals=self.scenario.goals.astype(np.float64).copy(),
+            goals=self._goals.copy(),
             robot_ids=self.scenario.robot_ids,
             safety_distance_m=self.config.safety_distance_m,
             config={"scenario": self.scenario.name, **asdict(self.config), **config},
+            goal_changes=tuple(sorted(self.goal_changes, key=lambda c: c.time_s)),
+            start_goals=self.scenario.goals.astype(np.float64).copy(),
         )

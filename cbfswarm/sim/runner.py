@@ -369,7 +369,8 @@ def metrics_from_trajectory(
         scenario: If given, the lone-robot baseline is simulated for the reach ratio.
     """
     reach_time = None
-    gaps = np.linalg.norm(trajectory.positions - trajectory.goals[None], axis=2)
+    # Against the goal each robot had at each state: live goal changes count.
+    gaps = np.linalg.norm(trajectory.positions - trajectory.goals_per_state(), axis=2)
     reached = np.flatnonzero(np.all(gaps <= config.goal_tolerance_m, axis=1))
     if len(reached):
         reach_time = float(trajectory.times_s[reached[0]])

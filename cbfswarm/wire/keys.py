@@ -13,6 +13,7 @@ swarm and one per robot::
     cbfswarm/<swarm>/<robot>/alive           liveliness token of the agent
     cbfswarm/<swarm>/sim/tick                SimTick        simulator -> all
     cbfswarm/<swarm>/sim/cell/<mm>/<i>/<j>   SimTick        simulator -> agents in cell
+    cbfswarm/<swarm>/sim/ready               liveliness token: the swarm is running
 
 Swarm and robot ids match ``[A-Za-z0-9_-]{1,64}``: no ``/``, ``*``, ``$``, ``?`` or ``#``,
 so an id can never widen or redirect a key expression. ``"sim"`` is reserved and cannot
@@ -43,6 +44,7 @@ __all__ = [
     "SAFE_VELOCITY_TOPIC",
     "SIM_CELL_TOPIC",
     "SIM_NAMESPACE",
+    "SIM_READY_TOPIC",
     "SIM_TICK_TOPIC",
     "STATUS_TOPIC",
     "WHEELS_TOPIC",
@@ -59,6 +61,7 @@ __all__ = [
     "robot_key",
     "safe_velocity_key",
     "sim_cell_key",
+    "sim_ready_key",
     "sim_tick_key",
     "status_key",
     "swarm_key",
@@ -241,6 +244,19 @@ def sim_tick_key(swarm: str) -> str:
     """Key of the simulator's :class:`SimTick`: ``cbfswarm/<swarm>/sim/tick``."""
     swarm = validate_id("swarm", swarm, allow_wildcard=True)
     return f"{KEY_PREFIX}/{swarm}/{SIM_NAMESPACE}/{SIM_TICK_TOPIC}"
+
+
+SIM_READY_TOPIC = "ready"
+
+
+def sim_ready_key(swarm: str) -> str:
+    """Liveliness token key of a running swarm: ``cbfswarm/<swarm>/sim/ready``.
+
+    The simulator declares it once every robot's agent is alive, subscribed and has a
+    goal (tick 0 follows), and withdraws it when the run ends: a client may rely on
+    goals it sends while the token is there."""
+    swarm = validate_id("swarm", swarm, allow_wildcard=True)
+    return f"{KEY_PREFIX}/{swarm}/{SIM_NAMESPACE}/{SIM_READY_TOPIC}"
 
 
 SIM_CELL_TOPIC = "cell"
