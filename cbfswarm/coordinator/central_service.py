@@ -27,7 +27,7 @@ import zenoh
 from cbfswarm import wire
 from cbfswarm.config import SwarmConfig
 from cbfswarm.coordinator.central_cbf import CentralFilter
-from cbfswarm.wire.receive import Receiver
+from cbfswarm.wire.receive import Limits, Problem, Receiver
 
 __all__ = ["CentralService", "CentralServiceReport"]
 
@@ -74,8 +74,10 @@ class CentralService:
         self.gather_s = gather_s
         self.filter = CentralFilter.from_config(config)
         self.report = CentralServiceReport()
-        self.receiver = Receiver("central filter", log, self.robots)
-        """Decodes, checks (roster, key) and counts what arrives."""
+        self.receiver = Receiver(
+            "central filter", log, self.robots, limits=Limits(max_speed_mps=config.max_speed_mps)
+        )
+        """Decodes, checks (roster, key, limits: stamps, speeds) and counts what arrives."""
         self._cond = threading.Condition()
         self._desired: dict[int, dict[str, wire.DesiredVelocity]] = {}
         self._latest_desired: dict[str, wire.DesiredVelocity] = {}
@@ -94,14 +96,15 @@ class CentralService:
             self._latest_desired[message.robot] = message
             self._cond.notify_all()
 
-    def _desired_problem(self, message: wire.DesiredVelocity) -> str | None:
+    def _desired_problem(self, message: wire.DesiredVelocity) -> Problem | None:
         """A desired velocity beyond any commander's output is bad input (it would only
-        distort the QP): commanders saturate to the speed bound."""
+        distort the QP): commanders saturate its norm to the speed bound."""
         limit = self.config.max_speed_mps * (1.0 + 1e-6)
         if math.hypot(message.vx_mps, message.vy_mps) > limit:
-            return (
+            return Problem(
+                "too_fast",
                 f"desired velocity ({message.vx_mps:.3g}, {message.vy_mps:.3g}) m/s exceeds "
-                f"the speed bound {self.config.max_speed_mps} m/s"
+                f"the speed limit {self.config.max_speed_mps} m/s",
             )
         return None
 

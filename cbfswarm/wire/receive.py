@@ -348,7 +348,11 @@ class Receiver:
             problem: str | Problem | None = None
             robot = getattr(message, "robot", None)
             if robot_key:
-                key = parse_robot_key(str(sample.key_expr))
+                try:
+                    key = parse_robot_key(str(sample.key_expr))
+                except DecodeError as error:  # e.g. a put on a wildcard key
+                    self.drop(tag, Problem("key", error.reason), sample.key_expr)
+                    return None
                 if robot is not None and key.robot != robot:
                     problem = Problem(
                         "key",
@@ -358,6 +362,8 @@ class Receiver:
                     robot = key.robot
             if problem is None and isinstance(robot, str):
                 problem = self.stranger((robot,))
+            if problem is None and isinstance(message, SimTick):
+                problem = self.stranger([p.robot for p in message.poses])
             if problem is None:
                 problem = self.limits.problem(message)
             if problem is None and check is not None:
