@@ -488,7 +488,8 @@ class Coordinator:
                 # The agent follows a newer goal of someone else's.
                 with self._cond:
                     self._handed.setdefault(robot, None)
-                    self._dirty = True
+                self._reported_handed.add(robot)
+                log.info("%s follows a newer goal of another issuer: handed over", robot)
                 changed = True
                 continue
             if ack is not None and not ack.accepted:
@@ -496,6 +497,10 @@ class Coordinator:
                 self._rejected[robot] = RejectedGoal(robot, index, x_m, y_m, ack.reason)
                 changed = True
         return changed
+
+    def _handed_robots(self) -> set[str]:
+        with self._cond:
+            return set(self._handed)
 
     def _progress(self, elapsed_s: float) -> Progress:
         return Progress(
@@ -505,5 +510,5 @@ class Coordinator:
             waypoint_index=MappingProxyType(dict(self._index)),
             waypoint_count=MappingProxyType({r: len(w) for r, w in self.plan.items()}),
             rejected=tuple(self._rejected[r] for r in sorted(self._rejected)),
-            handed_over=tuple(sorted(self._reported_handed)),
+            handed_over=tuple(sorted(self._handed_robots())),
         )
