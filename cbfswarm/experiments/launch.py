@@ -239,6 +239,7 @@ def launch(
     previous_sigterm = _sigterm_interrupts(terminated)
     failure: str | None = None
     started = time.monotonic()
+    began_s = time.time()
     declared: list[Any] = []
     try:
         declared.append(
@@ -266,7 +267,7 @@ def launch(
         _write_pids(out, children)  # also when interrupted while starting them
         # Stopped on purpose (--hold, --timeout): the simulator writes its outputs first.
         graceful = (hold and interrupted) or timed_out
-        written = _stop_simulator(children) if graceful else False
+        written = graceful and _stop_simulator(children) and _fresh(out / "trajectory.npz", began_s)
         _stop_all(children)
         for entity in declared:
             with contextlib.suppress(Exception):
@@ -279,7 +280,7 @@ def launch(
         print(f"cbfswarm launch: {what}; every process stopped", file=sys.stderr)
         return 128 + signal.SIGTERM if terminated else 130
     if timed_out and not written:
-        failure = f"timed out after {args.timeout} s, and the simulator wrote no outputs"
+        failure = f"timed out after {args.timeout} s, before the swarm started: no outputs"
     if failure is not None:
         print(f"cbfswarm launch: {failure}; every process stopped", file=sys.stderr)
         return 1
@@ -313,6 +314,14 @@ class _ReadyLine:
             f"goal (token {wire.sim_ready_key(self.swarm)})",
             flush=True,
         )
+
+
+def _fresh(path: Path, since_s: float) -> bool:
+    """Whether ``path`` was written since ``since_s`` (wall clock): by this run."""
+    try:
+        return path.stat().st_mtime >= since_s - 1.0
+    except OSError:
+        return False
 
 
 def _stop_simulator(children: list[ChildProcess]) -> bool:
