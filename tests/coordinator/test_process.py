@@ -489,7 +489,9 @@ def test_goto_exit_codes(session, swarm, make_agent, capsys) -> None:
     assert args.heading is None
     assert goto_cli.send_goal(args, session) == 2
     err = capsys.readouterr().err
-    assert "no answer from r3" in err and "endpoint may be wrong" in err
+    # No agent of that swarm at all: it says so, and what to check.
+    assert f"no agent of swarm '{swarm}x' is reachable within 0.3 s" in err
+    assert "--swarm and --connect" in err
     assert not session.is_closed()
 
 
