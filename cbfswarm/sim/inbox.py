@@ -82,7 +82,7 @@ class Inbox:
         self.goal_updates: list[tuple[int, tuple[float, float], int]] = []
         """(robot index, new goal, status tick) not yet taken by the loop."""
         self.status_ticks: dict[int, int] = {}
-        """Each robot's latest status tick."""
+        """Each robot's latest status tick (the tick of the pose its agent stepped on)."""
 
     # ------------------------------------------------------------------ callbacks
 
@@ -141,24 +141,16 @@ class Inbox:
             count,
         )
 
-    def _status_problem(self, status: AgentStatus) -> Problem | None:
-        # An agent's tick is at most the simulator's (the one it last saw); a status
-        # far ahead is not from one of this run's agents.
-        ahead = max(self.current_tick, 0) + 1
-        if status.tick > ahead:
-            return Problem(
-                "tick_ahead", f"status for tick {status.tick}, the simulator is at {ahead - 1}"
-            )
-        return None
-
     def on_status(self, sample: zenoh.Sample) -> None:
         """Callback of the ``status`` subscriber."""
-        decoded = self._decode(sample, AgentStatus, self._status_problem)
+        decoded = self._decode(sample, AgentStatus)
         if decoded is None:
             return
         index, status = decoded
         with self.cond:
-            self.status_ticks[index] = max(status.tick, self.status_ticks.get(index, -1))
+            # The latest, not the largest: before tick 0 (or without a simulator's
+            # ticks) an agent's tick counts its own steps.
+            self.status_ticks[index] = status.tick
             self.cond.notify_all()
             if status.goal_x_m is not None and status.goal_y_m is not None:
                 goal = (status.goal_x_m, status.goal_y_m)
