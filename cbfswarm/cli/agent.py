@@ -218,6 +218,12 @@ def _calibration(args: argparse.Namespace) -> Any:
     return load_kinematics_calibration(args.calibration)
 
 
+def _reasons(report: Any) -> str:
+    """`` (pose/future_stamp 3, sim_tick/too_big 1)``: the drops per reason, if any."""
+    counts = sorted(report.drops.reasons.items())
+    return f" ({', '.join(f'{reason} {n}' for reason, n in counts)})" if counts else ""
+
+
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
@@ -267,7 +273,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"agent {args.robot}: {report.steps} steps, {report.infeasible} braked "
             f"(infeasible or no answer), {report.stale_pose_steps} braked for a stale own pose, "
-            f"{report.decode_errors} bad messages dropped, {len(report.agents_lost)} agents "
+            f"{report.decode_errors} bad messages dropped{_reasons(report)}, "
+            f"{len(report.agents_lost)} agents "
             f"lost; {report.pose_messages} pose messages received "
             f"({messages_per_s:.1f} per s, {bytes_per_s / 1024:.1f} KiB/s while running)",
             flush=True,
