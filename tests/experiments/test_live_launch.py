@@ -9,13 +9,16 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from cbfswarm import wire
 from cbfswarm.sim.trajectory import Trajectory
+from cbfswarm.wire.session import open_session
 from tests.support.launching import (
     CLI,
     assert_all_stopped,
@@ -61,6 +64,17 @@ def launched(out: Path, *flags: str) -> Iterator[tuple[subprocess.Popen[str], st
             launcher.kill()
             launcher.wait()
             kill_everything(out)
+
+
+def other_acks(endpoint: str, stop: threading.Event) -> None:
+    """Rejections of another issuer's goals on r1's goal_ack key, 20 a second."""
+    session = open_session(connect=[endpoint])
+    try:
+        while not stop.wait(0.05):
+            ack = wire.GoalAck("r1", False, "not yours", time.time(), "coordinator", 1.0)
+            session.put(wire.goal_ack_key("swarm", "r1"), ack.encode())
+    finally:
+        session.close()
 
 
 def goto(endpoint: str, *argv: str) -> subprocess.CompletedProcess[str]:
@@ -131,14 +145,23 @@ def test_the_documented_client_works_against_a_held_launch(tmp_path: Path) -> No
     # doc shows (tests/wire/test_protocol_doc.py), run as a user would.
     out = tmp_path / "held"
     with launched(out, "--hold") as (launcher, endpoint, lines):
+        # Meanwhile someone else's answers travel on r1's goal_ack key: rejections for
+        # the coordinator. The client must take only its own.
+        stop = threading.Event()
+        others = threading.Thread(target=other_acks, args=(endpoint, stop), daemon=True)
+        others.start()
         argv = [sys.executable, str(CLIENT), "--connect", endpoint, "--robot", "r1"]
-        client = subprocess.run(
-            [*argv, "--goal", "0.3", "0.3", "--timeout", "120"],
-            capture_output=True,
-            text=True,
-            timeout=600,
-            env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},  # no cbfswarm
-        )
+        try:
+            client = subprocess.run(
+                [*argv, "--goal", "0.3", "0.3", "--timeout", "120"],
+                capture_output=True,
+                text=True,
+                timeout=600,
+                env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},  # no cbfswarm
+            )
+        finally:
+            stop.set()
+            others.join(10.0)
         assert client.returncode == 0, client.stdout + client.stderr
         said = client.stdout.splitlines()
         assert said[0] == "swarm 'swarm' is ready"

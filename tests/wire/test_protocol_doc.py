@@ -134,3 +134,39 @@ def test_the_example_shown_is_the_example_run() -> None:
     assert shown is not None, "the doc does not show the example script"
     assert shown.group(1) == (ROOT / "docs" / "examples" / "client.py").read_text()
     assert "import cbfswarm" not in shown.group(1) and "from cbfswarm" not in shown.group(1)
+
+
+def test_the_example_takes_only_its_own_ack() -> None:
+    # Issue 15: the doc's old example reported the coordinator's ack as its own. Every
+    # issuer's acks share the robot's goal_ack key: the client must match `i` and `gs`.
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "client", ROOT / "docs" / "examples" / "client.py"
+    )
+    assert spec is not None and spec.loader is not None
+    client_module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(client_module)
+
+    class Payload:
+        def __init__(self, data: bytes) -> None:
+            self.data = data
+
+        def to_bytes(self) -> bytes:
+            return self.data
+
+    class Sample:
+        def __init__(self, message: wire.GoalAck) -> None:
+            self.payload = Payload(message.encode())
+            self.key_expr = "cbfswarm/swarm/r1/goal_ack"
+
+    client = client_module.Client("r1", "client")
+    client.goal_stamp_s = 5.0
+    for other in (
+        wire.GoalAck("r1", False, "rejected", 6.0, "coordinator", 5.0),  # another issuer
+        wire.GoalAck("r1", True, "", 6.0, "client", 4.0),  # an older goal of ours
+    ):
+        client.on_goal_ack(Sample(other))
+    assert client.ack is None
+    client.on_goal_ack(Sample(wire.GoalAck("r1", True, "", 6.0, "client", 5.0)))
+    assert client.ack is not None and client.ack["ok"] is True
