@@ -71,6 +71,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "more memory [default: numpy]",
     )
     parser.add_argument(
+        "--arena",
+        type=options.positive_float,
+        default=d.arena_half_size_m,
+        metavar="M",
+        help="half size of the arena: goals with |x| or |y| beyond it are rejected, and so "
+        "are poses beyond it plus the sensing radius (dropped as bad input) "
+        f"[default: {d.arena_half_size_m:g}]",
+    )
+    parser.add_argument(
         "--known-robots",
         default=None,
         metavar="ID,ID,...",
@@ -226,6 +235,12 @@ def _write_report(path: Path, report: dict[str, Any]) -> None:
         print(f"cbfswarm agent: cannot write --report {path}: {error.strerror}", file=sys.stderr)
 
 
+def _reasons(report: Any) -> str:
+    """`` (pose/future_stamp 3, sim_tick/too_big 1)``: the drops per reason, if any."""
+    counts = sorted(report.drops.reasons.items())
+    return f" ({', '.join(f'{reason} {n}' for reason, n in counts)})" if counts else ""
+
+
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
@@ -240,6 +255,7 @@ def run(args: argparse.Namespace) -> int:
         swarm=args.swarm,
         clock=args.clock,
         rate_hz=args.rate,
+        arena_half_size_m=args.arena,
         pose_source=args.pose_source,
         stale_after_s=args.stale_after,
         static_after_s=args.static_after,
@@ -276,7 +292,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"agent {args.robot}: {report.steps} steps, {report.infeasible} braked "
             f"(infeasible or no answer), {report.stale_pose_steps} braked for a stale own pose, "
-            f"{report.decode_errors} bad messages dropped, {len(report.agents_lost)} agents "
+            f"{report.decode_errors} bad messages dropped{_reasons(report)}, "
+            f"{len(report.agents_lost)} agents "
             f"lost; {report.pose_messages} pose messages received "
             f"({messages_per_s:.1f} per s, {bytes_per_s / 1024:.1f} KiB/s while running)",
             flush=True,

@@ -4,6 +4,12 @@ Starts the simulator, the coordinator and one agent per robot as separate proces
 collects the agents' telemetry, writes the same outputs as ``cbfswarm sim``, and stops
 every process it started: at the end, on Ctrl-C, and when any child fails.
 
+The run ends when every robot is at its *current* goal (the simulator follows live goal
+changes), or, with ``--hold``, only when stopped (Ctrl-C / SIGTERM); a ``--timeout``
+also stops it with its outputs written. The agents' arena is the scenario's extent plus
+:data:`ARENA_MARGIN_M` unless ``--arena`` says otherwise. Once the simulator's
+``cbfswarm/<swarm>/sim/ready`` token appears, a line says the swarm is ready.
+
 How the processes reach each other (:class:`Network`):
 
 ``mesh`` (default)
@@ -46,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zenoh
 
 from cbfswarm import wire
 from cbfswarm.errors import CbfSwarmError
@@ -57,12 +64,37 @@ from cbfswarm.sim.trajectory import Trajectory
 from cbfswarm.wire.receive import Receiver
 from cbfswarm.wire.session import free_tcp_port, open_session
 
-__all__ = ["ChildFlags", "ChildProcess", "LaunchError", "Network", "launch"]
+__all__ = [
+    "ARENA_MARGIN_M",
+    "ChildFlags",
+    "ChildProcess",
+    "LaunchError",
+    "Network",
+    "arena_of",
+    "launch",
+]
 
 STOP_GRACE_S = 5.0  # SIGTERM first (agents brake), SIGKILL after this
+SIMULATOR_WRITE_S = 60.0  # a stopped simulator writes its outputs within this
 MAX_RESTARTS = 3  # per agent with --restart-agents: more means a crash loop, give up
 ROUTER_START_S = 60.0  # --secure: how long the router may take to listen
 AGENT_COMMANDS = "agent_commands.json"
+
+ARENA_MARGIN_M = 1.0
+"""The default arena reaches this far beyond every start and goal of the scenario (m)."""
+
+
+def arena_of(scenario: Scenario) -> float:
+    """Half size of the arena a launched swarm's agents accept goals in (m): the
+    scenario's extent plus :data:`ARENA_MARGIN_M`."""
+    extent = float(
+        np.max(np.abs(np.concatenate([scenario.start_positions, scenario.goals])), initial=0.0)
+    )
+    return extent + ARENA_MARGIN_M
+
+
+class _TimedOutError(Exception):
+    """The launch's --timeout passed."""
 
 
 class LaunchError(CbfSwarmError, RuntimeError):
@@ -361,6 +393,10 @@ def _children(
         value = getattr(args, name, None)
         if value is not None:
             simulator_flags += [flag, str(value)]
+    hold = bool(getattr(args, "hold", False))
+    arena_m = getattr(args, "arena", None) or arena_of(scenario)
+    # The scenario's goals were decided now: a live goal sent from now on is newer.
+    issued_at = f"{time.time():.6f}"
     children: list[ChildProcess] = []
     if network.own_router:
         children.append(
@@ -388,6 +424,7 @@ def _children(
                 str(out),
                 *cell_flags,
                 *simulator_flags,
+                *(["--hold"] if hold else []),
                 *flags.world,
                 *faults,
             ],
@@ -403,6 +440,8 @@ def _children(
                 *common,
                 *network.flags("coordinator"),
                 "--quiet",
+                "--issued-at",
+                issued_at,
                 *flags.world,
             ],
             logs / "coordinator.log",
@@ -421,6 +460,8 @@ def _children(
             *network.flags(robot),
             *flags.agent,
             *faults,
+            "--arena",
+            repr(arena_m),
             "--known-robots",
             ",".join(scenario.robot_ids),
         ]
@@ -444,18 +485,21 @@ def _launch(
     out: Path = args.out
     swarm = wire.validate_id("swarm", args.swarm)
     remote = bool(getattr(args, "remote_agents", False))
+    hold = bool(getattr(args, "hold", False))
     children, commands = _children(args, scenario, flags, network, swarm)
     if remote:
         _write_atomically(out / AGENT_COMMANDS, json.dumps(commands, indent=2) + "\n")
     telemetry = _Telemetry(scenario.robot_ids)
     lease_ms = getattr(args, "lease_ms", None)
     interrupted = False
+    timed_out = False
     terminated: list[bool] = []
     previous_sigterm = sigterm_interrupts(terminated)
     failure: str | None = None
     started = time.monotonic()
+    began_s = time.time()
     session = None
-    subscriber = None
+    declared: list[Any] = []
     recorder = None
     try:
         if network.own_router:
@@ -465,8 +509,13 @@ def _launch(
             failure = _await_router(router)
         if failure is None:
             session = network.open_launcher_session(lease_ms)
-            subscriber = session.declare_subscriber(
-                wire.status_key(swarm, "*"), telemetry.on_status
+            declared.append(
+                session.declare_subscriber(wire.status_key(swarm, "*"), telemetry.on_status)
+            )
+            declared.append(
+                session.liveliness().declare_subscriber(
+                    wire.sim_ready_key(swarm), _ReadyLine(swarm, scenario.count), history=True
+                )
             )
             if getattr(args, "record", None) is not None:
                 # Subscribed before any child starts: the recording misses nothing.
@@ -492,26 +541,101 @@ def _launch(
             failure = _supervise(children, telemetry, scenario, config, args, out)
     except KeyboardInterrupt:
         interrupted = True
+    except _TimedOutError:
+        timed_out = True
     finally:
         _write_pids(out, children)  # also when interrupted while starting them
+        # Stopped on purpose (--hold, --timeout): the simulator writes its outputs first.
+        graceful = (hold and interrupted) or timed_out
+        written = graceful and _stop_simulator(children) and _fresh(out / "trajectory.npz", began_s)
         _stop_all(children)
         if recorder is not None:
             record_report = recorder.stop()
             if not args.quiet or record_report.error or record_report.dropped:
                 print(f"cbfswarm launch: {record_report.summary()}", file=sys.stderr)
-        if subscriber is not None:
-            subscriber.undeclare()
+        for entity in declared:
+            with contextlib.suppress(Exception):
+                entity.undeclare()
         if session is not None:
             session.close()
         if previous_sigterm is not None:
             signal.signal(signal.SIGTERM, previous_sigterm)
-    if interrupted:
+    if interrupted and not (hold and written):
         what = "terminated" if terminated else "interrupted"
         print(f"cbfswarm launch: {what}; every process stopped", file=sys.stderr)
         return 128 + signal.SIGTERM if terminated else 130
+    if timed_out and not written:
+        failure = f"timed out after {args.timeout} s, before the swarm started: no outputs"
     if failure is not None:
         print(f"cbfswarm launch: {failure}; every process stopped", file=sys.stderr)
         return 1
+    code = _write_results(args, out, children, telemetry, scenario, config, started, network)
+    if timed_out:
+        print(
+            f"cbfswarm launch: timed out after {args.timeout} s; outputs written to {out}; "
+            "every process stopped",
+            file=sys.stderr,
+        )
+        return 1
+    if interrupted:
+        print(f"cbfswarm launch: held swarm stopped; outputs written to {out}", file=sys.stderr)
+    return code
+
+
+class _ReadyLine:
+    """Prints one line when the simulator's ready token appears (Zenoh thread)."""
+
+    def __init__(self, swarm: str, count: int) -> None:
+        self.swarm = swarm
+        self.count = count
+        self.printed = False
+
+    def __call__(self, sample: Any) -> None:
+        if self.printed or sample.kind != zenoh.SampleKind.PUT:
+            return
+        self.printed = True
+        print(
+            f"cbfswarm launch: swarm '{self.swarm}' ready: all {self.count} agents up with a "
+            f"goal (token {wire.sim_ready_key(self.swarm)})",
+            flush=True,
+        )
+
+
+def _fresh(path: Path, since_s: float) -> bool:
+    """Whether ``path`` was written since ``since_s`` (wall clock): by this run."""
+    try:
+        return path.stat().st_mtime >= since_s - 1.0
+    except OSError:
+        return False
+
+
+def _stop_simulator(children: list[ChildProcess]) -> bool:
+    """SIGTERM the simulator and wait for it to write its outputs; whether it did."""
+    simulator = next(child for child in children if child.name == "simulator")
+    if simulator.process is None:
+        return False
+    if simulator.poll() is None:
+        with contextlib.suppress(ProcessLookupError):
+            simulator.process.send_signal(signal.SIGTERM)
+        try:
+            simulator.process.wait(timeout=SIMULATOR_WRITE_S)
+        except subprocess.TimeoutExpired:
+            return False
+    return simulator.poll() == 0
+
+
+def _write_results(
+    args: argparse.Namespace,
+    out: Path,
+    children: list[ChildProcess],
+    telemetry: _Telemetry,
+    scenario: Scenario,
+    config: SimConfig,
+    started: float,
+    network: Network,
+) -> int:
+    """metrics.json, plots and the summary from what the simulator wrote."""
+    remote = bool(getattr(args, "remote_agents", False))
     trajectory = Trajectory.load(out / "trajectory.npz")
     sim_report = json.loads((out / "sim_report.json").read_text())
     with telemetry.lock:
@@ -686,7 +810,7 @@ def _supervise(
                         f"{child.log_tail()}"
                     )
             if deadline is not None and time.monotonic() > deadline:
-                return f"timed out after {args.timeout} s"
+                raise _TimedOutError
             if time.monotonic() - last_rss > 1.0:
                 for child in children:
                     child.sample_rss()

@@ -24,7 +24,12 @@ tokens = st.from_regex(r"[A-Za-z0-9_./-]{1,64}", fullmatch=True)
 texts = st.text(max_size=MAX_TEXT_LEN)
 finite = st.floats(allow_nan=False, allow_infinity=False)
 positions = st.floats(min_value=-proto.MAX_ABS_POSITION_M, max_value=proto.MAX_ABS_POSITION_M)
-non_negative = st.floats(min_value=0.0, allow_nan=False, allow_infinity=False)
+non_negative = st.floats(min_value=0.0, max_value=proto.MAX_STAMP_S)  # stamps, durations
+angles = st.floats(min_value=-proto.MAX_ABS_ANGLE_RAD, max_value=proto.MAX_ABS_ANGLE_RAD)
+speeds = st.floats(min_value=-proto.MAX_ABS_SPEED_MPS, max_value=proto.MAX_ABS_SPEED_MPS)
+rates = st.floats(min_value=-proto.MAX_ABS_TURN_RATE_RADPS, max_value=proto.MAX_ABS_TURN_RATE_RADPS)
+distances = st.floats(min_value=0.0, max_value=1e7)
+barriers = st.floats(min_value=-1e14, max_value=1e14)
 duty = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False)
 counts = st.integers(min_value=0, max_value=proto.MAX_INT)
 ticks = st.none() | counts
@@ -36,7 +41,7 @@ poses = st.builds(
     frame=tokens,
     x_m=positions,
     y_m=positions,
-    theta_rad=finite,
+    theta_rad=angles,
     source=st.sampled_from(sorted(proto.POSE_SOURCES)),
     tick=ticks,
 )
@@ -46,8 +51,8 @@ wheel_commands = st.builds(
     stamp_s=non_negative,
     left=duty,
     right=duty,
-    v_mps=finite,
-    omega_radps=finite,
+    v_mps=speeds,
+    omega_radps=rates,
     tick=ticks,
 )
 goals = st.builds(
@@ -55,7 +60,7 @@ goals = st.builds(
     robot=robot_ids,
     x_m=positions,
     y_m=positions,
-    heading_rad=st.none() | finite,
+    heading_rad=st.none() | angles,
     stamp_s=non_negative,
     issuer=ids,
 )
@@ -78,23 +83,23 @@ agent_statuses = st.builds(
     solve_time_s=non_negative,
     neighbors_seen=counts,
     last_error=st.none() | texts,
-    desired_vx_mps=finite,
-    desired_vy_mps=finite,
-    safe_vx_mps=finite,
-    safe_vy_mps=finite,
+    desired_vx_mps=speeds,
+    desired_vy_mps=speeds,
+    safe_vx_mps=speeds,
+    safe_vy_mps=speeds,
     wheel_left=duty,
     wheel_right=duty,
     infeasible_count=counts,
     dropped_messages=counts,
     decode_errors=counts,
     pose_age_s=st.none() | non_negative,
-    x_m=st.none() | finite,
-    y_m=st.none() | finite,
-    theta_rad=st.none() | finite,
-    goal_x_m=st.none() | finite,
-    goal_y_m=st.none() | finite,
-    min_neighbor_distance_m=st.none() | non_negative,
-    min_barrier=st.none() | finite,
+    x_m=st.none() | positions,
+    y_m=st.none() | positions,
+    theta_rad=st.none() | angles,
+    goal_x_m=st.none() | positions,
+    goal_y_m=st.none() | positions,
+    min_neighbor_distance_m=st.none() | distances,
+    min_barrier=st.none() | barriers,
     uptime_s=non_negative,
 )
 desired_velocities = st.builds(
@@ -102,16 +107,16 @@ desired_velocities = st.builds(
     robot=robot_ids,
     stamp_s=non_negative,
     tick=counts,
-    vx_mps=finite,
-    vy_mps=finite,
+    vx_mps=speeds,
+    vy_mps=speeds,
 )
 safe_velocities = st.builds(
     SafeVelocity,
     robot=robot_ids,
     stamp_s=non_negative,
     tick=counts,
-    vx_mps=finite,
-    vy_mps=finite,
+    vx_mps=speeds,
+    vy_mps=speeds,
     status=tokens,
 )
 sim_ticks = st.builds(
@@ -134,8 +139,11 @@ messages: st.SearchStrategy[Message] = st.one_of(
 
 __all__ = [
     "agent_statuses",
+    "angles",
+    "barriers",
     "counts",
     "desired_velocities",
+    "distances",
     "duty",
     "finite",
     "goal_acks",
@@ -145,9 +153,11 @@ __all__ = [
     "non_negative",
     "poses",
     "positions",
+    "rates",
     "robot_ids",
     "safe_velocities",
     "sim_ticks",
+    "speeds",
     "texts",
     "ticks",
     "tokens",

@@ -180,15 +180,30 @@ def test_large_sim_tick_round_trips() -> None:
     assert SimTick.decode(payload) == tick
 
 
-def test_worst_case_sim_tick_fits_in_its_limit() -> None:
+def _worst_case_sim_tick(count: int) -> SimTick:
     long_frame = "f" * proto.MAX_TOKEN_LEN
     far = proto.MAX_ABS_POSITION_M
+    stamp = proto.MAX_STAMP_S
+    angle = -proto.MAX_ABS_ANGLE_RAD
     pose_list = tuple(
-        Pose("r" * 59 + f"{i:05d}", 1e300, long_frame, -far, far, 1e300, "odometry", 2**62)
-        for i in range(MAX_SIM_TICK_POSES)
+        Pose("r" * 59 + f"{i:05d}", stamp, long_frame, -far, far, angle, "odometry", proto.MAX_INT)
+        for i in range(count)
     )
-    payload = SimTick(2**62, 1e300, 1e300, pose_list).encode()
+    return SimTick(proto.MAX_INT, stamp, stamp, pose_list)
+
+
+def test_worst_case_sim_tick_fits_in_its_limit() -> None:
+    payload = _worst_case_sim_tick(MAX_SIM_TICK_POSES).encode()
     assert len(payload) <= proto.MAX_SIM_TICK_PAYLOAD_BYTES
+
+
+@pytest.mark.parametrize("count", [0, 1, 16, 500])
+def test_worst_case_frame_of_a_roster_fits_the_roster_limit(count: int) -> None:
+    # A receiver that knows the roster drops bigger frames before decoding them: the
+    # limit must never cut a valid frame of that many robots.
+    payload = _worst_case_sim_tick(count).encode()
+    assert len(payload) <= proto.sim_tick_payload_limit(count)
+    assert proto.sim_tick_payload_limit(count) < len(payload) + 400 + 10 * count
 
 
 # --------------------------------------------------------------------------------------
@@ -463,7 +478,7 @@ _DELETE = object()
         (_pose_wire(k=7.0), "field 'k' (tick): must be an int, got float"),
         (_pose_wire(k=-1), "field 'k' (tick): must be in [0, 2**63 - 1]"),
         (_pose_wire(k=2**64 - 1), "field 'k' (tick): must be in [0, 2**63 - 1]"),
-        (_pose_wire(s=-0.5), "field 's' (stamp_s): must be >= 0.0"),
+        (_pose_wire(s=-0.5), "field 's' (stamp_s): must be in [0.0, "),
         (_pose_wire(r="db/01"), "field 'r' (robot): 'db/01' does not match"),
         (_pose_wire(r="*"), "field 'r' (robot): '*' does not match"),
         (_pose_wire(r="x" * 65), "does not match"),
