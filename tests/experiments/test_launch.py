@@ -182,6 +182,9 @@ def test_an_interrupt_while_a_child_starts_still_records_the_child(
         return process
 
     monkeypatch.setattr(subprocess, "Popen", interrupted)
+    # Ctrl-C's default, also when pytest itself was started in the background (SIGINT
+    # ignored); the conftest guard restores the handler afterwards.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     child = ChildProcess(
         "sleeper", [sys.executable, "-c", "import time; time.sleep(60)"], tmp_path / "log"
     )
