@@ -26,15 +26,19 @@ from cbfswarm import _validation
 from cbfswarm.errors import InvalidParameterError
 
 __all__ = [
+    "CertificateRows",
     "ClassK",
     "FilterParams",
     "FilterStatus",
     "class_k_value",
+    "look_ahead_points",
     "no_bind_radius_m",
+    "pad_robot_rows",
     "safe_sensing_radius_m",
 ]
 
 FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
 
 BARRIER_ROUNDING_M2 = 1e-8
 """Barrier values in (-this, 0) are rounding noise and read as 0 (m^2)."""
@@ -123,6 +127,14 @@ class FilterParams:
         return 2.0 * offsets, self.gamma_per_s * class_k_value(h, self.class_k)
 
 
+def look_ahead_points(
+    positions: FloatArray, headings_rad: FloatArray, distance_m: float
+) -> FloatArray:
+    """(N, 2) points ``distance_m`` ahead of each robot along its heading (m): what the
+    near-identity mapper steers, and what the filter then keeps apart."""
+    return positions + distance_m * np.column_stack([np.cos(headings_rad), np.sin(headings_rad)])
+
+
 def no_bind_radius_m(params: FilterParams, share: float = 0.5) -> float:
     """Distance beyond which a robot's own half row can never bind (m).
 
@@ -170,3 +182,60 @@ def safe_sensing_radius_m(params: FilterParams, dt_s: float, latency_s: float = 
     return params.safety_distance_m + 2.0 * math.sqrt(2.0) * params.max_speed_mps * (
         dt_s + latency_s
     )
+
+
+@dataclass(frozen=True)
+class CertificateRows:
+    """Each robot's own rows ``A[i, k] w <= b[i, k]`` on its own velocity, padded to a
+    common width (``used`` marks the real rows), plus the box ``|w|_inf <= box_mps``.
+
+    The rows a robot must keep by itself for the pair rows to hold: its half of each
+    decentralized row, or its share of each centralized one (see
+    :mod:`cbfswarm.agent.certificate`, which certifies executed unicycle motion against
+    them).
+
+    Attributes:
+        A: (N, K, 2) row normals, ``-2 (x_i - x_j)`` (m).
+        b: (N, K) bounds (m^2/s: the robot's share of ``gamma * kappa(h_ij)``).
+        used: (N, K) which slots hold a row.
+        box_mps: alpha, the bound on each velocity component (m/s).
+    """
+
+    A: FloatArray
+    b: FloatArray
+    used: BoolArray
+    box_mps: float
+
+    @property
+    def count(self) -> int:
+        """Number of robots N."""
+        return int(self.b.shape[0])
+
+    def of_robot(self, index: int) -> tuple[FloatArray, FloatArray]:
+        """Robot ``index``'s real rows: ``A (k, 2)``, ``b (k,)``."""
+        keep = self.used[index]
+        return self.A[index, keep], self.b[index, keep]
+
+
+def pad_robot_rows(
+    count: int,
+    owner: NDArray[np.int64],
+    normal: FloatArray,
+    bound: FloatArray,
+    box_mps: float,
+) -> CertificateRows:
+    """Rows given as a flat list (row ``r`` belongs to robot ``owner[r]``) in the padded
+    per-robot form; each robot's rows keep their order in the list."""
+    order = np.argsort(owner, kind="stable")
+    owner, normal, bound = owner[order], normal[order], bound[order]
+    per_robot = np.bincount(owner, minlength=count)
+    width = int(per_robot.max()) if len(owner) else 0
+    starts = np.concatenate([[0], np.cumsum(per_robot)[:-1]]).astype(np.int64)
+    slot = np.arange(len(owner)) - starts[owner]
+    A = np.zeros((count, width, 2))
+    b = np.zeros((count, width))
+    used = np.zeros((count, width), dtype=bool)
+    A[owner, slot] = normal
+    b[owner, slot] = bound
+    used[owner, slot] = True
+    return CertificateRows(A, b, used, float(box_mps))

@@ -27,11 +27,13 @@ from cbfswarm.cbf import ClassK, FilterParams, no_bind_radius_m
 from cbfswarm.errors import InvalidParameterError
 
 __all__ = [
+    "CERTIFICATES",
     "CONTROLLERS",
     "DEADLOCK_RULES",
     "DYNAMICS",
     "FILTERS",
     "MAPPERS",
+    "CertificateMode",
     "Dynamics",
     "FilterName",
     "MapperConfig",
@@ -47,12 +49,14 @@ Dynamics = Literal["single", "unicycle"]
 MapperName = Literal["algorithm1", "near_identity"]
 ControllerName = Literal["p", "pd"]
 DeadlockRule = Literal["none", "right_hand"]
+CertificateMode = Literal["turn", "clip", "none"]
 
 FILTERS: tuple[FilterName, ...] = ("none", "central", "local")
 DYNAMICS: tuple[Dynamics, ...] = ("single", "unicycle")
 MAPPERS: tuple[MapperName, ...] = ("algorithm1", "near_identity")
 CONTROLLERS: tuple[ControllerName, ...] = ("p", "pd")
 DEADLOCK_RULES: tuple[DeadlockRule, ...] = ("none", "right_hand")
+CERTIFICATES: tuple[CertificateMode, ...] = ("turn", "clip", "none")
 
 
 def setting(
@@ -153,6 +157,18 @@ class SwarmConfig:
         theta_max_rad, gain_v, gain_theta_per_s: Algorithm 1's parameters.
         projection_distance_m: Near-identity map's look-ahead distance (m).
         omega_max_radps: Turn-rate limit applied after the mapper (rad/s).
+        certificate: Unicycles: how the motion the wheels execute is certified against
+            each robot's own rows (:mod:`cbfswarm.agent.certificate`): ``turn`` (the
+            mapper's command where its arc passes, else the closest arc the rows and
+            the turn-rate limit allow; then the speed clip), ``clip`` (the speed clip
+            along the arc only: safe, slower) or ``none`` (no certificate, and the
+            filter sees the centres for either mapper: the unsafe behaviour before it,
+            kept for comparisons).
+        point_distance_m: Near-identity mapper with a certificate: the filter keeps
+            the look-ahead points this far apart (m); the certificate keeps the
+            centres Ds apart. ``None``: Ds for the local filter, Ds plus the
+            projection distance for the central one (the measured best,
+            ``benchmarks/README.md``).
         deadlock: ``right_hand`` (detect blocked robots and let them keep right, see
             :mod:`cbfswarm.agent.deadlock`) or ``none`` (the plain formulation).
     """
@@ -239,6 +255,23 @@ class SwarmConfig:
     omega_max_radps: float = setting(
         8.0, "--omega-max", "turn-rate limit after the mapper, in rad/s", metavar="RADPS"
     )
+    certificate: CertificateMode = setting(
+        "turn",
+        "--certificate",
+        "unicycles: certify what the wheels execute against each robot's own rows: turn "
+        "(bend the turn where the mapper's arc would break a row, then clip the speed), "
+        "clip (clip the speed along the arc only) or none (no certificate: unsafe, for "
+        "comparison)",
+        choices=CERTIFICATES,
+    )
+    point_distance_m: float | None = setting(
+        None,
+        "--point-distance",
+        "near_identity: distance in m the filter keeps between the look-ahead points "
+        "(the centres are certified at Ds)",
+        metavar="M",
+        shown_default="Ds for the local filter, Ds + projection distance for the central one",
+    )
     deadlock: DeadlockRule = setting(
         "right_hand",
         "--deadlock",
@@ -252,6 +285,7 @@ class SwarmConfig:
         _choice("dynamics", self.dynamics, DYNAMICS)
         _choice("controller", self.controller, CONTROLLERS)
         _choice("mapper", self.mapper, MAPPERS)
+        _choice("certificate", self.certificate, CERTIFICATES)
         _validation.positive("dt_s", self.dt_s)
         self.filter_params()  # validates Ds, gamma, speed, class_k
         if self.sensing_radius_m is not None:
@@ -261,6 +295,8 @@ class SwarmConfig:
         _validation.positive("goal_tolerance_m", self.goal_tolerance_m)
         _validation.positive("projection_distance_m", self.projection_distance_m)
         _validation.positive("omega_max_radps", self.omega_max_radps)
+        if self.point_distance_m is not None:
+            _validation.positive("point_distance_m", self.point_distance_m)
         self.mapper_config()
 
     def filter_params(self) -> FilterParams:
@@ -272,6 +308,33 @@ class SwarmConfig:
     def mapper_config(self) -> MapperConfig:
         """Algorithm 1's parameters."""
         return MapperConfig(self.theta_max_rad, self.gain_v, self.gain_theta_per_s)
+
+    @property
+    def certified(self) -> bool:
+        """Whether the executed unicycle motion is certified (unicycles, certificate on)."""
+        return self.dynamics == "unicycle" and self.certificate != "none"
+
+    @property
+    def filters_points(self) -> bool:
+        """Whether the filter works on the near-identity look-ahead points (with the
+        certificate keeping the centres safe) rather than on the centres."""
+        return self.certified and self.mapper == "near_identity"
+
+    def filter_safety_distance_m(self) -> float:
+        """The distance the planar filter keeps (m): between look-ahead points (see
+        ``point_distance_m``) or, for every other robot model, Ds between centres.
+
+        Why not Ds + 2 l (which covers the points for any heading): the certificate on
+        the centres is the guarantee, so the points only steer; and a ring of 32 robots
+        on 1 m (0.196 m apart) cannot even start at Ds + 2 l = 0.27 m.
+        """
+        if not self.filters_points:
+            return self.safety_distance_m
+        if self.point_distance_m is not None:
+            return self.point_distance_m
+        if self.filter == "central":
+            return self.safety_distance_m + self.projection_distance_m
+        return self.safety_distance_m
 
     def effective_sensing_radius_m(self) -> float:
         """The sensing radius the local filter uses (m)."""

@@ -33,7 +33,13 @@ from numpy.typing import ArrayLike, NDArray
 from cbfswarm import _validation
 from cbfswarm.agent import _kernels
 from cbfswarm.agent.qp2d import project_onto_polygons
-from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m
+from cbfswarm.cbf import (
+    CertificateRows,
+    ClassK,
+    FilterParams,
+    FilterStatus,
+    no_bind_radius_m,
+)
 from cbfswarm.errors import InvalidParameterError, InvalidStateError, SolverError
 
 __all__ = ["BatchLocalResult", "LocalFilter", "LocalFilterResult"]
@@ -349,6 +355,21 @@ class LocalFilter:
             modified=modified,
             solve_time_s=time.perf_counter() - started,
         )
+
+    def certificate_rows_batch(
+        self, positions: ArrayLike, cooperative: ArrayLike | None = None
+    ) -> CertificateRows:
+        """Every robot's own half rows, as :meth:`filter_batch` builds them (sensing radius,
+        shares, pruning): what a unicycle's executed motion is certified against
+        (:mod:`cbfswarm.agent.certificate`)."""
+        positions_a = _validation.finite_array("positions", positions, (None, 2))
+        count = len(positions_a)
+        share_of = np.full(count, DEFAULT_RESPONSIBILITY)
+        if cooperative is not None:
+            share_of = np.where(np.asarray(cooperative, dtype=bool), share_of, 1.0)
+        radius = _search_radius(self.params, self.sensing_radius_m)
+        A, b, used, _ = self._batch_rows(positions_a, share_of, radius)
+        return CertificateRows(A, b, used, self.params.max_speed_mps)
 
     def _batch_rows(
         self, positions: FloatArray, share_of: FloatArray, radius: float | None = None

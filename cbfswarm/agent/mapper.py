@@ -38,6 +38,7 @@ __all__ = [
     "WheelCalibration",
     "algorithm1",
     "algorithm1_batch",
+    "executed_by_wheels_batch",
     "near_identity",
     "near_identity_batch",
     "unicycle_to_wheels",
@@ -342,6 +343,22 @@ def wheels_to_unicycle(
         _scalar_array("left", left), _scalar_array("right", right), calibration
     )
     return UnicycleCommand(float(v[0]), float(omega[0]))
+
+
+def executed_by_wheels_batch(
+    v_mps: ArrayLike,
+    omega_radps: ArrayLike,
+    calibration: WheelCalibration = _DEFAULT_CALIBRATION,
+) -> tuple[FloatArray, FloatArray]:
+    """What the wheels execute for N commands: duty cycles (input clips, kinematics,
+    duty saturation) and back through the forward kinematics. Equal to the command,
+    up to rounding, unless something saturated.
+
+    Returns:
+        ``(v, omega)``: (N,) m/s and (N,) rad/s.
+    """
+    left, right = unicycle_to_wheels_batch(v_mps, omega_radps, calibration)
+    return wheels_to_unicycle_batch(left, right, calibration)
 
 
 def _scalar_array(name: str, value: float) -> FloatArray:

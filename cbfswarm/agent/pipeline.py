@@ -1,4 +1,5 @@
-"""One robot's control step: commander -> deadlock rule -> local CBF -> motion mapper.
+"""One robot's control step: commander -> deadlock rule -> local CBF -> motion mapper
+-> executed-motion certificate (unicycles, :mod:`cbfswarm.agent.certificate`).
 
 This is the per-robot twin of the in-process simulator's batched step
 (:func:`cbfswarm.sim.runner.simulate` with ``filter="local"``): the same functions on a
@@ -14,19 +15,31 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.agent.certificate import (
+    CertificateRows,
+    CertifiedMotion,
+    Execute,
+    certify_motion,
+    certify_motion_batch,
+    certify_planar,
+    robot_rows,
+)
 from cbfswarm.agent.controller import Commander, PController, PDController
 from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.local_cbf import LocalFilter
-from cbfswarm.agent.mapper import algorithm1_batch, near_identity_batch
-from cbfswarm.cbf import FilterStatus
+from cbfswarm.agent.local_cbf import DEFAULT_RESPONSIBILITY, LocalFilter, LocalFilterResult
+from cbfswarm.agent.mapper import algorithm1_batch, executed_by_wheels_batch, near_identity_batch
+from cbfswarm.cbf import FilterParams, FilterStatus, look_ahead_points, no_bind_radius_m
 from cbfswarm.config import SwarmConfig
 
 __all__ = [
     "RobotController",
     "StepCommand",
+    "certify_unicycles",
+    "filter_points",
     "make_commander",
     "make_deadlock_resolver",
     "make_local_filter",
+    "make_point_filter",
     "map_to_unicycle",
 ]
 
@@ -49,6 +62,72 @@ def make_local_filter(config: SwarmConfig, compiled: bool | None = None) -> Loca
         config.effective_sensing_radius_m(),
         config.class_k,
         compiled=compiled,
+    )
+
+
+def make_point_filter(config: SwarmConfig, compiled: bool | None = None) -> LocalFilter:
+    """The decentralized filter the planar step runs: on the centres (the one of
+    :func:`make_local_filter`), or on the near-identity look-ahead points at
+    :meth:`~cbfswarm.config.SwarmConfig.filter_safety_distance_m` (its sensing radius,
+    unless set, the no-bind radius at that distance)."""
+    if not config.filters_points:
+        return make_local_filter(config, compiled)
+    distance = config.filter_safety_distance_m()
+    params = config.filter_params()
+    sensing = config.sensing_radius_m
+    if sensing is None:
+        sensing = no_bind_radius_m(
+            FilterParams(distance, params.gamma_per_s, params.max_speed_mps, params.class_k)
+        )
+    return LocalFilter(
+        distance,
+        config.gamma_per_s,
+        config.max_speed_mps,
+        sensing,
+        config.class_k,
+        compiled=compiled,
+    )
+
+
+def filter_points(
+    config: SwarmConfig, positions: FloatArray, headings_rad: FloatArray
+) -> FloatArray:
+    """What the planar filter keeps apart: the look-ahead points (near-identity with the
+    certificate) or the centres."""
+    if not config.filters_points:
+        return positions
+    return look_ahead_points(positions, headings_rad, config.projection_distance_m)
+
+
+def default_execute(v_mps: FloatArray, omega_radps: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """What wheels with Duckietown's default calibration execute (the simulated robots)."""
+    return executed_by_wheels_batch(v_mps, omega_radps)
+
+
+def certify_unicycles(
+    config: SwarmConfig,
+    rows: CertificateRows | None,
+    headings_rad: FloatArray,
+    v_mps: FloatArray,
+    omega_radps: FloatArray,
+    execute: Execute = default_execute,
+) -> CertifiedMotion:
+    """The configured certificate over N robots' mapped commands: what their wheels
+    execute, certified against ``rows`` (``None``, or ``certificate="none"``: executed
+    only, uncertified)."""
+    if rows is None or not config.certified:
+        v, omega = execute(np.asarray(v_mps, dtype=np.float64), np.asarray(omega_radps))
+        unchanged = np.zeros(len(v), dtype=bool)
+        return CertifiedMotion(v, omega, unchanged, unchanged.copy())
+    return certify_motion_batch(
+        rows,
+        headings_rad,
+        v_mps,
+        omega_radps,
+        config.dt_s,
+        turn=config.certificate == "turn",
+        omega_max_radps=config.omega_max_radps,
+        execute=execute,
     )
 
 
@@ -86,6 +165,8 @@ class StepCommand:
         solve_time_s: The filter's solve time (s).
         active_rows: Binding rows of this robot at the solution.
         perturbed: Whether the deadlock rule rotated the desired velocity.
+        turned: The certificate's row-aware turn replaced the mapper's command.
+        clipped: The certificate cut the speed (or scaled a planar velocity).
     """
 
     desired: FloatArray
@@ -96,6 +177,8 @@ class StepCommand:
     solve_time_s: float
     active_rows: int
     perturbed: bool
+    turned: bool = False
+    clipped: bool = False
 
 
 class RobotController:
@@ -103,16 +186,35 @@ class RobotController:
 
     A step is :meth:`desired` (commander and deadlock rule), a filter (the local one in
     :meth:`step`, or the coordinator's centralized QP), then :meth:`finish` (the deadlock
-    rule learns the binding rows; the mapper turns the safe velocity into wheels).
+    rule learns the binding rows; the mapper turns the safe velocity into wheels; a
+    unicycle's command is certified against the robot's own rows, on what its wheels
+    execute).
+
+    Args:
+        config: The swarm's configuration.
+        robot: This robot's id.
+        compiled: Numba kernels for the filter (``None``: when installed).
+        execute: What this robot's wheels execute for ``(v, omega)`` (its driver's
+            :meth:`~cbfswarm.agent.drivers.base.WheelDriver.executed`); default:
+            Duckietown's default calibration, as the simulator's robots.
     """
 
     def __init__(
-        self, config: SwarmConfig, robot: str = "r0", compiled: bool | None = None
+        self,
+        config: SwarmConfig,
+        robot: str = "r0",
+        compiled: bool | None = None,
+        execute: Execute = default_execute,
     ) -> None:
         self.config = config
         self.commander = make_commander(config)
         self.resolver = make_deadlock_resolver(config, [robot])
         self.filter = make_local_filter(config, compiled)
+        """The filter at the centres (Ds): its rows are what the certificate keeps."""
+        self.point_filter = (
+            make_point_filter(config, compiled) if config.filters_points else self.filter
+        )
+        self.execute = execute
 
     @property
     def deadlock_events(self) -> int:
@@ -138,6 +240,32 @@ class RobotController:
         adjusted, rotated = self.resolver.adjust(position, goal, desired)
         return adjusted[0], bool(rotated[0])
 
+    def own_rows(
+        self,
+        position_in_world: FloatArray,
+        neighbor_positions: FloatArray,
+        responsibility: FloatArray | None = None,
+        safety_distance_m: FloatArray | None = None,
+        neighbor_speed_mps: FloatArray | None = None,
+    ) -> CertificateRows:
+        """This robot's own half rows at its centre (the local filter's, with the
+        stale-data rule's shares, distances and speed bounds): what its executed motion
+        is certified against whenever it cannot use shares of a common central solve."""
+        neighbors = np.asarray(neighbor_positions, dtype=np.float64).reshape(-1, 2)
+        share = (
+            np.full(len(neighbors), DEFAULT_RESPONSIBILITY)
+            if responsibility is None
+            else np.asarray(responsibility, dtype=np.float64)
+        )
+        A, b, _ = self.filter.rows(
+            np.asarray(position_in_world, dtype=np.float64),
+            neighbors,
+            share,
+            safety_distance_m,
+            neighbor_speed_mps,
+        )
+        return robot_rows(A, b, self.config.max_speed_mps)
+
     def finish(
         self,
         desired: FloatArray,
@@ -147,14 +275,42 @@ class RobotController:
         active_rows: int,
         solve_time_s: float,
         perturbed: bool,
+        rows: CertificateRows | None = None,
     ) -> StepCommand:
-        """Close the step: record binding rows, map the safe velocity to (v, omega)."""
+        """Close the step: record binding rows, map the safe velocity to (v, omega) and
+        certify what the wheels execute against ``rows`` (this robot's own rows).
+
+        Unicycles: ``rows`` is required with a certificate and a filter (``None``: the
+        command is only executed, as with ``certificate="none"`` or no filter). Single
+        integrators: with ``rows`` the planar velocity is scaled into them (a velocity
+        the robot's own filter did not compute); without, it is used as is.
+        """
         if self.resolver is not None:
             self.resolver.observe(np.array([active_rows]))
         v = omega = 0.0
+        turned = clipped = False
         if self.config.dynamics == "unicycle":
             v_a, omega_a = map_to_unicycle(self.config, safe[None, :], np.array([heading_rad]))
-            v, omega = float(v_a[0]), float(omega_a[0])
+            if self.config.certified and self.config.filter != "none":
+                if rows is None:
+                    raise ValueError("a certified unicycle step needs the robot's rows")
+                command = certify_motion(
+                    rows,
+                    heading_rad,
+                    float(v_a[0]),
+                    float(omega_a[0]),
+                    self.config.dt_s,
+                    turn=self.config.certificate == "turn",
+                    omega_max_radps=self.config.omega_max_radps,
+                    execute=self.execute,
+                )
+                v, omega = command.v_mps, command.omega_radps
+                turned, clipped = command.turned, command.clipped
+            else:
+                v_e, omega_e = self.execute(v_a, omega_a)
+                v, omega = float(v_e[0]), float(omega_e[0])
+        elif rows is not None:
+            safe, clipped = certify_planar(rows, safe)
         return StepCommand(
             desired,
             safe,
@@ -164,6 +320,8 @@ class RobotController:
             solve_time_s,
             active_rows,
             perturbed,
+            turned,
+            clipped,
         )
 
     def step(
@@ -175,19 +333,42 @@ class RobotController:
         responsibility: FloatArray | None = None,
         safety_distance_m: FloatArray | None = None,
         neighbor_speed_mps: FloatArray | None = None,
+        neighbor_headings_rad: FloatArray | None = None,
     ) -> StepCommand:
         """A whole step with the local filter, from the robot's pose, goal and neighbours
         (optionally each neighbour's share and distance to keep, see
-        :class:`cbfswarm.agent.staleness.StalenessPolicy`)."""
+        :class:`cbfswarm.agent.staleness.StalenessPolicy`; near-identity unicycles also
+        need the neighbours' headings, for their look-ahead points)."""
         desired, perturbed = self.desired(position_in_world, goal_in_world)
-        result = self.filter.filter(
-            position_in_world,
-            desired,
-            neighbor_positions,
-            responsibility,
-            safety_distance_m,
-            neighbor_speed_mps,
-        )
+        rows = None
+        if self.config.filters_points:
+            result = self._filter_points(
+                position_in_world,
+                heading_rad,
+                desired,
+                neighbor_positions,
+                neighbor_headings_rad,
+                responsibility,
+                safety_distance_m,
+                neighbor_speed_mps,
+            )
+        else:
+            result = self.filter.filter(
+                position_in_world,
+                desired,
+                neighbor_positions,
+                responsibility,
+                safety_distance_m,
+                neighbor_speed_mps,
+            )
+        if self.config.certified:
+            rows = self.own_rows(
+                position_in_world,
+                neighbor_positions,
+                responsibility,
+                safety_distance_m,
+                neighbor_speed_mps,
+            )
         return self.finish(
             desired,
             result.velocity,
@@ -196,4 +377,35 @@ class RobotController:
             len(result.active_neighbors),
             result.solve_time_s,
             perturbed,
+            rows,
+        )
+
+    def _filter_points(
+        self,
+        position: FloatArray,
+        heading_rad: float,
+        desired: FloatArray,
+        neighbor_positions: FloatArray,
+        neighbor_headings_rad: FloatArray | None,
+        responsibility: FloatArray | None,
+        safety_distance_m: FloatArray | None,
+        neighbor_speed_mps: FloatArray | None,
+    ) -> LocalFilterResult:
+        """The local filter on the look-ahead points (near-identity): the same shares
+        and stale-data inflation, on top of the points' distance."""
+        neighbors = np.asarray(neighbor_positions, dtype=np.float64).reshape(-1, 2)
+        if neighbor_headings_rad is None:
+            raise ValueError("near-identity needs the neighbours' headings")
+        own_point = filter_points(self.config, position.reshape(1, 2), np.array([heading_rad]))
+        points = filter_points(self.config, neighbors, np.asarray(neighbor_headings_rad))
+        distances = None
+        if safety_distance_m is not None:
+            # The stale-data inflation, carried over onto the points' distance.
+            distances = (
+                np.asarray(safety_distance_m)
+                - self.config.safety_distance_m
+                + self.point_filter.params.safety_distance_m
+            )
+        return self.point_filter.filter(
+            own_point[0], desired, points, responsibility, distances, neighbor_speed_mps
         )

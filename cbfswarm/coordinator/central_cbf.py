@@ -25,6 +25,7 @@ local filter (see :mod:`cbfswarm.agent.local_cbf`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 from dataclasses import dataclass
@@ -34,12 +35,25 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfswarm import _validation
-from cbfswarm.cbf import ClassK, FilterParams, FilterStatus
+from cbfswarm.cbf import (
+    CertificateRows,
+    ClassK,
+    FilterParams,
+    FilterStatus,
+    look_ahead_points,
+    pad_robot_rows,
+)
 from cbfswarm.config import SwarmConfig
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.qp import QPSolution, polish, solve_projection
 
-__all__ = ["CentralFilter", "CentralFilterResult", "central_rows"]
+__all__ = [
+    "CentralFilter",
+    "CentralFilterResult",
+    "central_rows",
+    "central_shares",
+    "filter_swarm",
+]
 
 FloatArray = NDArray[np.float64]
 
@@ -63,6 +77,9 @@ class CentralFilterResult:
         modified: (N,) whether each robot's command changed.
         iterations: Solver iterations (0 when no row was left).
         active_rows: (N,) binding pair rows that involve each robot.
+        shares: Each robot's share of every pair row, split with this solution
+            (:func:`central_shares`), when asked for (``filter(..., shares=True)``):
+            what a unicycle's executed motion is certified against.
     """
 
     velocities: FloatArray
@@ -74,6 +91,7 @@ class CentralFilterResult:
     modified: NDArray[np.bool_]
     iterations: int
     active_rows: NDArray[np.int64]
+    shares: CertificateRows | None = None
 
 
 def central_rows(
@@ -97,6 +115,55 @@ def central_rows(
         C[rows, 2 * first + axis] = -normal[:, axis]
         C[rows, 2 * second + axis] = normal[:, axis]
     return C, rhs, first, second
+
+
+def central_shares(
+    params: FilterParams, positions: FloatArray, planned: FloatArray
+) -> CertificateRows:
+    """Each robot's share of every centralized pair row, split with a plan ``planned``.
+
+    For the pair (i, j), ``d = x_i - x_j`` and budget ``B = gamma * kappa(h_ij)``, the
+    central row ``-2 dᵀu_i + 2 dᵀu_j <= B`` is split into robot i's row
+    ``-2 dᵀw_i <= beta_i`` and robot j's ``2 dᵀw_j <= beta_j`` with ``beta_i + beta_j = B``:
+    with the plan's terms ``a_i = -2 dᵀu_i*``, ``a_j = 2 dᵀu_j*`` and slack
+    ``s = B - a_i - a_j``, ``beta_i = clip(a_i + s / 2, 0, B)`` (``B / 2`` if ``B < 0``).
+    Summing the two shares gives the central row back; both are >= 0 whenever h >= 0
+    (standing still is always allowed); a plan that meets the central row meets both
+    shares unless it has one robot retreat so the other can advance (then the clip
+    gives the advancing robot the whole budget, what it could use beside a robot
+    standing still). The proof is in :mod:`cbfswarm.agent.certificate`.
+
+    Rows the central filter prunes (``B >= 4 alpha ||d||_1``) get no share: the box on
+    both robots' velocities implies them. Shares implied by the box
+    (``beta >= 2 alpha ||d||_1``) are dropped as well.
+
+    Args:
+        params: Ds, gamma, alpha, class-K of the rows (at the robot centres).
+        positions: (N, 2) positions (m).
+        planned: (N, 2) the velocities the split should fit (m/s), e.g. the central
+            solution.
+    """
+    count = len(positions)
+    first, second = _pairs(count)
+    offsets = positions[first] - positions[second]
+    normal, budget = params.pair_terms(offsets)  # normal = 2 d
+    alpha = params.max_speed_mps
+    keep = budget < 2.0 * alpha * np.abs(normal).sum(axis=1)
+    first, second, normal, budget = first[keep], second[keep], normal[keep], budget[keep]
+    a_i = -(normal[:, 0] * planned[first, 0] + normal[:, 1] * planned[first, 1])
+    a_j = normal[:, 0] * planned[second, 0] + normal[:, 1] * planned[second, 1]
+    slack = budget - a_i - a_j
+    beta_i = np.where(
+        budget >= 0.0,
+        np.clip(a_i + 0.5 * slack, 0.0, np.maximum(budget, 0.0)),
+        0.5 * budget,
+    )
+    beta_j = budget - beta_i
+    owner = np.concatenate([first, second]).astype(np.int64)
+    row_normal = np.concatenate([-normal, normal])
+    row_bound = np.concatenate([beta_i, beta_j])
+    implied = row_bound >= alpha * np.abs(row_normal).sum(axis=1)
+    return pad_robot_rows(count, owner[~implied], row_normal[~implied], row_bound[~implied], alpha)
 
 
 @functools.lru_cache(maxsize=8)
@@ -152,21 +219,28 @@ class CentralFilter:
     @classmethod
     def from_config(cls, config: SwarmConfig, **options: Any) -> CentralFilter:
         """The centralized filter of a swarm configuration (``options``: ``prune``,
-        ``solver``, ``working_set``)."""
+        ``solver``, ``working_set``), at the distance its planar step keeps
+        (:meth:`~cbfswarm.config.SwarmConfig.filter_safety_distance_m`: near-identity
+        unicycles filter their look-ahead points; see :func:`filter_swarm`)."""
         return cls(
-            config.safety_distance_m,
+            config.filter_safety_distance_m(),
             config.gamma_per_s,
             config.max_speed_mps,
             config.class_k,
             **options,
         )
 
-    def filter(self, positions: ArrayLike, desired: ArrayLike) -> CentralFilterResult:
+    def filter(
+        self, positions: ArrayLike, desired: ArrayLike, shares: bool = False
+    ) -> CentralFilterResult:
         """Closest safe velocities to ``desired`` for robots at ``positions``.
 
         Args:
             positions: (N, 2) positions in the world frame (m).
             desired: (N, 2) desired velocities (m/s).
+            shares: Also split every pair row between its two robots with the solution
+                (``result.shares``, :func:`central_shares`); off by default because
+                only unicycles need them and they cost a pass over all pairs.
 
         Raises:
             InvalidStateError: shapes are wrong or values non-finite.
@@ -227,7 +301,36 @@ class CentralFilter:
             modified=np.linalg.norm(velocities - desired_a, axis=1) > CHANGED_TOLERANCE_MPS,
             iterations=iterations,
             active_rows=active_rows,
+            shares=central_shares(self.params, positions_a, velocities) if shares else None,
         )
+
+
+def filter_swarm(
+    central: CentralFilter,
+    config: SwarmConfig,
+    positions: FloatArray,
+    headings_rad: FloatArray,
+    desired: FloatArray,
+) -> CentralFilterResult:
+    """One centralized step of a configured swarm (``central`` from
+    :meth:`CentralFilter.from_config`), with the shares its unicycles are certified
+    against (``result.shares``, at the centres, Ds) when the configuration certifies.
+
+    Near-identity unicycles: the QP keeps their look-ahead points apart and the shares
+    are split with the centre velocity each point velocity ``u`` implies, ``(e u) e``
+    (``e`` the heading): the centre of a near-identity robot moves along its heading.
+    """
+    if not config.certified:
+        return central.filter(positions, desired)
+    if not config.filters_points:
+        return central.filter(positions, desired, shares=True)
+    points = look_ahead_points(positions, headings_rad, config.projection_distance_m)
+    result = central.filter(points, desired)
+    heading = np.column_stack([np.cos(headings_rad), np.sin(headings_rad)])
+    along = heading[:, 0] * result.velocities[:, 0] + heading[:, 1] * result.velocities[:, 1]
+    planned = along[:, None] * heading
+    shares = central_shares(config.filter_params(), positions, planned)
+    return dataclasses.replace(result, shares=shares)
 
 
 def _meets_rows(x: FloatArray, C: FloatArray, b: FloatArray, box: float, scale: FloatArray) -> bool:

@@ -11,14 +11,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfswarm.agent.pipeline import (
+    certify_unicycles,
+    filter_points,
     make_commander,
     make_deadlock_resolver,
     make_local_filter,
+    make_point_filter,
     map_to_unicycle,
 )
-from cbfswarm.cbf import FilterParams, FilterStatus, safe_sensing_radius_m
+from cbfswarm.cbf import CertificateRows, FilterParams, FilterStatus, safe_sensing_radius_m
 from cbfswarm.config import SwarmConfig, setting
-from cbfswarm.coordinator.central_cbf import CentralFilter
+from cbfswarm.coordinator.central_cbf import CentralFilter, filter_swarm
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
@@ -82,6 +85,10 @@ class RunMetrics:
         deadlock_unresolved: Episodes still open at the end of the run.
         deadlock_blocked_s: Robot-seconds spent in open episodes (s).
         deadlock_robots: Robots that were found blocked at least once.
+        turned_fraction: Unicycles: share of robot-steps where the certificate's
+            row-aware turn replaced the mapper's command.
+        clipped_fraction: Unicycles: share of robot-steps where the certificate cut the
+            speed (the clip bound).
     """
 
     agents: int
@@ -110,6 +117,8 @@ class RunMetrics:
     deadlock_unresolved: int = 0
     deadlock_blocked_s: float = 0.0
     deadlock_robots: int = 0
+    turned_fraction: float = 0.0
+    clipped_fraction: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (infinities become None)."""
@@ -165,6 +174,7 @@ def simulate(
     modified_total = 0
     infeasible = 0
     failed = 0
+    turned = clipped = 0
     reach_step: int | None = 0 if all_reached(positions, goals, config) else None
 
     for step in range(config.max_steps):
@@ -173,7 +183,7 @@ def simulate(
         desired = controller.command_batch(positions, goals, dt)
         if resolver is not None:
             desired, _ = resolver.adjust(positions, goals, desired)
-        outcome = step_filter(positions, desired)
+        outcome = step_filter(positions, desired, headings)
         if observer is not None:
             observer(step, positions, desired, outcome.velocities)
         if resolver is not None:
@@ -187,7 +197,13 @@ def simulate(
             positions = integrate_single_integrator(positions, safe, dt)
         else:
             v, omega = map_to_unicycle(config, safe, headings)
-            positions, headings = integrate_unicycle(positions, headings, v, omega, dt)
+            # What the wheels execute, certified against each robot's own rows.
+            motion = certify_unicycles(config, outcome.rows, headings, v, omega)
+            turned += int(np.count_nonzero(motion.turned))
+            clipped += int(np.count_nonzero(motion.clipped))
+            positions, headings = integrate_unicycle(
+                positions, headings, motion.v_mps, motion.omega_radps, dt
+            )
         desired_log.append(desired)
         safe_log.append(safe)
         positions_log.append(positions.copy())
@@ -226,6 +242,10 @@ def simulate(
         lone_time,
         params,
     )
+    robot_steps = max(1, steps * count)
+    metrics = replace(
+        metrics, turned_fraction=turned / robot_steps, clipped_fraction=clipped / robot_steps
+    )
     if resolver is not None:
         metrics = replace(
             metrics,
@@ -248,19 +268,37 @@ class _StepOutcome:
     infeasible: int
     failed: int
     active_rows: NDArray[np.int64]
+    rows: CertificateRows | None = None
+    """Each robot's own rows (half rows or central shares, at the centres) when the
+    configuration certifies unicycle motion."""
 
 
-def make_step_filter(config: SwarmConfig) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
-    """One filter step over the whole swarm, as the configuration asks."""
+StepFilter = Callable[[FloatArray, FloatArray, FloatArray | None], _StepOutcome]
+
+
+def make_step_filter(config: SwarmConfig) -> StepFilter:
+    """One filter step over the whole swarm, as the configuration asks:
+    ``step(positions, desired, headings)`` (headings: near-identity unicycles filter
+    their look-ahead points)."""
     if config.filter == "none":
-        return lambda positions, desired: _StepOutcome(
-            desired, 0.0, 0, 0, 0, np.zeros(len(desired), np.int64)
-        )
+
+        def unfiltered(
+            positions: FloatArray, desired: FloatArray, headings: FloatArray | None = None
+        ) -> _StepOutcome:
+            return _StepOutcome(desired, 0.0, 0, 0, 0, np.zeros(len(desired), np.int64))
+
+        return unfiltered
     if config.filter == "central":
         central = CentralFilter.from_config(config)
 
-        def central_step(positions: FloatArray, desired: FloatArray) -> _StepOutcome:
-            result = central.filter(positions, desired)
+        def central_step(
+            positions: FloatArray, desired: FloatArray, headings: FloatArray | None = None
+        ) -> _StepOutcome:
+            if config.certified:
+                assert headings is not None, "unicycles need their headings"
+                result = filter_swarm(central, config, positions, headings, desired)
+            else:
+                result = central.filter(positions, desired)
             return _StepOutcome(
                 result.velocities,
                 result.solve_time_s,
@@ -268,13 +306,22 @@ def make_step_filter(config: SwarmConfig) -> Callable[[FloatArray, FloatArray], 
                 int(result.status is FilterStatus.INFEASIBLE),
                 int(result.status is FilterStatus.SOLVER_FAILED),
                 result.active_rows,
+                result.shares,
             )
 
         return central_step
     local = make_local_filter(config)
+    planar = make_point_filter(config) if config.filters_points else local
 
-    def local_step(positions: FloatArray, desired: FloatArray) -> _StepOutcome:
-        result = local.filter_batch(positions, desired)
+    def local_step(
+        positions: FloatArray, desired: FloatArray, headings: FloatArray | None = None
+    ) -> _StepOutcome:
+        points = positions
+        if config.filters_points:
+            assert headings is not None, "near-identity unicycles need their headings"
+            points = filter_points(config, positions, headings)
+        result = planar.filter_batch(points, desired)
+        rows = local.certificate_rows_batch(positions) if config.certified else None
         return _StepOutcome(
             result.velocities,
             result.solve_time_s,
@@ -282,6 +329,7 @@ def make_step_filter(config: SwarmConfig) -> Callable[[FloatArray, FloatArray], 
             result.infeasible_count,
             0,
             result.active_rows,
+            rows,
         )
 
     return local_step

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.agent.certificate import arc_step
+
 __all__ = ["integrate_single_integrator", "integrate_unicycle", "pair_distances"]
 
 FloatArray = NDArray[np.float64]
-
-_STRAIGHT_OMEGA_RADPS = 1e-9  # below this the arc formula loses precision: drive straight
 
 
 def integrate_single_integrator(
@@ -29,25 +29,13 @@ def integrate_unicycle(
     """Exact integration of x' = v cos(th), y' = v sin(th), th' = omega over one step.
 
     With (v, omega) held constant the robot follows a circular arc of radius v/omega;
-    Euler integration would cut the corner and drift at every step.
+    Euler integration would cut the corner and drift at every step. The displacement is
+    written as the arc's chord, ``v dt sinc(omega dt / 2) e(th + omega dt / 2)``
+    (:func:`cbfswarm.agent.certificate.arc_step`, the very motion the certificate
+    certifies): the same arc as ``v / omega (sin(th + omega dt) - sin(th), ...)``
+    without that form's cancellation at small omega.
     """
-    v, omega = linear_velocity_mps, angular_velocity_radps
-    heading_next = headings_rad + omega * dt_s
-    turning = np.abs(omega) > _STRAIGHT_OMEGA_RADPS
-    safe_omega = np.where(turning, omega, 1.0)
-    arc_x = np.where(
-        turning,
-        v / safe_omega * (np.sin(heading_next) - np.sin(headings_rad)),
-        v * dt_s * np.cos(headings_rad),
-    )
-    arc_y = np.where(
-        turning,
-        v / safe_omega * (np.cos(headings_rad) - np.cos(heading_next)),
-        v * dt_s * np.sin(headings_rad),
-    )
-    positions_next = positions + np.column_stack([arc_x, arc_y])
-    wrapped = (heading_next + np.pi) % (2.0 * np.pi) - np.pi
-    return positions_next, wrapped
+    return arc_step(positions, headings_rad, linear_velocity_mps, angular_velocity_radps, dt_s)
 
 
 def pair_distances(positions: FloatArray) -> FloatArray:

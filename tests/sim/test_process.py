@@ -16,7 +16,7 @@ import zenoh
 
 from cbfswarm.agent.controller import PController
 from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.mapper import algorithm1_batch
+from cbfswarm.agent.pipeline import certify_unicycles, map_to_unicycle
 from cbfswarm.cli import simulator as simulator_cli
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.process import (
@@ -300,11 +300,13 @@ class Mirror:
         headings = np.array([p.theta_rad for p in tick.poses])
         desired = self.controller.command_batch(positions, self.goals)
         desired, _ = self.resolver.adjust(positions, self.goals, desired)
-        outcome = self.filter(positions, desired)
+        outcome = self.filter(positions, desired, headings)
         self.resolver.observe(outcome.active_rows)
         safe = outcome.velocities
-        v, omega = algorithm1_batch(safe, headings, self.config.mapper_config())
-        omega = np.clip(omega, -self.config.omega_max_radps, self.config.omega_max_radps)
+        v, omega = map_to_unicycle(self.config, safe, headings)
+        # What the wheels execute, certified, as simulate() does.
+        motion = certify_unicycles(self.config, outcome.rows, headings, v, omega)
+        v, omega = motion.v_mps, motion.omega_radps
         replies = {}
         for i, pose in enumerate(tick.poses):
             wheels = WheelCommand(

@@ -14,8 +14,11 @@ from __future__ import annotations
 import abc
 from dataclasses import dataclass
 
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from cbfswarm import wire
-from cbfswarm.agent.mapper import WheelCalibration, unicycle_to_wheels
+from cbfswarm.agent.mapper import WheelCalibration, executed_by_wheels_batch, unicycle_to_wheels
 
 __all__ = ["STOP", "DriveCommand", "WheelDriver"]
 
@@ -65,6 +68,15 @@ class WheelDriver(abc.ABC):
         """``(left, right)`` duty cycles for ``(v, omega)`` with this robot's calibration."""
         wheels = unicycle_to_wheels(v_mps, omega_radps, self.calibration)
         return wheels.left, wheels.right
+
+    def executed(
+        self, v_mps: ArrayLike, omega_radps: ArrayLike
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """What this robot's wheels execute for commands ``(v, omega)`` (arrays, m/s and
+        rad/s): the duty cycles :meth:`duty_cycles` computes, saturation included, and
+        back. The agent certifies this, not the command, so that wheel saturation
+        cannot take the robot out of the safety guarantee."""
+        return executed_by_wheels_batch(v_mps, omega_radps, self.calibration)
 
     @abc.abstractmethod
     def send(self, command: DriveCommand) -> None:

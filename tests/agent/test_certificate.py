@@ -1,0 +1,481 @@
+"""The executed-motion certificate: after it, the exact arcs keep every pair safe.
+
+Properties over random states (many pairs within a hair of Ds), headings, gains, steps,
+both robot models, both filters, both mappers (and raw commands), with and without the
+row-aware turn, and with wheel calibrations that saturate: the one-step barrier
+condition ``h_{k+1} >= (1 - gamma dt) h_k`` must hold to rounding for every pair.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cbfswarm.agent.certificate import (
+    arc_step,
+    certify_motion,
+    certify_motion_batch,
+    certify_planar_batch,
+    chord_direction,
+    chord_turn_batch,
+    robot_rows,
+    speed_interval_batch,
+)
+from cbfswarm.agent.local_cbf import LocalFilter
+from cbfswarm.agent.mapper import WheelCalibration, executed_by_wheels_batch
+from cbfswarm.agent.pipeline import (
+    RobotController,
+    certify_unicycles,
+    make_commander,
+    map_to_unicycle,
+)
+from cbfswarm.cbf import CertificateRows, FilterParams
+from cbfswarm.coordinator.central_cbf import central_shares
+from cbfswarm.sim.runner import SimConfig, make_step_filter
+from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
+
+DS = 0.17
+ALPHA = 0.2
+ROUNDING = 1e-12  # m^2: what the one-step condition may miss by
+
+seeds = st.integers(min_value=0, max_value=2**32 - 1)
+counts = st.integers(min_value=2, max_value=6)
+gammas = st.floats(min_value=0.1, max_value=3.0)
+steps_s = st.floats(min_value=0.01, max_value=0.05)
+filters = st.sampled_from(["local", "central"])
+mappers = st.sampled_from(["algorithm1", "near_identity"])
+certificates = st.sampled_from(["turn", "clip"])
+
+
+def tight_swarm(rng: np.random.Generator, count: int) -> np.ndarray:
+    """``count`` positions pairwise >= Ds apart, most placed a hair outside Ds of another
+    (gaps 0 to 2 % of Ds, exactly 0 included): the rows all bind."""
+    points = [rng.uniform(-0.3, 0.3, 2)]
+    while len(points) < count:
+        if rng.uniform() < 0.7:
+            base = points[int(rng.integers(len(points)))]
+            angle = rng.uniform(0.0, 2.0 * np.pi)
+            gap = float(rng.choice([0.0, 1e-9, 1e-4, 1e-3, 0.02]))
+            candidate = base + DS * (1.0 + gap) * np.array([np.cos(angle), np.sin(angle)])
+        else:
+            candidate = rng.uniform(-0.4, 0.4, 2)
+        if all(np.dot(candidate - p, candidate - p) >= DS * DS for p in points):
+            points.append(candidate)
+    return np.array(points)
+
+
+def barriers(positions: np.ndarray, distance_m: float = DS) -> np.ndarray:
+    first, second = np.triu_indices(len(positions), k=1)
+    gap = positions[first] - positions[second]
+    return np.einsum("pk,pk->p", gap, gap) - distance_m**2
+
+
+def calibration(rng: np.random.Generator) -> WheelCalibration:
+    """Duckietown's defaults, or a random one whose duty cycles saturate."""
+    if rng.uniform() < 0.5:
+        return WheelCalibration()
+    return WheelCalibration(
+        gain=float(rng.uniform(0.7, 1.5)),
+        trim=float(rng.uniform(-0.3, 0.3)),
+        limit=float(rng.uniform(0.2, 1.0)),
+    )
+
+
+def assert_barrier_condition(before: np.ndarray, after: np.ndarray, gamma: float, dt: float):
+    slack = barriers(after) - (1.0 - gamma * dt) * barriers(before)
+    assert slack.min() >= -ROUNDING, f"worst slack {slack.min():.3e}"
+
+
+# ---------------------------------------------------------------------------- unicycles
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(
+    seed=seeds,
+    count=counts,
+    gamma=gammas,
+    dt=steps_s,
+    filter_name=filters,
+    mapper=mappers,
+    certificate=certificates,
+)
+def test_the_simulators_unicycle_step_keeps_every_pair(
+    seed: int,
+    count: int,
+    gamma: float,
+    dt: float,
+    filter_name: str,
+    mapper: str,
+    certificate: str,
+) -> None:
+    """The in-process step as the simulator runs it (planar filter on centres or
+    look-ahead points, mapper, turn-rate limit, certificate on what saturating wheels
+    execute), then the exact arcs."""
+    rng = np.random.default_rng(seed)
+    positions = tight_swarm(rng, count)
+    headings = rng.uniform(-np.pi, np.pi, count)
+    desired = rng.uniform(-ALPHA, ALPHA, (count, 2))
+    config = SimConfig(
+        filter=filter_name,  # type: ignore[arg-type]
+        dynamics="unicycle",
+        mapper=mapper,  # type: ignore[arg-type]
+        certificate=certificate,  # type: ignore[arg-type]
+        gamma_per_s=gamma,
+        dt_s=dt,
+    )
+    wheels = calibration(rng)
+    outcome = make_step_filter(config)(positions, desired, headings)
+    v, omega = map_to_unicycle(config, outcome.velocities, headings)
+    motion = certify_unicycles(
+        config,
+        outcome.rows,
+        headings,
+        v,
+        omega,
+        lambda v_, w_: executed_by_wheels_batch(v_, w_, wheels),
+    )
+    # What the wheels execute is what was certified (nothing saturates any more).
+    again = executed_by_wheels_batch(motion.v_mps, motion.omega_radps, wheels)
+    np.testing.assert_allclose(again, (motion.v_mps, motion.omega_radps), atol=1e-12)
+    after, _ = integrate_unicycle(positions, headings, motion.v_mps, motion.omega_radps, dt)
+    assert_barrier_condition(positions, after, gamma, dt)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(
+    seed=seeds,
+    count=counts,
+    gamma=gammas,
+    dt=steps_s,
+    filter_name=filters,
+    turn=st.booleans(),
+    any_plan=st.booleans(),
+)
+def test_any_command_is_made_safe(
+    seed: int,
+    count: int,
+    gamma: float,
+    dt: float,
+    filter_name: str,
+    turn: bool,
+    any_plan: bool,
+) -> None:
+    """Raw (v, omega), up to 0.5 m/s and 10 rad/s (beyond the wheels' limits), against
+    local half rows or central shares split with any plan (not only the solution)."""
+    rng = np.random.default_rng(seed)
+    positions = tight_swarm(rng, count)
+    headings = rng.uniform(-np.pi, np.pi, count)
+    params = FilterParams(DS, gamma, ALPHA)
+    if filter_name == "local":
+        rows = LocalFilter(DS, gamma, ALPHA).certificate_rows_batch(positions)
+    else:
+        plan = rng.uniform(-ALPHA, ALPHA, (count, 2)) if any_plan else np.zeros((count, 2))
+        rows = central_shares(params, positions, plan)
+    v = rng.uniform(-0.5, 0.5, count)
+    omega = rng.uniform(-10.0, 10.0, count) * (rng.uniform(size=count) < 0.8)
+    wheels = calibration(rng)
+    motion = certify_motion_batch(
+        rows,
+        headings,
+        v,
+        omega,
+        dt,
+        turn=turn,
+        omega_max_radps=8.0,
+        execute=lambda v_, w_: executed_by_wheels_batch(v_, w_, wheels),
+    )
+    after, _ = arc_step(positions, headings, motion.v_mps, motion.omega_radps, dt)
+    assert_barrier_condition(positions, after, gamma, dt)
+    # Turning in place is always allowed (every b >= 0): the clip only ever cuts v
+    # towards 0, never grows or flips it, where the wheels did not saturate.
+    v_wheels, omega_wheels = executed_by_wheels_batch(v, omega, wheels)
+    plain = np.isclose(v_wheels, v, rtol=0, atol=1e-12) & (omega_wheels == omega)
+    if not turn:
+        assert np.all(np.abs(motion.v_mps[plain]) <= np.abs(v[plain]) + 1e-12)
+        # (a cut to 0 comes back from the wheels' round trip as +-1e-17: rounding)
+        assert np.all(motion.v_mps[plain] * np.sign(v[plain]) >= -1e-15)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(seed=seeds, count=counts, gamma=gammas, dt=steps_s, turn=st.booleans())
+def test_stale_inflated_rows_keep_the_inflated_barrier(
+    seed: int, count: int, gamma: float, dt: float, turn: bool
+) -> None:
+    """Every robot certified against its own half rows at inflated distances D_ij >= Ds
+    (the stale-data rule, one common inflation per pair): the inflated barrier obeys
+    the one-step condition."""
+    rng = np.random.default_rng(seed)
+    inflation = float(rng.choice([0.0, 0.005, 0.02]))
+    distance = DS + inflation
+    positions = tight_swarm(rng, count) * (distance / DS)
+    headings = rng.uniform(-np.pi, np.pi, count)
+    local = LocalFilter(DS, gamma, ALPHA)
+    v_out, omega_out = np.zeros(count), np.zeros(count)
+    for i in range(count):
+        others = np.delete(positions, i, axis=0)
+        A, b, _ = local.rows(
+            positions[i], others, np.full(count - 1, 0.5), np.full(count - 1, distance)
+        )
+        command = certify_motion(
+            robot_rows(A, b, ALPHA),
+            float(headings[i]),
+            float(rng.uniform(-0.3, 0.3)),
+            float(rng.uniform(-8.0, 8.0)),
+            dt,
+            turn=turn,
+            omega_max_radps=8.0,
+            execute=executed_by_wheels_batch,
+        )
+        v_out[i], omega_out[i] = command.v_mps, command.omega_radps
+    after, _ = arc_step(positions, headings, v_out, omega_out, dt)
+    slack = barriers(after, distance) - (1.0 - gamma * dt) * barriers(positions, distance)
+    assert slack.min() >= -ROUNDING
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(seed=seeds, gamma=gammas, dt=steps_s, turn=st.booleans())
+def test_a_robust_row_holds_whatever_the_neighbour_does(
+    seed: int, gamma: float, dt: float, turn: bool
+) -> None:
+    """A neighbour taken alone with a speed bound (robust row): whatever it does within
+    that bound, the barrier obeys the one-step condition (where the escape floor is
+    not what limits the row)."""
+    rng = np.random.default_rng(seed)
+    speed = math.sqrt(2.0) * ALPHA
+    angle = rng.uniform(0.0, 2.0 * np.pi)
+    gap = DS + float(rng.choice([0.0, 1e-4, 0.01, 0.05, 0.2]))
+    positions = np.array([[0.0, 0.0], gap * np.array([np.cos(angle), np.sin(angle)])])
+    local = LocalFilter(DS, gamma, ALPHA)
+    A, b, _ = local.rows(positions[0], positions[1:], np.ones(1), None, np.array([speed]))
+    _, rhs = local.params.pair_terms(positions[:1] - positions[1:])
+    unfloored = rhs - 2.0 * np.linalg.norm(positions[0] - positions[1]) * speed
+    heading = float(rng.uniform(-np.pi, np.pi))
+    command = certify_motion(
+        robot_rows(A, b, ALPHA),
+        heading,
+        float(rng.uniform(-0.3, 0.3)),
+        float(rng.uniform(-8.0, 8.0)),
+        dt,
+        turn=turn,
+        omega_max_radps=8.0,
+        execute=executed_by_wheels_batch,
+    )
+    if len(b) and b[0] > unfloored[0]:
+        return  # the escape floor binds: the robot backs out, no one-step guarantee
+    mine, _ = arc_step(
+        positions[:1],
+        np.array([heading]),
+        np.array([command.v_mps]),
+        np.array([command.omega_radps]),
+        dt,
+    )
+    direction = rng.uniform(0.0, 2.0 * np.pi)
+    theirs = positions[1:] + speed * dt * rng.uniform() * np.array(
+        [[np.cos(direction), np.sin(direction)]]
+    )
+    worst = positions[1:] - speed * dt * (positions[1:] - positions[:1]) / np.linalg.norm(
+        positions[1:] - positions[:1]
+    )  # straight at it
+    for neighbour in (theirs, worst):
+        before = barriers(positions)
+        after = barriers(np.vstack([mine, neighbour]))
+        assert after[0] - (1.0 - gamma * dt) * before[0] >= -ROUNDING
+
+
+# ---------------------------------------------------------------------------- single integrators
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(seed=seeds, count=counts, gamma=gammas, dt=steps_s, filter_name=filters)
+def test_planar_velocities_scaled_into_their_rows_keep_every_pair(
+    seed: int, count: int, gamma: float, dt: float, filter_name: str
+) -> None:
+    """Single integrators with velocities that did not come from their own rows (the
+    coordinator's answer in realtime): scaled into the rows, the step is safe."""
+    rng = np.random.default_rng(seed)
+    positions = tight_swarm(rng, count)
+    velocities = rng.uniform(-ALPHA, ALPHA, (count, 2))
+    if filter_name == "local":
+        rows = LocalFilter(DS, gamma, ALPHA).certificate_rows_batch(positions)
+    else:
+        rows = central_shares(
+            FilterParams(DS, gamma, ALPHA), positions, rng.uniform(-ALPHA, ALPHA, (count, 2))
+        )
+    scaled, _ = certify_planar_batch(rows, velocities)
+    assert np.all(np.linalg.norm(scaled, axis=1) <= np.linalg.norm(velocities, axis=1) + 1e-15)
+    after = integrate_single_integrator(positions, scaled, dt)
+    assert_barrier_condition(positions, after, gamma, dt)
+
+
+# ---------------------------------------------------------------------------- the parts
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(seed=seeds, count=counts, gamma=gammas)
+def test_central_shares_split_each_row_and_allow_standing_still(
+    seed: int, count: int, gamma: float
+) -> None:
+    rng = np.random.default_rng(seed)
+    positions = tight_swarm(rng, count)
+    params = FilterParams(DS, gamma, ALPHA)
+    plan = rng.uniform(-ALPHA, ALPHA, (count, 2))
+    shares = central_shares(params, positions, plan)
+    assert np.all(shares.b[shares.used] >= 0.0)  # h >= 0: v = 0 always allowed
+    # The two shares of a pair add up to its whole budget.
+    first, second = np.triu_indices(count, k=1)
+    normal, budget = params.pair_terms(positions[first] - positions[second])
+    for i, j, n, B in zip(first, second, normal, budget, strict=True):
+        mine = [bb for a, bb in zip(*shares.of_robot(i), strict=True) if np.allclose(a, -n)]
+        theirs = [bb for a, bb in zip(*shares.of_robot(j), strict=True) if np.allclose(a, n)]
+        if mine and theirs:
+            assert math.isclose(mine[0] + theirs[0], B, rel_tol=1e-12, abs_tol=1e-15)
+
+
+def test_the_interval_is_exact_along_the_chord() -> None:
+    """A robot 1 mm outside Ds, heading straight at its neighbour: its half row allows
+    exactly the speed that closes half the barrier budget."""
+    positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    direction = chord_direction(np.array([0.0, np.pi]), np.zeros(2), 0.033)
+    lo, hi = speed_interval_batch(rows, direction)
+    h = (DS + 0.001) ** 2 - DS**2
+    expected = 0.5 * h / (2.0 * (DS + 0.001))
+    np.testing.assert_allclose(hi, [expected, expected], rtol=1e-12)
+    np.testing.assert_allclose(lo, [-ALPHA, -ALPHA])
+
+
+def test_the_clip_keeps_the_largest_safe_speed() -> None:
+    """Driving at a neighbour 1 mm outside Ds: the clip cuts v to its interval's bound,
+    it does not stop the robot (stopping is the fallback, not the certificate)."""
+    positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    headings, omega = np.array([0.1, np.pi]), np.array([1.0, 0.0])
+    _, hi = speed_interval_batch(rows, chord_direction(headings, omega, 0.033))
+    motion = certify_motion_batch(
+        rows,
+        headings,
+        np.array([0.2, 0.0]),
+        omega,
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=executed_by_wheels_batch,
+    )
+    assert motion.clipped[0] and not motion.clipped[1]
+    np.testing.assert_allclose(motion.v_mps[0], hi[0], rtol=1e-9)
+    assert motion.v_mps[0] > 0.0
+
+
+def test_a_saturated_turn_rate_is_certified_as_executed() -> None:
+    """A turn rate beyond the wheels' limit (10 > 8 rad/s) is clipped by the wheels; the
+    speed is certified along the chord the wheels will drive (8 rad/s), so it passes
+    as is rather than through the stop fallback."""
+    positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    headings = np.array([-0.1, np.pi])
+    motion = certify_motion_batch(
+        rows,
+        headings,
+        np.array([0.2, 0.0]),
+        np.array([10.0, 0.0]),
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=executed_by_wheels_batch,
+    )
+    _, hi = speed_interval_batch(rows, chord_direction(headings, np.array([8.0, 0.0]), 0.033))
+    np.testing.assert_allclose(motion.omega_radps[0], 8.0, rtol=1e-12)
+    np.testing.assert_allclose(motion.v_mps[0], hi[0], rtol=1e-9)
+    assert motion.v_mps[0] > 0.0
+
+
+def test_a_passing_command_is_kept_bit_for_bit() -> None:
+    rows = CertificateRows(np.zeros((2, 0, 2)), np.zeros((2, 0)), np.zeros((2, 0), bool), ALPHA)
+    v, omega = np.array([0.15, -0.1]), np.array([1.3, -7.9])
+    v_t, omega_t, turned = chord_turn_batch(rows, np.array([0.3, 2.0]), v, omega, 0.033, 8.0)
+    assert not turned.any()
+    assert np.array_equal(v_t, v) and np.array_equal(omega_t, omega)
+
+
+def test_the_turn_bends_the_arc_instead_of_braking() -> None:
+    """Passing a neighbour 1 mm outside Ds, heading 2 degrees into it: the bare clip all
+    but stops the robot; the turn keeps it at full speed, turning away."""
+    positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    heading, v, omega = np.array([0.49 * np.pi, 0.0]), np.array([0.2, 0.0]), np.zeros(2)
+    clip = certify_motion_batch(
+        rows,
+        heading,
+        v,
+        omega,
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=executed_by_wheels_batch,
+    )
+    turn = certify_motion_batch(
+        rows,
+        heading,
+        v,
+        omega,
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=executed_by_wheels_batch,
+    )
+    assert clip.v_mps[0] < 0.02 and clip.clipped[0]
+    assert turn.turned[0] and turn.v_mps[0] > 0.19 and turn.omega_radps[0] > 0.0
+
+
+def test_saturating_trim_falls_back_to_turning_in_place_or_stopping() -> None:
+    """With trim, cutting v can saturate the other wheel; what is executed still passes."""
+    wheels = WheelCalibration(gain=0.8, trim=0.3, limit=0.3)
+    positions = np.array([[0.0, 0.0], [DS, 0.0]])  # exactly at Ds: no closing allowed
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    motion = certify_motion_batch(
+        rows,
+        np.array([0.0, np.pi]),
+        np.array([0.3, 0.3]),
+        np.array([8.0, -8.0]),
+        0.05,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=lambda v, w: executed_by_wheels_batch(v, w, wheels),
+    )
+    after, _ = arc_step(positions, np.array([0.0, np.pi]), motion.v_mps, motion.omega_radps, 0.05)
+    assert barriers(after)[0] >= -ROUNDING
+
+
+# ---------------------------------------------------------------------------- per robot = batch
+
+
+@pytest.mark.parametrize("mapper", ["algorithm1", "near_identity"])
+def test_a_robots_own_step_equals_the_batched_one(mapper: str) -> None:
+    """The agent's per-robot certificate (its own rows, a batch of one) gives what the
+    in-process batch gives for it."""
+    rng = np.random.default_rng(3)
+    count = 7
+    positions = tight_swarm(rng, count)
+    headings = rng.uniform(-np.pi, np.pi, count)
+    goals = rng.uniform(-1.0, 1.0, (count, 2))
+    config = SimConfig(filter="local", dynamics="unicycle", mapper=mapper, deadlock="none")  # type: ignore[arg-type]
+    desired = make_commander(config).command_batch(positions, goals, config.dt_s)
+    outcome = make_step_filter(config)(positions, desired, headings)
+    v, omega = map_to_unicycle(config, outcome.velocities, headings)
+    batch = certify_unicycles(config, outcome.rows, headings, v, omega)
+    for i in range(count):
+        controller = RobotController(config, f"r{i}")
+        others = np.delete(np.arange(count), i)
+        command = controller.step(
+            positions[i],
+            float(headings[i]),
+            goals[i],
+            positions[others],
+            neighbor_headings_rad=headings[others],
+        )
+        np.testing.assert_allclose(command.v_mps, batch.v_mps[i], atol=1e-12)
+        np.testing.assert_allclose(command.omega_radps, batch.omega_radps[i], atol=1e-12)
