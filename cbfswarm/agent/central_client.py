@@ -4,7 +4,9 @@ safe velocity, brake without one.
 
 Lockstep: the answer to tick k is awaited (up to a timeout). Realtime: the coordinator
 solves on its own timer, so the newest answer is used if it is at most
-:data:`MAX_ANSWER_AGE_TICKS` ticks old.
+:data:`MAX_ANSWER_AGE_TICKS` ticks old, and certified against the agent's own half rows
+(:meth:`CentralClient.finish`): it was solved on poses of mixed ages, before this robot
+and its neighbours moved on.
 """
 
 from __future__ import annotations
@@ -14,10 +16,15 @@ import contextlib
 import time
 from typing import Any
 
+import numpy as np
 import zenoh
+from numpy.typing import NDArray
 
 from cbfswarm import wire
 from cbfswarm.agent import bad_input
+from cbfswarm.agent.certificate import CertificateRows, robot_rows
+from cbfswarm.agent.pipeline import RobotController, StepCommand
+from cbfswarm.cbf import FilterStatus
 from cbfswarm.wire.receive import Receiver
 
 __all__ = ["MAX_ANSWER_AGE_TICKS", "CentralClient"]
@@ -123,3 +130,39 @@ class CentralClient:
                 with contextlib.suppress(Exception):
                     declared.undeclare()
         self._subscriber = self._publisher = None
+
+    def finish(
+        self,
+        controller: RobotController,
+        answer: wire.SafeVelocity | None,
+        desired: NDArray[np.float64],
+        heading_rad: float,
+        perturbed: bool,
+        own_rows: CertificateRows,
+    ) -> StepCommand:
+        """The step with the coordinator's answer (``None``: brake), certified against
+        this robot's rows: in lockstep, a unicycle's shares of the very solve it got; in
+        realtime, where the coordinator solved on poses of mixed ages up to
+        :data:`MAX_ANSWER_AGE_TICKS` ago, its own half rows from its own (predicted) view,
+        for both robot models (``own_rows``)."""
+        config = controller.config
+        rows: CertificateRows | None = own_rows
+        if self.lockstep:
+            rows = own_rows if config.certified else None
+            if config.certified and answer is not None and answer.share_rows:
+                shares = np.array(answer.share_rows, dtype=np.float64).reshape(-1, 3)
+                rows = robot_rows(shares[:, :2], shares[:, 2], config.max_speed_mps)
+        if answer is None:
+            return controller.finish(
+                desired, np.zeros(2), heading_rad, FilterStatus.NO_ANSWER, 0, 0.0, perturbed, rows
+            )
+        return controller.finish(
+            desired,
+            np.array([answer.vx_mps, answer.vy_mps]),
+            heading_rad,
+            FilterStatus(answer.status),
+            answer.active_rows,
+            answer.solve_time_s,
+            perturbed,
+            rows,
+        )

@@ -75,8 +75,9 @@ the continuous-time distance is at least ``Ds - 2 |v omega|max dt^2 / 8``. Certi
 **Wheel saturation** (:func:`certify_wheels_batch`). The certificate runs on what the
 wheels execute: ``execute(v, omega)`` (a driver's calibration: duty cycles, their
 saturation, and back) before it, and once more after it; if the twice-executed command
-does not pass (only possible with trim, where cutting ``v`` can saturate the other
-wheel), the robot turns in place at the executed turn rate if that passes, else stops.
+does not pass (with trim, cutting ``v`` can saturate the other wheel; or no speed meets
+the rows along the chord), the robot turns in place at the executed turn rate if that
+passes or moves its centre by exactly 0, else stops.
 The first pass shrinks the interval by :data:`ROUNDING_SHRINK` (relative), so that
 encode/decode rounding alone never trips that fallback.
 
@@ -267,9 +268,9 @@ def certify_wheels_batch(
 ) -> tuple[FloatArray, FloatArray]:
     """The certificate on what the wheels execute: ``(v, omega)`` executed, ``v``
     certified at the executed turn rate, executed again and checked against the exact
-    interval; a command that then fails (only possible with trim: cutting ``v`` can
-    saturate the other wheel) turns in place at its executed turn rate if that passes,
-    else stops.
+    interval; a command that then fails (with trim, cutting ``v`` can saturate the other
+    wheel; or no speed meets the rows along this chord) turns in place at its executed
+    turn rate if that passes or moves the centre by exactly 0, else stops.
 
     Returns:
         ``(v, omega)`` the wheels execute (each passes the certificate).
@@ -280,7 +281,9 @@ def certify_wheels_batch(
     bad = ~_passes(rows, headings_rad, v3, omega3, dt_s)
     if bad.any():
         v_turn, omega_turn = execute(np.zeros_like(omega3), omega3)
-        turn_ok = _passes(rows, headings_rad, v_turn, omega_turn, dt_s)
+        # Turning in place moves the centre by exactly 0, as standing still does: allowed
+        # even where no motion meets the rows (the next step can then head away).
+        turn_ok = (v_turn == 0.0) | _passes(rows, headings_rad, v_turn, omega_turn, dt_s)
         v3 = np.where(bad, np.where(turn_ok, v_turn, 0.0), v3)
         omega3 = np.where(bad, np.where(turn_ok, omega_turn, 0.0), omega3)
     return v3, omega3

@@ -73,11 +73,14 @@ class NeighborView:
         robots: Their ids.
         positions: (k, 2) positions (m).
         ages_s: (k,) ages of the poses (s, see :meth:`NeighborPose.age_s`).
+        headings_rad: (k,) headings (rad): near-identity unicycles keep the neighbours'
+            look-ahead points apart.
     """
 
     robots: tuple[str, ...]
     positions: FloatArray
     ages_s: FloatArray
+    headings_rad: FloatArray
 
 
 class NeighborTable:
@@ -179,7 +182,7 @@ class NeighborTable:
                 (p for r, p in self._poses.items() if r != exclude), key=lambda p: p.robot
             )
         if not entries:
-            return NeighborView((), np.zeros((0, 2)), np.zeros(0))
+            return NeighborView((), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
         positions = np.array([p.position_in_world for p in entries])
         gap = positions - position_in_world
         near = (
@@ -192,6 +195,7 @@ class NeighborTable:
             tuple(p.robot for p in chosen),
             positions[near],
             np.array([p.age_s(now_s, now_wall_s) for p in chosen]),
+            np.array([p.heading_rad for p in chosen], dtype=np.float64),
         )
 
     def older_than(self, now_s: float, age_s: float) -> tuple[str, ...]:

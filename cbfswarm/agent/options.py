@@ -45,6 +45,11 @@ class AgentOptions:
             after its first pose is taken with full responsibility (s).
         own_pose_timeout_s: Realtime: with no pose of its own for longer than this, the
             agent brakes and reports ``stale_pose`` (s).
+        own_error_m: Realtime: at least this much error (m) is assumed in the own pose
+            predicted from the stamped one with the commands sent since
+            (:mod:`cbfswarm.agent.prediction`); the stale-data rule keeps it as extra
+            distance to every neighbour. The largest error measured over the last
+            second (new poses against their predictions) is used when larger.
         faults: Faults injected into the wheel commands this agent publishes (testing).
         cell_size_m: Grid cell size for ``pose_source="cells"`` (m); default the
             sensing radius + :data:`cbfswarm.wire.cells.CELL_SWITCH_MARGIN_M`.
@@ -73,6 +78,7 @@ class AgentOptions:
     motion_horizon_s: float = 1.0
     liveliness_grace_s: float = 1.0
     own_pose_timeout_s: float = 0.5
+    own_error_m: float = 0.001
     faults: FaultConfig | None = None
     cell_size_m: float | None = None
     trigger: Literal["timer", "pose"] | None = None
@@ -106,6 +112,8 @@ class AgentReport:
     """Steps that raised unexpectedly: the robot braked, the loop went on."""
     stale_pose_steps: int = 0
     """Realtime steps braked because the robot's own pose was missing or too old."""
+    prediction_error_max_m: float = 0.0
+    """Realtime: largest gap between a new own pose and its prediction (m)."""
     agents_lost: dict[str, float] = field(default_factory=dict)
     """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
     drops: DropLog = field(default_factory=lambda: DropLog(log), repr=False, compare=False)

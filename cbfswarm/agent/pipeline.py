@@ -216,6 +216,25 @@ class RobotController:
         )
         self.execute = execute
 
+    def warm_up(self) -> None:
+        """Run the stateless parts of a step once on a made-up state (filters,
+        certificate), so that the first real step does not pay for first calls
+        (compiled kernels, lazy imports); the commander and deadlock rule are untouched."""
+        neighbor = np.array([[1.0, 0.0]])
+        self.filter.filter(np.zeros(2), np.full(2, 0.1), neighbor)
+        self.point_filter.filter(np.zeros(2), np.full(2, 0.1), neighbor)
+        if self.config.certified:
+            certify_motion(
+                self.own_rows(np.zeros(2), neighbor),
+                0.0,
+                0.1,
+                1.0,
+                self.config.dt_s,
+                turn=True,
+                omega_max_radps=self.config.omega_max_radps,
+                execute=self.execute,
+            )
+
     @property
     def deadlock_events(self) -> int:
         """Times the deadlock rule found this robot blocked."""

@@ -211,6 +211,7 @@ class Cells(PoseSource):
             tuple(r for r, k in zip(view.robots, keep, strict=True) if k),
             view.positions[keep],
             view.ages_s[keep],
+            view.headings_rad[keep],
         )
 
     def _members(self, position_in_world: FloatArray) -> frozenset[str] | None:

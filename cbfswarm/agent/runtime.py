@@ -32,12 +32,14 @@ from numpy.typing import NDArray
 from cbfswarm import wire
 from cbfswarm.agent import bad_input
 from cbfswarm.agent.central_client import CentralClient
+from cbfswarm.agent.certificate import CertificateRows
 from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.agent.drivers.sim import SimWheelDriver
 from cbfswarm.agent.neighbors import NeighborPose, NeighborTable
 from cbfswarm.agent.options import AgentOptions, AgentReport
 from cbfswarm.agent.pipeline import RobotController, StepCommand
 from cbfswarm.agent.pose_sources import PoseSource, SourceLink, make_pose_source
+from cbfswarm.agent.prediction import MotionLog, PredictedPose, SentCommand
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
 from cbfswarm.agent.status import StatusInputs, agent_status
 from cbfswarm.cbf import FilterStatus
@@ -93,7 +95,12 @@ class Agent:
             options.static_after_s,
             options.motion_horizon_s,
         )
-        self.controller = RobotController(config, self.robot, compiled=options.compiled_kernels)
+        # Certified against what this robot's own wheels execute (its driver's calibration).
+        self.controller = RobotController(
+            config, self.robot, compiled=options.compiled_kernels, execute=self.driver.executed
+        )
+        self.motion = MotionLog()
+        """The commands sent: the realtime step predicts its own pose with them."""
         self.neighbors = NeighborTable()
         self.report = AgentReport()
         self._lock = threading.Lock()
@@ -241,9 +248,9 @@ class Agent:
         """Run the control loop until ``stop`` is set; brakes before returning."""
         self._loop = asyncio.get_running_loop()
         self._ticks = asyncio.Queue()
-        # One throw-away solve before anyone can rely on this agent: compiled kernels
+        # One throw-away step before anyone can rely on this agent: compiled kernels
         # (numba, when installed) are built now, not on the first real step.
-        self.controller.filter.filter(np.zeros(2), np.zeros(2), np.array([[1.0, 0.0]]))
+        self.controller.warm_up()
         swarm = self.swarm
         self._declared = [
             self.session.declare_subscriber(wire.goal_key(swarm, self.robot), self._on_goal),
@@ -308,6 +315,7 @@ class Agent:
         own: NeighborPose | None = None
         others = []
         ids = []
+        headings = []
         for pose in tick.poses:
             self.neighbors.update(pose, now)
             if pose.robot == self.robot:
@@ -315,16 +323,22 @@ class Agent:
             else:
                 others.append((pose.x_m, pose.y_m))
                 ids.append(pose.robot)
+                headings.append(pose.theta_rad)
         if own is None:
             self._note_error(f"tick {tick.tick} has no pose of {self.robot}")
             return
         neighbor_positions = np.array(others, dtype=np.float64).reshape(-1, 2)
         # A tick's poses are all of that tick: age zero.
         trust = self._trust_in(tuple(ids), np.zeros(len(ids)), 0.0, now)
-        await self._step(own, neighbor_positions, tick.tick, trust)
+        await self._step(own, neighbor_positions, tick.tick, trust, np.array(headings))
 
     def _trust_in(
-        self, robots: tuple[str, ...], ages_s: FloatArray, own_age_s: float, now_s: float
+        self,
+        robots: tuple[str, ...],
+        ages_s: FloatArray,
+        own_age_s: float,
+        now_s: float,
+        own_error_m: float | None = None,
     ) -> NeighborTrust:
         """The stale-data rule's distances, shares and speed bounds for ``robots``."""
         return self.staleness.assess(
@@ -332,6 +346,7 @@ class Agent:
             own_age_s,
             self.neighbors.cooperative(robots, now_s, self.options.liveliness_grace_s),
             self.neighbors.lost_for(robots, now_s),
+            own_error_m,
         )
 
     async def _run_realtime(self, stop: asyncio.Event) -> None:
@@ -373,10 +388,17 @@ class Agent:
         if own is None or own_age is None or own_age > self.options.own_pose_timeout_s:
             self._brake_without_pose(own_age)
             return
+        # Where its command will act from: the stamped pose carried forward by the
+        # commands it sent since (its neighbours' poses stay stale, and inflated).
+        self.motion.residual(own.position_in_world, own.heading_rad, own.stamp_s)
+        self.report.prediction_error_max_m = self.motion.residual_max_m
+        predicted = self.motion.predict(
+            own.position_in_world, own.heading_rad, own.stamp_s, now_wall
+        )
         view = self.source.narrow(
-            own.position_in_world,
+            predicted.position_in_world,
             self.neighbors.within(
-                own.position_in_world,
+                predicted.position_in_world,
                 self.controller.filter.sensing_radius_m,
                 now,
                 exclude=self.robot,
@@ -385,11 +407,17 @@ class Agent:
         )
         if view is None:
             # Its neighbours are unknown (no cell frame yet): it must not move.
-            self.driver.stop()
+            self._stop()
             self._publish_status(None, filter_status="awaiting_cell")
             return
-        trust = self._trust_in(view.robots, view.ages_s, own_age, now)
-        await self._step(own, view.positions, own.tick, trust)
+        own_error = max(self.options.own_error_m, self.motion.recent_residual_m(now_wall))
+        trust = self._trust_in(view.robots, view.ages_s, own_age, now, own_error)
+        await self._step(own, view.positions, own.tick, trust, view.headings_rad, predicted)
+
+    def _stop(self) -> None:
+        """Zero wheels, noted in the command log."""
+        self.driver.stop()
+        self.motion.record_stop(time.time())
 
     async def _guarded(self, step: Coroutine[Any, Any, None]) -> None:
         """Run one step; an unexpected exception brakes the robot and is reported, and
@@ -400,7 +428,7 @@ class Agent:
             self.report.step_errors += 1
             self._last = None
             with contextlib.suppress(Exception):
-                self.driver.stop()
+                self._stop()
             self._note_error(f"step failed, braking: {type(error).__name__}: {error}")
             log.exception("%s: step failed", self.robot)
             with contextlib.suppress(Exception):
@@ -408,7 +436,7 @@ class Agent:
 
     def _brake_without_pose(self, own_age_s: float | None) -> None:
         """Own pose missing or too old: stop the wheels and say so (rate-limited log)."""
-        self.driver.stop()
+        self._stop()
         self._last = None
         self._trust = None
         if own_age_s is None:
@@ -431,8 +459,12 @@ class Agent:
         neighbor_positions: FloatArray,
         tick: int | None,
         trust: NeighborTrust | None = None,
+        neighbor_headings: FloatArray | None = None,
+        predicted: PredictedPose | None = None,
     ) -> None:
-        position = own.position_in_world
+        """One step from ``own`` (or its ``predicted`` pose) and the neighbours."""
+        position = own.position_in_world if predicted is None else predicted.position_in_world
+        heading = own.heading_rad if predicted is None else predicted.heading_rad
         with self._lock:
             goal = self._goal
             fresh_goal, self._new_goal = self._new_goal, False
@@ -441,33 +473,32 @@ class Agent:
         if goal is None:
             goal = position  # no goal yet: hold position
         self._trust = trust
+        shares, distances, speeds = (None, None, None) if trust is None else trust.row_terms()
         if self.config.filter == "local":
             command = self.controller.step(
                 position,
-                own.heading_rad,
+                heading,
                 goal,
                 neighbor_positions,
-                None if trust is None else trust.responsibility,
-                None if trust is None else trust.safety_distance_m,
-                None if trust is None else trust.neighbor_speed_mps,
+                shares,
+                distances,
+                speeds,
+                neighbor_headings,
             )
         else:
-            command = await self._step_without_local_filter(position, own.heading_rad, goal, tick)
+            rows = self.controller.own_rows(position, neighbor_positions, shares, distances, speeds)
+            command = await self._step_without_local_filter(position, heading, goal, tick, rows)
         self._last = command
         self.report.steps += 1
         self.report.solve_times_s.append(command.solve_time_s)
         if command.status is not FilterStatus.OPTIMAL:
             self.report.infeasible += 1
         single = self.config.dynamics == "single"
+        planar = (float(command.safe[0]), float(command.safe[1])) if single else None
         self.driver.send(
-            DriveCommand(
-                command.v_mps,
-                command.omega_radps,
-                (float(command.safe[0]), float(command.safe[1])) if single else None,
-                tick,
-                own.stamp_s,
-            )
+            DriveCommand(command.v_mps, command.omega_radps, planar, tick, own.stamp_s)
         )
+        self.motion.record(SentCommand(time.time(), command.v_mps, command.omega_radps, planar))
         self._tick = tick if tick is not None else self._tick + 1
         if self.central is not None:
             self.central.last_tick = self._tick
@@ -479,9 +510,17 @@ class Agent:
             self._publish_status(own, neighbor_positions)
 
     async def _step_without_local_filter(
-        self, position: FloatArray, heading_rad: float, goal: FloatArray, tick: int | None
+        self,
+        position: FloatArray,
+        heading_rad: float,
+        goal: FloatArray,
+        tick: int | None,
+        own_rows: CertificateRows,
     ) -> StepCommand:
-        """Filter ``none`` (desired passes) or ``central`` (ask the coordinator's QP)."""
+        """Filter ``none`` (desired passes) or ``central`` (ask the coordinator's QP),
+        certified against this robot's rows: in lockstep its shares of the very solve it
+        gets (unicycles); in realtime, where the coordinator solved on poses of mixed
+        ages ticks ago, its own half rows from its own view (both robot models)."""
         desired, perturbed = self.controller.desired(position, goal)
         if self.central is None:
             return self.controller.finish(
@@ -492,17 +531,8 @@ class Agent:
         if answer is None:
             self.report.central_timeouts += 1
             self._note_error(f"no safe velocity for tick {step_tick}: braking")
-            return self.controller.finish(
-                desired, np.zeros(2), heading_rad, FilterStatus.NO_ANSWER, 0, 0.0, perturbed
-            )
-        return self.controller.finish(
-            desired,
-            np.array([answer.vx_mps, answer.vy_mps]),
-            heading_rad,
-            FilterStatus(answer.status),
-            answer.active_rows,
-            answer.solve_time_s,
-            perturbed,
+        return self.central.finish(
+            self.controller, answer, desired, heading_rad, perturbed, own_rows
         )
 
     def _publish_status(

@@ -5,14 +5,20 @@ pair's row ``rho_ij`` and a speed bound ``s_j`` for a neighbour that may move wi
 cooperating (:meth:`cbfswarm.agent.local_cbf.LocalFilter.filter`). With ``v_max =
 sqrt(2) * alpha`` (the fastest a robot moves under the box ``|u|_inf <= alpha``):
 
-1. **Distance.** ``D_ij = Ds + v_max * (w_j + age_i)``, where ``age_i`` is the age of the
-   robot's own pose and ``w_j`` how long j may have been moving since its pose was
-   taken: its pose's age, except for a neighbour whose agent is gone (liveliness token
-   withdrawn ``lost_for`` ago), which stops within ``motion_horizon_s`` of its last
-   command (the driver-side watchdog; a Duckiebot stops about 1 s after its last
-   command): ``w_j = max(0, age_j - max(0, lost_for - motion_horizon_s))``. The
-   inflation is continuous in the age (in lockstep, ages are 0 and ``D_ij = Ds``); the
-   neighbour is reported *stale* once ``age_j + age_i > stale_after_s``.
+1. **Distance.** ``D_ij = Ds + v_max * w_j + e_i``, where ``w_j`` is how long j may have
+   been moving since its pose was taken: its pose's age, except for a neighbour whose
+   agent is gone (liveliness token withdrawn ``lost_for`` ago), which stops within
+   ``motion_horizon_s`` of its last command (the driver-side watchdog; a Duckiebot stops
+   about 1 s after its last command): ``w_j = max(0, age_j - max(0, lost_for -
+   motion_horizon_s))``; and ``e_i`` covers the robot's own pose. An agent that predicts
+   its own pose from its stamped pose with the commands it sent since
+   (:mod:`cbfswarm.agent.prediction`: the realtime agent) knows its own motion, so
+   ``e_i`` is only a bound on that prediction's error (``own_error_m``: transport delay
+   of its commands, slip); without a prediction, ``e_i = v_max * age_i`` (``age_i`` the
+   age of its own pose: it may have moved anywhere that far). The inflation is
+   continuous in the age (in lockstep, ages are 0 and ``D_ij = Ds``); the neighbour is
+   reported *stale* once its age (plus ``age_i`` without a prediction) exceeds
+   ``stale_after_s``.
 2. **Share.** ``rho_ij = 1/2`` (the half-shared row) while j's agent is alive and its
    pose is at most ``static_after_s`` old; otherwise ``rho_ij = 1``: j is an obstacle
    robot i avoids alone, and is never forgotten while it may still be there.
@@ -22,12 +28,18 @@ sqrt(2) * alpha`` (the fastest a robot moves under the box ``|u|_inf <= alpha``)
    robust row ``-2 dᵀu_i <= gamma h - 2 ||d|| v_max``; one that has stopped (its agent
    lost longer than ``motion_horizon_s`` ago) is static, ``s_j = 0``.
 
-Proof sketch (single integrator, linear class-K, gamma * dt <= 1). Let ``x̂_j`` be j's
-last pose and ``x̂_i`` i's own. The true positions satisfy ``||x_j - x̂_j|| <= v_max *
-w_j`` and ``||x_i - x̂_i|| <= v_max * age_i``, so ``||x_i - x_j|| >= ||x̂_i - x̂_j|| - v_max
-(w_j + age_i)``: ``ĥ = ||x̂_i - x̂_j||^2 - D_ij^2 >= 0`` implies the true distance is at
-least Ds. With ``rho_ij = 1`` and ``s_j`` bounding j's speed, ``dĥ/dt >= -2 dᵀ(u_i - u_j)
->= -2 dᵀu_i - 2 ||d|| s_j``, so the robust row alone gives ``dĥ/dt >= -gamma ĥ`` whatever
+Proof sketch (linear class-K, gamma * dt <= 1; single integrators, or unicycles through
+the executed-motion certificate, :mod:`cbfswarm.agent.certificate`, whose chord obeys
+the same rows). Let ``x̂_j`` be j's last pose and ``x̂_i`` i's own, predicted to the
+moment its command takes effect. The true positions satisfy ``||x_j - x̂_j|| <= v_max *
+w_j`` and ``||x_i - x̂_i|| <= e_i`` (the prediction error; ``v_max * age_i`` for the
+stamped pose itself), so ``||x_i - x_j|| >= ||x̂_i - x̂_j|| - v_max w_j - e_i``: ``ĥ =
+||x̂_i - x̂_j||^2 - D_ij^2 >= 0`` implies the true distance is at least Ds. Predicting
+the own pose matters twice for unicycles: the own term shrinks from ``v_max * age_i``
+(the robot could be anywhere that far) to the prediction's error, and the certificate
+runs at the predicted heading, along the chord the wheels will actually drive. With
+``rho_ij = 1`` and ``s_j`` bounding j's speed, ``dĥ/dt >= -2 dᵀ(u_i - u_j) >= -2 dᵀu_i -
+2 ||d|| s_j``, so the robust row alone gives ``dĥ/dt >= -gamma ĥ`` whatever
 j does: the single-robot CBF condition, which keeps ``ĥ >= 0`` forward invariant. With
 ``rho_ij = 1/2``, both agents are alive and each keeps its half of a row built from its
 own, recent, view of the other; the inflation absorbs the difference between the two
@@ -83,6 +95,11 @@ class NeighborTrust:
     stale: BoolArray
     uncooperative: BoolArray
 
+    def row_terms(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """``(responsibility, safety_distance_m, neighbor_speed_mps)``, in the order the
+        filter's rows take them."""
+        return self.responsibility, self.safety_distance_m, self.neighbor_speed_mps
+
 
 @dataclass(frozen=True)
 class StalenessPolicy:
@@ -130,22 +147,30 @@ class StalenessPolicy:
         own_age_s: float = 0.0,
         cooperative: ArrayLike | None = None,
         lost_for_s: ArrayLike | None = None,
+        own_error_m: float | None = None,
     ) -> NeighborTrust:
         """Distances, shares and speed bounds for neighbours whose poses are ``ages_s``
         old.
 
         Args:
             ages_s: (k,) age of each neighbour's pose (s).
-            own_age_s: Age of this robot's own pose (s).
+            own_age_s: Age of this robot's own pose (s); ignored with ``own_error_m``.
             cooperative: (k,) whether each neighbour's agent is known to be alive and
                 taking its half; default all.
             lost_for_s: (k,) time since each neighbour's liveliness token was withdrawn
                 (s), NaN for a neighbour whose agent was never lost (alive, or never
                 announced); default none lost.
+            own_error_m: The own pose was predicted to now (:mod:`cbfswarm.agent.prediction`)
+                and is this close to the truth (m): the own term of the distance, in
+                place of ``v_max * own_age_s``. ``None``: no prediction.
         """
         ages = np.maximum(_validation.finite_array("ages_s", ages_s, (None,)), 0.0)
         count = len(ages)
         own_age = _validation.non_negative("own_age_s", own_age_s)
+        own_term_m = self.top_speed_mps * own_age
+        if own_error_m is not None:
+            own_term_m = _validation.non_negative("own_error_m", own_error_m)
+            own_age = 0.0  # the own pose is as good as new, up to its error
         alive = (
             np.ones(count, dtype=bool)
             if cooperative is None
@@ -159,7 +184,7 @@ class StalenessPolicy:
         lost = ~alive & np.isfinite(lost_for)
         stopped_for = np.where(lost, np.maximum(lost_for - self.motion_horizon_s, 0.0), 0.0)
         moving_s = np.maximum(ages - stopped_for, 0.0)
-        distance = self.safety_distance_m + self.top_speed_mps * (moving_s + own_age)
+        distance = self.safety_distance_m + self.top_speed_mps * moving_s + own_term_m
         combined = ages + own_age
         stale = combined > self.stale_after_s
         uncooperative = ~alive | (combined > self.static_after_s)

@@ -92,9 +92,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=options.positive_float,
         default=d.stale_after_s,
         metavar="S",
-        help="a neighbour is reported stale (status stale_neighbors) when its pose and this "
-        "robot's are together older than this; the distance kept from it grows by "
-        f"sqrt(2)*alpha*age whatever the age [default: {d.stale_after_s:g}]",
+        help="a neighbour is reported stale (status stale_neighbors) when its pose is older "
+        "than this; the distance kept from it grows by sqrt(2)*alpha*age whatever the age "
+        f"[default: {d.stale_after_s:g}]",
     )
     safety.add_argument(
         "--static-after",
@@ -111,6 +111,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="S",
         help="realtime: brake and report stale_pose when this robot's own pose is older "
         f"[default: {d.own_pose_timeout_s:g}]",
+    )
+    safety.add_argument(
+        "--own-error",
+        type=options.non_negative_float,
+        default=d.own_error_m,
+        metavar="M",
+        help="realtime: error assumed in this robot's own pose, predicted from its stamped "
+        "pose with the commands it sent since; kept as extra distance to every neighbour "
+        "(the largest error measured in the last second is used when larger) "
+        f"[default: {d.own_error_m:g}]",
     )
     options.add_config_options(parser, SwarmConfig)
     options.add_zenoh_options(parser)
@@ -227,6 +237,7 @@ def run(args: argparse.Namespace) -> int:
         stale_after_s=args.stale_after,
         static_after_s=args.static_after,
         own_pose_timeout_s=args.own_pose_timeout,
+        own_error_m=args.own_error,
         faults=options.faults_from_args(args),
         cell_size_m=args.cell_size,
         trigger=args.trigger,
@@ -259,7 +270,8 @@ def run(args: argparse.Namespace) -> int:
             f"(infeasible or no answer), {report.stale_pose_steps} braked for a stale own pose, "
             f"{report.decode_errors} bad messages dropped, {len(report.agents_lost)} agents "
             f"lost; {report.pose_messages} pose messages received "
-            f"({messages_per_s:.1f} per s, {bytes_per_s / 1024:.1f} KiB/s while running)",
+            f"({messages_per_s:.1f} per s, {bytes_per_s / 1024:.1f} KiB/s while running); "
+            f"own pose prediction error up to {1e3 * report.prediction_error_max_m:.2f} mm",
             flush=True,
         )
 

@@ -311,26 +311,29 @@ def filter_swarm(
     positions: FloatArray,
     headings_rad: FloatArray,
     desired: FloatArray,
+    shares: bool = True,
 ) -> CentralFilterResult:
     """One centralized step of a configured swarm (``central`` from
     :meth:`CentralFilter.from_config`), with the shares its unicycles are certified
-    against (``result.shares``, at the centres, Ds) when the configuration certifies.
+    against (``result.shares``, at the centres, Ds) when the configuration certifies
+    and ``shares`` is set.
 
     Near-identity unicycles: the QP keeps their look-ahead points apart and the shares
     are split with the centre velocity each point velocity ``u`` implies, ``(e u) e``
     (``e`` the heading): the centre of a near-identity robot moves along its heading.
     """
-    if not config.certified:
-        return central.filter(positions, desired)
+    shares = shares and config.certified
     if not config.filters_points:
-        return central.filter(positions, desired, shares=True)
+        return central.filter(positions, desired, shares=shares)
     points = look_ahead_points(positions, headings_rad, config.projection_distance_m)
     result = central.filter(points, desired)
+    if not shares:
+        return result
     heading = np.column_stack([np.cos(headings_rad), np.sin(headings_rad)])
     along = heading[:, 0] * result.velocities[:, 0] + heading[:, 1] * result.velocities[:, 1]
     planned = along[:, None] * heading
-    shares = central_shares(config.filter_params(), positions, planned)
-    return dataclasses.replace(result, shares=shares)
+    split = central_shares(config.filter_params(), positions, planned)
+    return dataclasses.replace(result, shares=split)
 
 
 def _meets_rows(x: FloatArray, C: FloatArray, b: FloatArray, box: float, scale: FloatArray) -> bool:

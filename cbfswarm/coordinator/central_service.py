@@ -26,7 +26,7 @@ import zenoh
 
 from cbfswarm import wire
 from cbfswarm.config import SwarmConfig
-from cbfswarm.coordinator.central_cbf import CentralFilter
+from cbfswarm.coordinator.central_cbf import CentralFilter, CentralFilterResult, filter_swarm
 from cbfswarm.wire.receive import Receiver
 
 __all__ = ["CentralService", "CentralServiceReport"]
@@ -174,7 +174,9 @@ class CentralService:
             if not present <= desired.keys():
                 self.report.incomplete += 1
             poses = {p.robot: p for p in tick.poses}
-            self._solve_and_answer(poses, desired, publishers, {r: tick.tick for r in self.robots})
+            self._solve_and_answer(
+                poses, desired, publishers, {r: tick.tick for r in self.robots}, shares=True
+            )
 
     def _serve_realtime(
         self, stop: threading.Event, publishers: dict[str, zenoh.Publisher]
@@ -198,11 +200,16 @@ class CentralService:
         desired: dict[str, wire.DesiredVelocity],
         publishers: dict[str, zenoh.Publisher],
         ticks: dict[str, int],
+        shares: bool = False,
     ) -> None:
+        """Solve for the robots with a pose and answer those that asked; with
+        ``shares`` (lockstep: every agent certifies against the same solve), each answer
+        carries the robot's shares of the pair rows."""
         robots = [r for r in self.robots if r in poses]
         if not robots:
             return
         positions = np.array([[poses[r].x_m, poses[r].y_m] for r in robots], dtype=np.float64)
+        headings = np.array([poses[r].theta_rad for r in robots], dtype=np.float64)
         wanted = np.array(
             [
                 [desired[r].vx_mps, desired[r].vy_mps] if r in desired else [0.0, 0.0]
@@ -210,7 +217,8 @@ class CentralService:
             ],
             dtype=np.float64,
         )
-        result = self.filter.filter(positions, wanted)
+        # The same step as the in-process simulator's (near-identity: look-ahead points).
+        result = filter_swarm(self.filter, self.config, positions, headings, wanted, shares)
         self.report.solves += 1
         self.report.solve_times_s.append(result.solve_time_s)
         now = time.time()
@@ -226,5 +234,14 @@ class CentralService:
                 status=result.status.value,
                 active_rows=int(result.active_rows[i]),
                 solve_time_s=result.solve_time_s,
+                share_rows=_share_rows(result, i) if shares else (),
             )
             publishers[robot].put(answer.encode())
+
+
+def _share_rows(result: CentralFilterResult, index: int) -> tuple[float, ...]:
+    """Robot ``index``'s shares as the flat ``(a_x, a_y, b)`` triples of the wire."""
+    if result.shares is None:
+        return ()
+    A, b = result.shares.of_robot(index)
+    return tuple(float(x) for x in np.column_stack([A, b]).reshape(-1))

@@ -20,7 +20,15 @@ import zenoh
 from cbfswarm.wire import ALIVE_TOPIC, AgentStatus, WheelCommand
 from cbfswarm.wire.receive import Receiver
 
-__all__ = ["NAN_VELOCITIES", "STOP_POLL_S", "Inbox", "VelocityRow", "status_velocities"]
+__all__ = [
+    "NAN_VELOCITIES",
+    "STOP_POLL_S",
+    "Inbox",
+    "Segment",
+    "VelocityRow",
+    "held_segments",
+    "status_velocities",
+]
 
 log = logging.getLogger(__name__)
 
@@ -34,6 +42,10 @@ NAN_VELOCITIES: VelocityRow = (math.nan,) * 4
 """The velocities of a robot whose status did not arrive."""
 
 _Message = TypeVar("_Message", WheelCommand, AgentStatus)
+
+Segment = tuple[float, WheelCommand | None]
+"""A stretch of one step: (its duration in simulated seconds, the command in force;
+``None``: braking)."""
 
 
 def status_velocities(status: AgentStatus) -> VelocityRow:
@@ -68,6 +80,8 @@ class Inbox:
         self.latest_status: dict[int, AgentStatus] = {}
         self.statuses: dict[tuple[int, int], VelocityRow] = {}
         self.latencies: list[float] = []
+        self.arrivals: dict[int, list[tuple[float, WheelCommand]]] = {}
+        """Realtime: commands by arrival (``time.monotonic()``) since the last step."""
 
     # ------------------------------------------------------------------ callbacks
 
@@ -103,6 +117,8 @@ class Inbox:
                 self.latencies.append(received_s - command.pose_stamp_s)
             self.latest_command[index] = command
             self.latest_received_s[index] = time.monotonic()
+            if self.running:
+                self.arrivals.setdefault(index, []).append((self.latest_received_s[index], command))
             if command.tick is not None and command.tick == self.current_tick:
                 self.tick_commands[index] = command
                 self.cond.notify_all()
@@ -221,7 +237,40 @@ class Inbox:
             statuses = [self.latest_status.get(i) for i in range(self.count)]
         return commands, statuses, watchdog_stops
 
+    def take_arrivals(self) -> dict[int, list[tuple[float, WheelCommand]]]:
+        """Realtime: the commands that arrived since the last call, by robot, each with
+        its arrival time (``time.monotonic()``), oldest first."""
+        with self.cond:
+            arrivals, self.arrivals = self.arrivals, {}
+        return arrivals
+
     def latency_and_errors(self) -> tuple[list[float], int]:
         """(every pose-to-command latency measured, payloads rejected so far)."""
         with self.cond:
             return list(self.latencies), self.receiver.dropped
+
+
+def held_segments(
+    in_force: WheelCommand | None,
+    arrivals: list[tuple[float, WheelCommand]],
+    begin_s: float,
+    end_s: float,
+    dt_s: float,
+) -> list[Segment]:
+    """One robot's step from ``begin_s`` to ``end_s`` (monotonic clock) as stretches of
+    the command in force: ``in_force`` until the first arrival, each arrival from its
+    arrival time on, as a real robot's wheels act on a command as soon as it comes. The
+    wall-clock stretches are scaled to the step's simulated ``dt_s``."""
+    span = end_s - begin_s
+    segments: list[Segment] = []
+    at, current = begin_s, in_force
+    for arrived_s, command in arrivals:
+        moment = min(max(arrived_s, at), end_s)
+        if moment > at and span > 0:
+            segments.append((dt_s * (moment - at) / span, current))
+        at, current = moment, command
+    if span <= 0:
+        return [(dt_s, current)]
+    if end_s > at:
+        segments.append((dt_s * (end_s - at) / span, current))
+    return segments

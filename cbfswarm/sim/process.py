@@ -12,9 +12,10 @@ clocks:
     integrate one step exactly like :func:`cbfswarm.sim.runner.simulate`. With agents that
     compute the same commands, the trajectory is bitwise the in-process one.
 ``realtime``
-    Wall-clock steps of ``dt_s``: at each tick integrate the latest command of each robot
-    (held), then publish the new poses. Measures pose-to-command latency, ticks whose
-    command was computed from a stale pose, and late ticks.
+    Wall-clock steps of ``dt_s``: at each tick integrate the step just ended, in which
+    each robot's command acted from the moment it arrived (as on real wheels; the
+    previous command until then), then publish the new poses. Measures pose-to-command
+    latency, ticks whose command was computed from a stale pose, and late ticks.
 
 Startup handshake (both clocks): until every robot of the scenario has a liveliness token
 on its ``alive`` key and has published an :class:`~cbfswarm.wire.AgentStatus` with a
@@ -43,7 +44,7 @@ import zenoh
 from numpy.typing import NDArray
 
 from cbfswarm.errors import InvalidParameterError
-from cbfswarm.sim.inbox import NAN_VELOCITIES, Inbox, status_velocities
+from cbfswarm.sim.inbox import NAN_VELOCITIES, Inbox, held_segments, status_velocities
 from cbfswarm.sim.recorder import Recorder
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.sim.scenarios import Scenario
@@ -395,8 +396,17 @@ class SimulatorProcess:
         commands: list[WheelCommand | None],
     ) -> tuple[FloatArray, FloatArray]:
         """One step with the given commands (None = brake), as ``simulate()`` does."""
-        count = self.scenario.count
-        dt = self.config.dt_s
+        return self._integrate_for(positions, headings, commands, self.config.dt_s)
+
+    def _integrate_for(
+        self,
+        positions: FloatArray,
+        headings: FloatArray,
+        commands: list[WheelCommand | None],
+        dt: float,
+    ) -> tuple[FloatArray, FloatArray]:
+        """``commands`` (None = brake) held for ``dt`` (s), exactly."""
+        count = len(commands)
         if self.config.dynamics == "single":
             velocities = np.zeros((count, 2), dtype=np.float64)
             for i, command in enumerate(commands):
@@ -411,6 +421,35 @@ class SimulatorProcess:
                 v[i] = command.v_mps
                 omega[i] = command.omega_radps
         return integrate_unicycle(positions, headings, v, omega, dt)
+
+    def _integrate_held(
+        self,
+        positions: FloatArray,
+        headings: FloatArray,
+        in_force: list[WheelCommand | None],
+        latest: list[WheelCommand | None],
+        arrivals: dict[int, list[tuple[float, WheelCommand]]],
+        begin_s: float,
+        end_s: float,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Realtime: one step in which each command acts from the moment it arrived (a
+        real robot's wheels do not wait for the next tick), ``None`` (watchdog, agent
+        gone) braking for the whole step; exact over every stretch."""
+        dt = self.config.dt_s
+        positions, headings = positions.copy(), headings.copy()
+        for i, command in enumerate(latest):
+            segments = (
+                [(dt, None)]
+                if command is None
+                else held_segments(in_force[i], arrivals.get(i, []), begin_s, end_s, dt)
+            )
+            for duration, held in segments:
+                if held is not None and duration > 0.0:
+                    robot = slice(i, i + 1)
+                    positions[robot], headings[robot] = self._integrate_for(
+                        positions[robot], headings[robot], [held], duration
+                    )
+        return positions, headings
 
     # ----------------------------------------------------------------------------------
 
@@ -478,6 +517,7 @@ class SimulatorProcess:
         end = "max_steps"
         loop_start = anchor = time.monotonic()
         last_step_at = loop_start
+        in_force: list[WheelCommand | None] = [None] * self.scenario.count
         stamp_s = self._publish_tick(inbox, 0, positions, headings)
         while True:
             if record.finished():
@@ -511,7 +551,10 @@ class SimulatorProcess:
                     or command.pose_stamp_s < stamp_s
                 ):
                     missed += 1
-            positions, headings = self._integrate(positions, headings, commands)
+            positions, headings = self._integrate_held(
+                positions, headings, in_force, commands, inbox.take_arrivals(), last_step_at, now
+            )
+            in_force = commands
             record.add_step(positions, headings)
             last_step_at = now
             record.add_velocities(

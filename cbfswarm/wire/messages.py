@@ -40,6 +40,7 @@ from cbfswarm.wire.schema import (
 )
 
 __all__ = [
+    "MAX_SHARE_ROWS",
     "MAX_SIM_TICK_PAYLOAD_BYTES",
     "MAX_SIM_TICK_POSES",
     "MESSAGE_TYPES",
@@ -62,6 +63,9 @@ MAX_SIM_TICK_PAYLOAD_BYTES = 4 << 20
 
 MAX_SIM_TICK_POSES = 10_000
 """Largest number of poses in one :class:`SimTick`."""
+
+MAX_SHARE_ROWS = 10_000
+"""Most rows one :class:`SafeVelocity` may carry (one per other robot at most)."""
 
 POSE_SOURCES = frozenset({"sim", "mocap", "odometry"})
 """Allowed values of :attr:`Pose.source`."""
@@ -316,6 +320,17 @@ class DesiredVelocity(MessageBase):
     vy_mps: float = wire_field("vy", FINITE)
 
 
+def _check_share_rows(value: object) -> tuple[float, ...]:
+    if not isinstance(value, tuple | list):
+        raise FieldError(f"must be an array of numbers, got {type_name(value)}")
+    if len(value) % 3:
+        raise FieldError(f"must hold (a_x, a_y, b) triples, got {len(value)} numbers")
+    if len(value) > 3 * MAX_SHARE_ROWS:
+        raise FieldError(f"at most {MAX_SHARE_ROWS} rows, got {len(value) // 3}")
+    rows = tuple(FINITE(item) for item in value)
+    return value if type(value) is tuple and rows == value else rows
+
+
 @message("safe_velocity")
 class SafeVelocity(MessageBase):
     """Filtered velocity from the coordinator (topic ``safe_velocity``, tag ``"safe_velocity"``).
@@ -329,6 +344,10 @@ class SafeVelocity(MessageBase):
         status: Filter outcome token (``"optimal"``, ``"infeasible"``, ...).
         active_rows: Binding pair rows that involve this robot (>= 0).
         solve_time_s: Wall time of the centralized solve, seconds (>= 0).
+        share_rows: This robot's shares of the pair rows, split with the solve
+            (lockstep unicycles: what the agent certifies its wheels' motion against),
+            flattened ``(a_x, a_y, b)`` triples meaning ``a_x w_x + a_y w_y <= b`` (a in
+            m, b in m^2/s); empty when not sent.
     """
 
     robot: str = wire_field("r", ROBOT)
@@ -339,6 +358,7 @@ class SafeVelocity(MessageBase):
     status: str = wire_field("fs", token)
     active_rows: int = wire_field("ac", int_check, default=0)
     solve_time_s: float = wire_field("st", NON_NEGATIVE, default=0.0)
+    share_rows: tuple[float, ...] = wire_field("sr", _check_share_rows, default=(), to_wire=list)
 
 
 def _check_poses(value: object) -> tuple[Pose, ...]:

@@ -266,6 +266,14 @@ def test_a_robust_row_holds_whatever_the_neighbour_does(
     )
     if len(b) and b[0] > unfloored[0]:
         return  # the escape floor binds: the robot backs out, no one-step guarantee
+    chord = command.v_mps * chord_direction(
+        np.array([heading]), np.array([command.omega_radps]), dt
+    )
+    if len(b) and (A @ chord[0])[0] > b[0] + 1e-12:
+        # No chord it can drive this step out-runs a neighbour coming at full speed (a
+        # unicycle cannot retreat sideways): it stops, and nothing is guaranteed.
+        assert command.v_mps == 0.0
+        return
     mine, _ = arc_step(
         positions[:1],
         np.array([heading]),

@@ -24,13 +24,23 @@ from tests.support.launching import (
 
 
 @pytest.mark.parametrize(
-    ("filter_name", "topology"), [("local", "mesh"), ("central", "mesh"), ("local", "router")]
+    ("filter_name", "topology", "dynamics", "mapper"),
+    [
+        ("local", "mesh", "single", "algorithm1"),
+        ("central", "mesh", "single", "algorithm1"),
+        ("local", "router", "single", "algorithm1"),
+        ("local", "mesh", "unicycle", "algorithm1"),
+        ("local", "mesh", "unicycle", "near_identity"),
+        ("central", "mesh", "unicycle", "algorithm1"),
+        ("central", "mesh", "unicycle", "near_identity"),
+    ],
 )
 def test_lockstep_swarm_equals_the_in_process_run(
-    tmp_path: Path, filter_name: str, topology: str
+    tmp_path: Path, filter_name: str, topology: str, dynamics: str, mapper: str
 ) -> None:
     """Lockstep reproduces the in-process run, with every process a peer of a mesh or
-    a client of the launcher's router."""
+    a client of the launcher's router; unicycles too (each agent certifies its own
+    wheels' motion: local half rows, or its shares of the coordinator's solve)."""
     out = tmp_path / "lockstep"
     done = launch(
         out,
@@ -38,6 +48,10 @@ def test_lockstep_swarm_equals_the_in_process_run(
         topology,
         "--filter",
         filter_name,
+        "--dynamics",
+        dynamics,
+        "--mapper",
+        mapper,
         "--agents",
         "4",
         "--scenario",
@@ -59,11 +73,12 @@ def test_lockstep_swarm_equals_the_in_process_run(
     multi = Trajectory.load(out / "trajectory.npz")
     single = simulate(
         circle_swap(4, noise_m=0.001, seed=0),
-        SimConfig(filter=filter_name, gamma_per_s=1.0),  # type: ignore[arg-type]
+        SimConfig(filter=filter_name, gamma_per_s=1.0, dynamics=dynamics, mapper=mapper),  # type: ignore[arg-type]
         lone_baseline=False,
     ).trajectory
     assert multi.positions.shape == single.positions.shape
     np.testing.assert_allclose(multi.positions, single.positions, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(multi.headings_rad, single.headings_rad, atol=1e-9, rtol=0)
 
 
 def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:

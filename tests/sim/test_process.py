@@ -458,11 +458,15 @@ def test_realtime_run_keeps_the_rate_and_measures_latency(
     assert trajectory.config["clock"] == "realtime"
     steps = np.diff(trajectory.positions, axis=0)
     v = np.array([velocity["r0"], velocity["r1"]]) * config.dt_s
-    # Each step applied either the agent's command or a brake.
-    moved = np.isclose(steps, v, atol=1e-12).all(axis=2)
-    still = np.isclose(steps, 0.0, atol=1e-15).all(axis=2)
-    assert (moved | still).all()
-    assert moved.sum() >= 2 * 20 - report.missed_ticks
+    # A command acts from the moment it arrives (real wheels do not wait for a tick):
+    # each step is the command over the part of the step after it arrived, and a brake
+    # before it, so a fraction in [0, 1] of a whole step along the command.
+    fraction = (steps * v).sum(axis=2) / (v * v).sum(axis=1)
+    np.testing.assert_allclose(steps, fraction[..., None] * v, atol=1e-12)
+    assert np.all((fraction >= -1e-12) & (fraction <= 1.0 + 1e-12))
+    moved = np.isclose(fraction, 1.0, atol=1e-12)
+    # Only the step in which each robot's first command arrived is partial.
+    assert moved.sum() >= 2 * 20 - report.missed_ticks - 2
 
 
 def test_start_timeout_returns_1_from_the_cli(

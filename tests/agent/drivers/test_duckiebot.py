@@ -331,7 +331,8 @@ async def test_agent_drives_the_dtps_robot_and_survives_losing_it(robot: DtpsRob
             await _until(acked)
             await asyncio.to_thread(statuses.wait_for, lambda s: s.goal_x_m == 1.0)
             sim.put(wire.sim_tick_key(swarm), _tick(0, 0.0, 0.0, 0.3))
-            expected = RobotController(config).step(
+            # The agent certifies what this robot's wheels execute (its calibration).
+            expected = RobotController(config, execute=driver.executed).step(
                 np.zeros(2), 0.3, np.array([1.0, 0.5]), np.zeros((0, 2))
             )
             assert expected.v_mps > 0 and expected.omega_radps != 0
