@@ -81,10 +81,10 @@ passes or moves its centre by exactly 0, else stops.
 The first pass shrinks the interval by :data:`ROUNDING_SHRINK` (relative), so that
 encode/decode rounding alone never trips that fallback.
 
-**Single integrators** (:func:`certify_planar_batch`): the same interval along the
-velocity itself (``r = u``): the velocity is scaled by a factor in ``[0, 1]``. Used where
-a planar velocity was not computed from the robot's own rows (the coordinator's answer
-in realtime).
+**Single integrators** (:func:`certify_planar_batch`): a velocity that was not computed
+from the robot's own rows (the coordinator's answer in realtime) is replaced by the
+closest one that meets them (the exact 2-D projection), then made exact by the same
+interval along it (``r = u``).
 
 **Making the clip bind rarely** (:func:`chord_turn_batch`). A heading that lags the
 certified direction makes a bare clip bind most of the time (measured: 30-74 % of
@@ -396,15 +396,31 @@ def certify_motion_batch(
 def certify_planar_batch(
     rows: CertificateRows, velocities_mps: FloatArray
 ) -> tuple[FloatArray, BoolArray]:
-    """Single integrators: each velocity ``u`` replaced by ``s u`` with ``s`` the point
-    of its exact interval closest to 1 (0 if the interval is empty). With every
-    ``b >= 0`` that is a factor in ``[0, 1]``. Returns ``(velocities, clipped)``."""
+    """Single integrators: each velocity replaced by the closest one its rows and the box
+    allow (the exact 2-D projection of the local filter's own solver), then scaled into
+    its exact interval (a no-op but for the projection's 1e-12 feasibility tolerance).
+    A velocity that passes is kept as is. Returns ``(velocities, changed)``."""
     velocities = np.asarray(velocities_mps, dtype=np.float64)
+    count = len(velocities)
+    A = np.concatenate([rows.A, np.broadcast_to(_BOX_NORMALS, (count, 4, 2))], axis=1)
+    b = np.concatenate(
+        [np.where(rows.used, rows.b, 0.0), np.full((count, 4), rows.box_mps)], axis=1
+    )
+    used = np.concatenate([rows.used, np.ones((count, 4), dtype=bool)], axis=1)
     lo, hi = speed_interval_batch(rows, velocities)
-    factor = _clip_to(np.ones(len(velocities)), lo, hi, 0.0)
-    scaled = factor[:, None] * velocities
-    clipped = np.linalg.norm(velocities - scaled, axis=1) > CHANGED_SPEED_MPS
-    return np.where(clipped[:, None], scaled, velocities), clipped
+    passes = (lo <= 1.0) & (hi >= 1.0)
+    projected = velocities.copy()
+    todo = np.flatnonzero(~passes)
+    if len(todo):
+        projection = project_onto_polygons(
+            velocities[todo], A[todo], b[todo], used[todo], compiled=False
+        )
+        projected[todo] = np.where(projection.feasible[:, None], projection.solution, 0.0)
+        lo, hi = speed_interval_batch(rows, projected)
+        factor = _clip_to(np.ones(count), lo, hi, 0.0)
+        projected[todo] = factor[todo, None] * projected[todo]
+    changed = np.linalg.norm(velocities - projected, axis=1) > CHANGED_SPEED_MPS
+    return np.where(changed[:, None], projected, velocities), changed
 
 
 # --------------------------------------------------------------------------- one robot

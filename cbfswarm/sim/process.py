@@ -12,9 +12,10 @@ clocks:
     integrate one step exactly like :func:`cbfswarm.sim.runner.simulate`. With agents that
     compute the same commands, the trajectory is bitwise the in-process one.
 ``realtime``
-    Wall-clock steps of ``dt_s``: at each tick integrate the step just ended, in which
-    each robot's command acted from the moment it arrived (as on real wheels; the
-    previous command until then), then publish the new poses. Measures pose-to-command
+    Wall-clock steps of ``dt_s``: at each tick integrate the wall-clock time since the
+    previous one, in which each robot's command acted from the moment it arrived (as on
+    real wheels; the previous command until then), then publish the new poses (the
+    trajectory records the wall-clock times). Measures pose-to-command
     latency, ticks whose command was computed from a stale pose, and late ticks.
 
 Startup handshake (both clocks): until every robot of the scenario has a liveliness token
@@ -361,11 +362,18 @@ class SimulatorProcess:
             self._put(publisher, pose.encode())
 
     def _publish_tick(
-        self, inbox: Inbox, tick: int, positions: FloatArray, headings: FloatArray
+        self,
+        inbox: Inbox,
+        tick: int,
+        positions: FloatArray,
+        headings: FloatArray,
+        measured_s: float | None = None,
     ) -> float:
-        """Open tick ``tick`` for commands, publish SimTick and poses; returns the stamp."""
+        """Open tick ``tick`` for commands, publish SimTick and poses stamped
+        ``measured_s`` (wall clock; default now: the instant the state is of); returns
+        the stamp."""
         inbox.open_tick(tick)
-        stamp_s = time.time()
+        stamp_s = time.time() if measured_s is None else measured_s
         poses = self._poses(positions, headings, tick, stamp_s)
         message = SimTick(tick, tick * self.config.dt_s, stamp_s, tuple(poses))
         self._put(self._tick_publisher, message.encode())
@@ -432,10 +440,11 @@ class SimulatorProcess:
         begin_s: float,
         end_s: float,
     ) -> tuple[FloatArray, FloatArray]:
-        """Realtime: one step in which each command acts from the moment it arrived (a
-        real robot's wheels do not wait for the next tick), ``None`` (watchdog, agent
-        gone) braking for the whole step; exact over every stretch."""
-        dt = self.config.dt_s
+        """Realtime: the wall-clock time since the last step, in which each command acted
+        from the moment it arrived (real wheels do not wait for a tick, nor stop when the
+        simulator is late), ``None`` (watchdog, agent gone) braking throughout; exact
+        over every stretch. Agents predict their own poses on that same clock."""
+        dt = end_s - begin_s
         positions, headings = positions.copy(), headings.copy()
         for i, command in enumerate(latest):
             segments = (
@@ -531,6 +540,9 @@ class SimulatorProcess:
                 end = "stopped"
                 break
             now = time.monotonic()
+            # The state integrated to `now` is of this wall-clock instant: its stamp (a
+            # stamp taken after integrating would make agents under-predict their motion).
+            now_wall = time.time()
             late = now - target
             if late > 0.5 * dt:
                 overruns += 1
@@ -555,12 +567,12 @@ class SimulatorProcess:
                 positions, headings, in_force, commands, inbox.take_arrivals(), last_step_at, now
             )
             in_force = commands
-            record.add_step(positions, headings)
+            record.add_step(positions, headings, now - loop_start)
             last_step_at = now
             record.add_velocities(
                 [NAN_VELOCITIES if s is None else status_velocities(s) for s in statuses]
             )
-            stamp_s = self._publish_tick(inbox, record.steps, positions, headings)
+            stamp_s = self._publish_tick(inbox, record.steps, positions, headings, now_wall)
         elapsed = last_step_at - loop_start
         steps = record.steps
         rate_hz = steps / elapsed if steps and elapsed > 0 else 0.0
@@ -590,7 +602,7 @@ class SimulatorProcess:
             missed,
             overruns,
             rate_hz,
-            record.reach_step,
+            record.reach_time_s,
             started_at,
             True,
             end,
@@ -606,7 +618,7 @@ class SimulatorProcess:
         missed: int,
         overruns: int,
         rate_hz: float,
-        reach_step: int | None,
+        reach_time_s: float | None,
         started_at: float,
         started: bool,
         end: str,
@@ -621,10 +633,8 @@ class SimulatorProcess:
             overruns=overruns,
             latency_median_s=float(np.median(latencies)) if latencies.size else None,
             latency_p99_s=float(np.percentile(latencies, 99)) if latencies.size else None,
-            reached_all=started and reach_step is not None,
-            reach_time_s=reach_step * self.config.dt_s
-            if started and reach_step is not None
-            else None,
+            reached_all=started and reach_time_s is not None,
+            reach_time_s=reach_time_s if started else None,
             wall_time_s=time.monotonic() - started_at,
             decode_errors=decode_errors,
             started=started,

@@ -44,6 +44,7 @@ class Recorder:
         self.scenario = scenario
         self.config = config
         self._goals = scenario.goals.astype(np.float64)
+        self.times_s: list[float] = [0.0]
         self.positions: list[FloatArray] = [positions.copy()]
         self.headings: list[FloatArray] = [headings.copy()]
         self.desired: list[FloatArray] = []
@@ -59,12 +60,21 @@ class Recorder:
         """Every robot is at its goal and the run stops when they are."""
         return self.reach_step is not None and self.config.stop_when_reached
 
-    def add_step(self, positions: FloatArray, headings: FloatArray) -> None:
-        """The state after one more step."""
+    def add_step(
+        self, positions: FloatArray, headings: FloatArray, time_s: float | None = None
+    ) -> None:
+        """The state after one more step, at ``time_s`` from the start (default: one
+        more ``dt``; the realtime world runs on the wall clock)."""
+        self.times_s.append(self.config.dt_s * len(self.times_s) if time_s is None else time_s)
         self.positions.append(positions.copy())
         self.headings.append(headings.copy())
         if self.reach_step is None and all_reached(positions, self._goals, self.config):
             self.reach_step = self.steps
+
+    @property
+    def reach_time_s(self) -> float | None:
+        """When every robot was at its goal (s from the start), or ``None``."""
+        return None if self.reach_step is None else self.times_s[self.reach_step]
 
     def add_velocities(self, rows: Sequence[tuple[float, float, float, float]]) -> None:
         """One step's (desired vx, desired vy, safe vx, safe vy) per robot (NaN: unknown)."""
@@ -78,7 +88,7 @@ class Recorder:
         steps = len(self.desired)
         count = self.scenario.count
         return Trajectory(
-            times_s=self.config.dt_s * np.arange(steps + 1, dtype=np.float64),
+            times_s=np.array(self.times_s[: steps + 1], dtype=np.float64),
             positions=np.array(self.positions),
             headings_rad=np.array(self.headings),
             desired=np.array(self.desired, dtype=np.float64).reshape(steps, count, 2),

@@ -457,11 +457,14 @@ def test_realtime_run_keeps_the_rate_and_measures_latency(
     trajectory = Trajectory.load(tmp_path / "trajectory.npz")
     assert trajectory.config["clock"] == "realtime"
     steps = np.diff(trajectory.positions, axis=0)
-    v = np.array([velocity["r0"], velocity["r1"]]) * config.dt_s
+    # The realtime world runs on the wall clock (recorded), ticks about dt apart.
+    elapsed = np.diff(trajectory.times_s)
+    assert np.all(elapsed > 0.0) and np.median(elapsed) == pytest.approx(config.dt_s, rel=0.1)
+    v = np.array([velocity["r0"], velocity["r1"]])[None, :, :] * elapsed[:, None, None]
     # A command acts from the moment it arrives (real wheels do not wait for a tick):
     # each step is the command over the part of the step after it arrived, and a brake
     # before it, so a fraction in [0, 1] of a whole step along the command.
-    fraction = (steps * v).sum(axis=2) / (v * v).sum(axis=1)
+    fraction = (steps * v).sum(axis=2) / (v * v).sum(axis=2)
     np.testing.assert_allclose(steps, fraction[..., None] * v, atol=1e-12)
     assert np.all((fraction >= -1e-12) & (fraction <= 1.0 + 1e-12))
     moved = np.isclose(fraction, 1.0, atol=1e-12)
