@@ -15,14 +15,16 @@ HELP = "run a seeded randomized suite of scenarios and measure how many finish"
 DESCRIPTION = (
     "Run a seeded randomized suite of scenarios (random start/goal sets in an arena, "
     "circle swaps with and without start noise, head-on pairs, antipodal swaps, "
-    "crossings; N = 2..24; mostly single integrators, some unicycles) plus named cases "
-    "(exact head-on, circle swaps with noise 0, the dense 64-robot circle), and measure the "
-    "share that finishes (every robot at its goal within the step limit). Writes suite.json "
-    "and summary.md and prints the completion rate."
+    "crossings; N = 2..24; half single integrators, half unicycles through either mapper "
+    "with gamma up to 3 1/s and dt up to 0.05 s) plus named cases (exact head-on, circle "
+    "swaps with noise 0, the dense 64-robot circle, unicycle circles), and measure the share "
+    "that finishes (every robot at its goal within the step limit) and the smallest distance "
+    "per robot model. Writes suite.json and summary.md and prints both."
 )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from cbfswarm.config import CERTIFICATES
     from cbfswarm.experiments.suite import DEFAULT_COUNT, GOAL_SPACING_FACTOR
 
     parser.add_argument(
@@ -51,6 +53,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("local", "central"),
         default="local",
         help="safety filter of every run [default: local]",
+    )
+    parser.add_argument(
+        "--certificate",
+        choices=CERTIFICATES,
+        default="turn",
+        help="unicycles' executed-motion certificate (none: the unsafe behaviour before "
+        "it, for comparison) [default: turn]",
     )
     parser.add_argument(
         "--deadlock",
@@ -114,7 +123,8 @@ def run(args: argparse.Namespace) -> int:
         cases = [case for case in cases if case.name in set(args.only)]
     command = (
         f"cbfswarm suite --count {args.count} --seed {args.seed} --filter {args.filter} "
-        f"--deadlock {args.deadlock} --goal-spacing {args.goal_spacing:g}"
+        f"--certificate {args.certificate} --deadlock {args.deadlock} "
+        f"--goal-spacing {args.goal_spacing:g}"
         + (" --no-named" if args.no_named else "")
         + "".join(f" --only {name}" for name in args.only or [])
         + f" --out {args.out}"
@@ -124,7 +134,9 @@ def run(args: argparse.Namespace) -> int:
     update, close = progress_bar(len(cases), "suite", args.quiet, unit="case")
     started = time.perf_counter()
     try:
-        records = run_suite(cases, args.filter, args.deadlock, jobs, update)
+        records = run_suite(
+            cases, args.filter, args.deadlock, jobs, update, certificate=args.certificate
+        )
     finally:
         close()
     summary = summarize(records)
@@ -135,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         "count": args.count,
         "goal_spacing_factor": args.goal_spacing,
         "filter": args.filter,
+        "certificate": args.certificate,
         "deadlock": args.deadlock,
         "jobs": jobs,
         "wall_time_s": time.perf_counter() - started,
@@ -155,6 +168,13 @@ def run(args: argparse.Namespace) -> int:
                 f"completion: {overall['finished']}/{overall['cases']} randomized cases "
                 f"({100 * rate:.1f} %), target {100 * TARGET_RATE:.0f} %"
             )
+        for dynamics, block in summary["by_dynamics"].items():
+            if block["cases"]:
+                print(
+                    f"  {dynamics}: smallest distance {block['min_distance_m']:.5f} m, "
+                    f"{block['collision_cases']} cases with a pair closer than Ds "
+                    f"({block['collision_steps']} steps)"
+                )
         for name, finished in summary["named"].items():
             print(f"  {name}: {'finished' if finished else 'NOT finished'}")
         if summary["unfinished"]:

@@ -18,16 +18,21 @@ so the first 20 cases of a 200-case suite are exactly a 20-case suite. The mix:
   exact antipode of its start (point-symmetric goals; optional start noise);
 - ``crossing`` (10 %): two groups crossing at right angles (N = 4..16).
 
-About 9 % of the cases (a fifth of the random and noisy circle cases) use unicycle
-dynamics through Algorithm 1; the others single integrators. Each case's step budget is
-``SLACK_S`` plus ``BUDGET_FACTOR`` times its longest straight-line trip at full speed.
+Every even-numbered case is a unicycle (Duckiebot) case, so there are at least as many
+unicycle as single-integrator cases: its mapper is Algorithm 1 or near-identity, its
+gain gamma one of :data:`UNICYCLE_GAMMAS` (up to 3 1/s) and its step dt one of
+:data:`UNICYCLE_STEPS_S` (up to 0.05 s), each drawn uniformly; single-integrator cases
+keep gamma = 1 1/s and dt = 0.033 s. Each case's step budget is ``SLACK_S`` plus
+``BUDGET_FACTOR`` times its longest straight-line trip at full speed.
 Filter: local by default. Named extra cases (not part of the randomized count, reported
 apart) add the dense circle of 64 robots on a 2 m radius and the exactly symmetric
 head-on pair and circle swaps.
 
 Per case the suite records whether it finished, the makespan, the smallest pair
-distance, collisions, deadlock detections, episodes, resolutions, unresolved episodes
-and the time robots spent blocked. Outputs in ``--out``: ``suite.json`` and
+distance, collisions (steps with a pair closer than Ds), deadlock detections, episodes,
+resolutions, unresolved episodes and the time robots spent blocked; the summary gives
+the smallest distance and the collisions per robot model and, for unicycles, per
+mapper. Outputs in ``--out``: ``suite.json`` and
 ``summary.md``.
 """
 
@@ -45,12 +50,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfswarm import _validation
+from cbfswarm.config import CERTIFICATES, MAPPERS
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.runner import SimConfig, simulate
 from cbfswarm.sim.scenarios import Scenario, circle_swap, crossing_groups, head_on
 
 __all__ = [
     "KINDS",
+    "UNICYCLE_GAMMAS",
+    "UNICYCLE_STEPS_S",
     "SuiteCase",
     "draw_case",
     "draw_suite",
@@ -84,10 +92,17 @@ SPEED_MPS = 0.2
 SLACK_S = 30.0
 BUDGET_FACTOR = 8.0
 """Step budget of a case: ``SLACK_S`` plus ``BUDGET_FACTOR`` times the longest
-straight-line trip at full speed, in steps of dt."""
+straight-line trip at full speed, times ``max(1, 1 / gamma)`` (a pair may close in on
+each other only as fast as ``gamma h`` allows, so a crowd passes more slowly at a low
+gain), in steps of dt."""
 MAX_AGENTS = 24
 DEFAULT_COUNT = 200
 TARGET_RATE = 0.99
+UNICYCLE_GAMMAS = (0.5, 1.0, 2.0, 3.0)
+"""CBF gains of the unicycle cases (1/s)."""
+UNICYCLE_STEPS_S = (0.01, 0.02, 0.033, 0.05)
+"""Control steps of the unicycle cases (s): gamma * dt stays <= 0.15."""
+DEFAULT_STEP_S = 0.033
 
 
 @dataclass(frozen=True)
@@ -100,6 +115,9 @@ class SuiteCase:
         agents: N.
         seed: Seed of the scenario's own randomness (starts, goals, noise).
         dynamics: ``single`` or ``unicycle``.
+        mapper: Unicycles: ``algorithm1`` or ``near_identity``.
+        gamma_per_s: CBF gain (1/s).
+        dt_s: Control step (s).
         max_steps: Step limit; the case finished if every robot arrived before it.
         arena_m: ``random``: side of the square arena (m).
         radius_m: ``circle``/``antipodal``: circle radius; ``head_on``: half the
@@ -118,6 +136,9 @@ class SuiteCase:
     agents: int
     seed: int
     dynamics: Dynamics = "single"
+    mapper: str = "algorithm1"
+    gamma_per_s: float = 1.0
+    dt_s: float = DEFAULT_STEP_S
     max_steps: int = 3000
     arena_m: float = 0.0
     radius_m: float = 0.0
@@ -132,6 +153,8 @@ class SuiteCase:
             raise InvalidParameterError("kind", self.kind, f"must be one of {KINDS}")
         if self.dynamics not in ("single", "unicycle"):
             raise InvalidParameterError("dynamics", self.dynamics, "must be single or unicycle")
+        if self.mapper not in MAPPERS:
+            raise InvalidParameterError("mapper", self.mapper, f"must be one of {MAPPERS}")
         if not isinstance(self.max_steps, int) or self.max_steps < 1:
             raise InvalidParameterError("max_steps", self.max_steps, "must be an integer >= 1")
         _validation.non_negative("noise_m", self.noise_m)
@@ -167,13 +190,19 @@ class SuiteCase:
             scenario.robot_ids,
         )
 
-    def config(self, filter_name: str = "local", deadlock: str = "right_hand") -> SimConfig:
+    def config(
+        self, filter_name: str = "local", deadlock: str = "right_hand", certificate: str = "turn"
+    ) -> SimConfig:
         """The simulator settings of the case (defaults apart from these)."""
         return SimConfig(
             filter=filter_name,  # type: ignore[arg-type]
             dynamics=self.dynamics,
+            mapper=self.mapper,  # type: ignore[arg-type]
+            gamma_per_s=self.gamma_per_s,
+            dt_s=self.dt_s,
             max_steps=self.max_steps,
             deadlock=deadlock,  # type: ignore[arg-type]
+            certificate=certificate,  # type: ignore[arg-type]
         )
 
 
@@ -244,9 +273,10 @@ def _scenario(name: str, starts: FloatArray, goals: FloatArray) -> Scenario:
     return Scenario(name, starts, headings, goals, ids)
 
 
-def _budget(starts: FloatArray, goals: FloatArray, dt_s: float) -> int:
+def _budget(starts: FloatArray, goals: FloatArray, dt_s: float, gamma_per_s: float = 1.0) -> int:
     longest = float(np.max(np.linalg.norm(goals - starts, axis=1)))
-    return math.ceil((SLACK_S + BUDGET_FACTOR * longest / SPEED_MPS) / dt_s)
+    slowdown = max(1.0, 1.0 / gamma_per_s)
+    return math.ceil((SLACK_S + BUDGET_FACTOR * slowdown * longest / SPEED_MPS) / dt_s)
 
 
 def draw_case(
@@ -297,8 +327,18 @@ def draw_case(
         extent = (agents - agents // 2 - 1) / 2.0 * spacing
         distance = round(max(float(rng.uniform(1.0, 2.0)), extent + 2.0 * ds), 4)
         case = SuiteCase("", kind, agents, seed, spacing_m=spacing, distance_m=distance)
-    unicycle = kind in ("random", "circle") and noise > 0 and rng.uniform() < 0.2
-    case = _with(case, name=f"{index:03d}-{kind}{case.agents}", dynamics=_dyn(unicycle))
+    name = f"{index:03d}-{kind}{case.agents}"
+    if index % 2 == 0:  # unicycles: at least half the suite
+        case = _with(
+            case,
+            name=name,
+            dynamics="unicycle",
+            mapper=MAPPERS[int(rng.integers(len(MAPPERS)))],
+            gamma_per_s=float(rng.choice(UNICYCLE_GAMMAS)),
+            dt_s=float(rng.choice(UNICYCLE_STEPS_S)),
+        )
+    else:
+        case = _with(case, name=name)
     scenario = case.build()
     for _ in range(100):
         # Start noise can bring two robots closer than Ds: draw the noise again.
@@ -308,7 +348,8 @@ def draw_case(
         scenario = case.build()
     else:  # pragma: no cover - the radii above leave room for the noise
         raise InvalidParameterError("case", case.name, "no valid draw in 100 tries")
-    return _with(case, max_steps=_budget(scenario.start_positions, scenario.goals, 0.033))
+    budget = _budget(scenario.start_positions, scenario.goals, case.dt_s, case.gamma_per_s)
+    return _with(case, max_steps=budget)
 
 
 def _apart(points: FloatArray, spacing_m: float = SAFETY_DISTANCE_M) -> bool:
@@ -318,10 +359,6 @@ def _apart(points: FloatArray, spacing_m: float = SAFETY_DISTANCE_M) -> bool:
     first, second = np.triu_indices(len(points), k=1)
     gaps = points[first] - points[second]
     return bool(np.sqrt(np.einsum("pk,pk->p", gaps, gaps)).min() >= spacing_m)
-
-
-def _dyn(unicycle: bool) -> Dynamics:
-    return "unicycle" if unicycle else "single"
 
 
 def _with(case: SuiteCase, **changes: Any) -> SuiteCase:
@@ -347,15 +384,33 @@ def named_cases() -> list[SuiteCase]:
             "circle64-r2", "circle", 64, 0, radius_m=2.0, noise_m=0.001, max_steps=6000, named=True
         ),
         SuiteCase("circle64-r2-noise0", "circle", 64, 0, radius_m=2.0, max_steps=6000, named=True),
+        *(
+            SuiteCase(
+                f"circle16-unicycle-{short}",
+                "circle",
+                16,
+                0,
+                dynamics="unicycle",
+                mapper=mapper,
+                radius_m=1.0,
+                noise_m=0.001,
+                max_steps=6000,
+                named=True,
+            )
+            for short, mapper in (("a1", "algorithm1"), ("ni", "near_identity"))
+        ),
     ]
 
 
 def run_case(
-    case: SuiteCase, filter_name: str = "local", deadlock: str = "right_hand"
+    case: SuiteCase,
+    filter_name: str = "local",
+    deadlock: str = "right_hand",
+    certificate: str = "turn",
 ) -> dict[str, Any]:
     """Simulate one case and return its record (JSON-ready)."""
     scenario = case.build()
-    config = case.config(filter_name, deadlock)
+    config = case.config(filter_name, deadlock, certificate)
     started = time.perf_counter()
     metrics = simulate(scenario, config, lone_baseline=False).metrics
     return {
@@ -368,6 +423,8 @@ def run_case(
         "min_start_distance_m": scenario.min_start_distance_m() if scenario.count > 1 else None,
         "collision_steps": metrics.collision_steps,
         "collision_pairs": metrics.collision_pairs,
+        "turned_fraction": metrics.turned_fraction,
+        "clipped_fraction": metrics.clipped_fraction,
         "infeasible_count": metrics.infeasible_count,
         "deadlock_events": metrics.deadlock_events,
         "deadlock_episodes": metrics.deadlock_episodes,
@@ -379,7 +436,7 @@ def run_case(
     }
 
 
-def _run_one(job: tuple[SuiteCase, str, str]) -> dict[str, Any]:
+def _run_one(job: tuple[SuiteCase, str, str, str]) -> dict[str, Any]:
     return run_case(*job)
 
 
@@ -389,12 +446,17 @@ def run_suite(
     deadlock: str = "right_hand",
     jobs: int = 1,
     progress: Callable[[int], None] | None = None,
+    certificate: str = "turn",
 ) -> list[dict[str, Any]]:
-    """Run every case (``jobs`` worker processes) and return the records in order."""
+    """Run every case (``jobs`` worker processes) and return the records in order
+    (``certificate``: the unicycles' executed-motion certificate, ``none`` for the
+    behaviour before it)."""
     if not isinstance(jobs, int) or jobs < 1:
         raise InvalidParameterError("jobs", jobs, "must be an integer >= 1")
+    if certificate not in CERTIFICATES:
+        raise InvalidParameterError("certificate", certificate, f"must be one of {CERTIFICATES}")
     SimConfig(filter=filter_name, deadlock=deadlock)  # type: ignore[arg-type]  # validates
-    work = [(case, filter_name, deadlock) for case in cases]
+    work = [(case, filter_name, deadlock, certificate) for case in cases]
     records: list[dict[str, Any]] = []
     results: Iterator[dict[str, Any]]
     if jobs == 1:
@@ -443,6 +505,7 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "max_makespan_s": max(makespans) if makespans else None,
             "min_distance_m": min(distances) if distances else None,
             "collision_cases": sum(1 for r in rows if r["collision_steps"] > 0),
+            "collision_steps": sum(r["collision_steps"] for r in rows),
             "deadlock_events": sum(r["deadlock_events"] for r in rows),
             "deadlock_episodes": episodes,
             "deadlock_resolved": sum(r["deadlock_resolved"] for r in rows),
@@ -458,6 +521,12 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "by_dynamics": {
             "single": block(single),
             "unicycle": block([r for r in randomized if r["dynamics"] == "unicycle"]),
+        },
+        "by_mapper": {
+            f"unicycle/{mapper}": block(
+                [r for r in randomized if r["dynamics"] == "unicycle" and r["mapper"] == mapper]
+            )
+            for mapper in MAPPERS
         },
         "unfinished": [r["name"] for r in records if not r["finished"]],
         "named": {r["name"]: r["finished"] for r in records if r["named"]},
@@ -481,7 +550,8 @@ def markdown(document: dict[str, Any]) -> str:
             f"| {label} | {b['cases']} | {b['finished']} | "
             f"{_percent(rate)} | {num(b['median_makespan_s'], 1)} | "
             f"{num(b['max_makespan_s'], 1)} | {num(b['min_distance_m'], 4)} | "
-            f"{b['collision_cases']} | {b['deadlock_events']} | {b['deadlock_episodes']} | "
+            f"{b['collision_cases']} | {b['collision_steps']} | {b['deadlock_events']} | "
+            f"{b['deadlock_episodes']} | "
             f"{b['deadlock_resolved']} | {b['deadlock_unresolved']} | "
             f"{num(b['deadlock_blocked_s'], 0)} |"
         )
@@ -492,38 +562,43 @@ def markdown(document: dict[str, Any]) -> str:
         "",
         f"Command: `{document['command']}`  ",
         f"{overall['cases']} randomized cases, seed {document['seed']}, filter "
-        f"{document['filter']}, deadlock rule {document['deadlock']}; "
+        f"{document['filter']}, unicycle certificate {document.get('certificate', 'turn')}, "
+        f"deadlock rule {document['deadlock']}; "
         f"{document['wall_time_s']:.0f} s wall time with {document['jobs']} jobs.",
         "",
         f"**Completion: {overall['finished']}/{overall['cases']} = "
         f"{_percent(overall['completion_rate'])}** (target {100 * TARGET_RATE:.0f} %).",
         "",
         "Finished: every robot within the goal tolerance before the case's step limit. "
-        "Makespan: time until then (s). Collisions: cases with a pair closer than Ds "
-        "(single integrators never; unicycles can dip below, see README). Deadlock: "
+        "Makespan: time until then (s). Collision cases / steps: cases, and steps summed "
+        "over them, with a pair closer than Ds (by more than 1e-9 m); with the "
+        "executed-motion certificate (the default) there are none for either robot model, "
+        "see README. Deadlock: "
         "detections, episodes (a robot found blocked), resolved (it then got "
         "`resolved_m` closer to its goal), unresolved at the end, robot-seconds blocked.",
         "",
         "| cases | n | finished | rate | median makespan | max makespan | min distance "
-        "| collision cases | detections | episodes | resolved | unresolved | blocked s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| collision cases | collision steps | detections | episodes | resolved | unresolved "
+        "| blocked s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         row("all", overall),
     ]
     lines += [row(kind, b) for kind, b in summary["by_kind"].items() if b["cases"]]
     lines += [row(dyn, b) for dyn, b in summary["by_dynamics"].items() if b["cases"]]
+    lines += [row(mapper, b) for mapper, b in summary.get("by_mapper", {}).items() if b["cases"]]
     named = [r for r in document["cases"] if r["named"]]
     if named:
         lines += [
             "",
             "## Named cases",
             "",
-            "| case | N | finished | makespan s | min distance | detections | resolved "
-            "| unresolved |",
-            "|---|---|---|---|---|---|---|---|",
+            "| case | N | finished | makespan s | min distance | collision steps | detections "
+            "| resolved | unresolved |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         lines += [
             f"| {r['name']} | {r['agents']} | {r['finished']} | {num(r['makespan_s'], 1)} | "
-            f"{num(r['min_distance_m'], 4)} | {r['deadlock_events']} | "
+            f"{num(r['min_distance_m'], 4)} | {r['collision_steps']} | {r['deadlock_events']} | "
             f"{r['deadlock_resolved']} | {r['deadlock_unresolved']} |"
             for r in named
         ]

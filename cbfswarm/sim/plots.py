@@ -32,6 +32,7 @@ __all__ = [
     "plot_min_distance_many",
     "plot_trajectories",
     "write_run_plots",
+    "zoom_limits_m",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -234,14 +235,30 @@ def plot_trajectories(
     return out
 
 
+ZOOM_MIN_HALF_WIDTH_M = 0.005
+"""The zoomed panel of ``min_distance.png`` spans at least Ds - this to Ds + this (m)."""
+
+
+def zoom_limits_m(safety_distances_m: Sequence[float], deepest_m: float) -> tuple[float, float]:
+    """y-limits (m) of the zoom on Ds: from below the deepest breach (``deepest_m``
+    below Ds, 0 without one) to as far above the largest Ds, at least
+    :data:`ZOOM_MIN_HALF_WIDTH_M` either side."""
+    low_ds, high_ds = min(safety_distances_m), max(safety_distances_m)
+    half = max(ZOOM_MIN_HALF_WIDTH_M, 1.25 * deepest_m, high_ds - low_ds)
+    return low_ds - half, high_ds + half
+
+
 def plot_min_distance_many(
     runs: Sequence[tuple[str, Trajectory]],
     path: str | Path,
 ) -> Path:
-    """Smallest centre-to-centre distance over time for several runs on one axes.
+    """Smallest centre-to-centre distance over time for several runs, with the safety
+    distance ``Ds`` marked and everything below it shaded red.
 
-    A horizontal line marks the safety distance ``Ds`` of each distinct value among the
-    runs; a curve below it means the safety distance was violated.
+    Two panels: the whole range, and a zoom on ``Ds`` (down to the deepest breach, or at
+    least :data:`ZOOM_MIN_HALF_WIDTH_M` either side), so that a breach of a millimetre is
+    as visible as one of a centimetre. The legend gives each run's minimum and the
+    steps spent below ``Ds`` (by more than 1e-9 m, as the metrics count them).
 
     Args:
         runs: ``(label, trajectory)`` pairs; each label goes into the legend.
@@ -253,36 +270,42 @@ def plot_min_distance_many(
     if not runs:
         raise InvalidParameterError("runs", runs, "needs at least one trajectory")
     _require_plotting()
-    figure = _new_figure(7.0, 3.6)
-    axes = figure.add_subplot()
+    figure = _new_figure(7.0, 5.6)
+    full, zoom = figure.subplots(2, 1, height_ratios=(1.0, 1.2))
     top = 0.0
+    safety = sorted({trajectory.safety_distance_m for _, trajectory in runs})
+    deepest = 0.0  # largest depth below its Ds over all runs (m)
     for label, trajectory in runs:
         distance = trajectory.min_pair_distance_per_step()
         finite = np.isfinite(distance)
         if finite.any():
             top = max(top, float(distance[finite].max()))
         worst = float(distance.min()) if finite.any() else math.inf
-        axes.plot(
-            trajectory.times_s,
-            distance,
-            linewidth=1.3,
-            label=f"{label} (min {_format_distance(worst)})",
-        )
-    for ds in sorted({trajectory.safety_distance_m for _, trajectory in runs}):
-        axes.axhline(
-            ds,
-            color="tab:red",
-            linestyle="--",
-            linewidth=1.0,
-            label=f"safety distance Ds = {ds:g} m",
-        )
-        top = max(top, ds)
-    axes.set_ylim(0.0, 1.08 * top if top > 0 else 1.0)
-    axes.set_xlabel("time (s)")
-    axes.set_ylabel("min pair distance (m)")
-    axes.set_title("Smallest centre-to-centre distance between any two robots", fontsize=10)
-    axes.grid(True, linewidth=0.4, alpha=0.5)
-    axes.legend(fontsize=8, loc="best")
+        ds = trajectory.safety_distance_m
+        below = int(np.count_nonzero(distance[finite] < ds - 1e-9))
+        if math.isfinite(worst):
+            deepest = max(deepest, ds - worst)
+        shown = f"{worst:.4f} m" if math.isfinite(worst) else "n/a"  # mm matter here
+        text = f"{label} (min {shown}, {below} steps below Ds)"
+        for axes in (full, zoom):
+            axes.plot(trajectory.times_s, distance, linewidth=1.3, label=text)
+    for axes, (low, high) in (
+        (full, (0.0, 1.08 * max(top, safety[-1]) if top > 0 else 1.0)),
+        (zoom, zoom_limits_m(safety, deepest)),
+    ):
+        for ds in safety:
+            axes.axhline(ds, color="tab:red", linestyle="--", linewidth=1.0)
+            axes.axhspan(low, ds, color="tab:red", alpha=0.08, linewidth=0)
+        axes.set_ylim(low, high)
+        axes.set_ylabel("min pair distance (m)")
+        axes.grid(True, linewidth=0.4, alpha=0.5)
+    zoom.set_xlabel("time (s)")
+    zoom.set_title(
+        f"zoom on Ds = {', '.join(f'{ds:g}' for ds in safety)} m (shaded: closer than Ds)",
+        fontsize=9,
+    )
+    full.set_title("Smallest centre-to-centre distance between any two robots", fontsize=10)
+    full.legend(fontsize=8, loc="best")
     out = Path(path)
     figure.savefig(out, dpi=110)
     return out

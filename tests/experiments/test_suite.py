@@ -56,7 +56,16 @@ def test_drawn_scenarios_are_valid(suite_seed: int, index: int, goal_spacing: fl
         assert np.array_equal(scenario.goals, -scenario.start_positions)
     # The step budget covers the longest trip at full speed, many times over.
     longest = np.linalg.norm(scenario.goals - scenario.start_positions, axis=1).max()
-    assert case.max_steps * 0.033 >= suite.BUDGET_FACTOR * longest / 0.2
+    slowdown = max(1.0, 1.0 / case.gamma_per_s)
+    assert case.max_steps * case.dt_s >= suite.BUDGET_FACTOR * slowdown * longest / 0.2
+    # Even cases are unicycles, with a drawn mapper, gain and step.
+    if index % 2 == 0:
+        assert case.dynamics == "unicycle" and case.mapper in ("algorithm1", "near_identity")
+        assert case.gamma_per_s in suite.UNICYCLE_GAMMAS
+        assert case.dt_s in suite.UNICYCLE_STEPS_S
+        assert case.gamma_per_s * case.dt_s <= 1.0
+    else:
+        assert case.dynamics == "single" and (case.gamma_per_s, case.dt_s) == (1.0, 0.033)
     # Deterministic: the same draw rebuilds the same scenario.
     again = draw_case(suite_seed, index, goal_spacing).build()
     assert np.array_equal(again.start_positions, scenario.start_positions)
@@ -72,8 +81,12 @@ def test_suites_are_prefixes_of_each_other_and_mix_every_kind() -> None:
     assert kinds["random"] > kinds["crossing"]
     assert any(c.kind == "circle" and c.noise_m == 0.0 for c in full)
     assert any(c.kind == "head_on" and c.noise_m == 0.0 for c in full)
-    assert any(c.dynamics == "unicycle" for c in full)
-    assert sum(c.dynamics == "single" for c in full) > 150
+    unicycles = [c for c in full if c.dynamics == "unicycle"]
+    assert len(unicycles) >= len(full) - len(unicycles)
+    assert {c.mapper for c in unicycles} == {"algorithm1", "near_identity"}
+    assert max(c.gamma_per_s for c in unicycles) == 3.0
+    assert max(c.dt_s for c in unicycles) == 0.05
+    assert set(Counter(c.kind for c in unicycles)) == set(KINDS)
     assert len({c.name for c in full}) == len(full)
 
 
@@ -87,9 +100,9 @@ def test_ci_subset_all_finish_safely() -> None:
         assert record["finished"], record["name"]
         assert record["agents_at_goal"] == record["agents"]
         assert record["makespan_s"] is not None and record["makespan_s"] > 0
-        if record["dynamics"] == "single":
-            assert record["collision_steps"] == 0
-            assert record["min_distance_m"] >= DS - 1e-9
+        # Both robot models: unicycles through the executed-motion certificate.
+        assert record["collision_steps"] == 0, record["name"]
+        assert record["min_distance_m"] >= DS - 1e-9, record["name"]
         # Every episode the rule opened was resolved by the end of a finished run.
         assert record["deadlock_unresolved"] == 0
         assert record["deadlock_resolved"] == record["deadlock_episodes"]

@@ -105,6 +105,15 @@ def test_plot_trajectories_rejects_bad_instants(tmp_path: Path, instants: list[f
         plots.plot_trajectories(_straight_lines(), tmp_path / "t.png", instants_s=instants)
 
 
+def test_the_zoom_on_ds_shows_the_deepest_breach_and_ds() -> None:
+    low, high = plots.zoom_limits_m([0.17], 0.0)
+    assert low < 0.17 < high and high - low == pytest.approx(2 * plots.ZOOM_MIN_HALF_WIDTH_M)
+    low, high = plots.zoom_limits_m([0.17], 0.03)  # a 3 cm breach
+    assert low < 0.17 - 0.03 and high > 0.17
+    low, high = plots.zoom_limits_m([0.17, 0.3], 0.0)
+    assert low < 0.17 and high > 0.3
+
+
 def test_plot_min_distance_many(tmp_path: Path) -> None:
     runs = [("lines", _straight_lines()), ("swirl", _circle_swirl())]
     _assert_png(plots.plot_min_distance_many(runs, tmp_path / "many.png"))
