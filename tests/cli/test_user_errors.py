@@ -76,6 +76,7 @@ def test_unusable_endpoints_are_one_line_errors(
         (["--safety-distance", "0"], "invalid --safety-distance 0.0: must be > 0"),
         (["--max-steps", "0"], "invalid --max-steps 0"),
         (["--theta-max", "4"], "invalid --theta-max 4.0"),
+        (["--point-distance", "-0.1"], "invalid --point-distance -0.1: must be > 0"),
     ],
 )
 def test_errors_name_the_flag_the_user_typed(

@@ -52,6 +52,42 @@ def test_circle_swap_is_safe_and_reaches_every_goal(count: int, filter_name: str
     assert metrics.reach_time_ratio is not None and metrics.reach_time_ratio >= 1.0
 
 
+@settings(max_examples=12, deadline=None, derandomize=True)
+@given(
+    seed=st.integers(0, 10_000),
+    count=st.integers(2, 10),
+    gamma=st.sampled_from([0.5, 1.0, 3.0]),
+    dt=st.sampled_from([0.01, 0.033, 0.05]),
+    filter_name=st.sampled_from(["local", "central"]),
+    mapper=st.sampled_from(["algorithm1", "near_identity"]),
+)
+def test_certified_unicycles_never_come_closer_than_ds(
+    seed: int, count: int, gamma: float, dt: float, filter_name: str, mapper: str
+) -> None:
+    """Whole runs (random swaps: crowded, every pair's rows binding at some point)."""
+    scenario = random_swaps(count, arena_m=1.2, min_spacing_m=0.2, seed=seed)
+    config = SimConfig(
+        filter=filter_name,  # type: ignore[arg-type]
+        dynamics="unicycle",
+        mapper=mapper,  # type: ignore[arg-type]
+        gamma_per_s=gamma,
+        dt_s=dt,
+        max_steps=400,
+    )
+    result = simulate(scenario, config, lone_baseline=False)
+    assert result.trajectory.min_pair_distance_per_step().min() >= DS - 1e-9
+    assert result.metrics.collision_steps == 0
+
+
+def test_uncertified_unicycles_do_breach() -> None:
+    """Why the certificate exists (and a guard that the run above can fail): the same
+    kind of run without it comes closer than Ds."""
+    config = SimConfig(dynamics="unicycle", mapper="near_identity", certificate="none")
+    result = simulate(circle_swap(16, radius_m=1.0), config, lone_baseline=False)
+    assert result.metrics.collision_steps > 0
+    assert result.metrics.min_pair_distance_m < DS - 1e-3
+
+
 @pytest.mark.parametrize("filter_name", ["local", "central"])
 def test_seed_symmetry_trap_head_on(filter_name: str) -> None:
     # Exactly symmetric head-on pair, plain formulation: every velocity with a component
@@ -92,9 +128,10 @@ def test_unicycle_run_uses_the_mapper_and_stays_close_to_safe() -> None:
     assert result.metrics.reached_all
     headings = result.trajectory.headings_rad
     assert not np.allclose(headings[0], headings[-1])
-    # Algorithm 1 drives along the heading, not the safe planar velocity, so pairs can
-    # dip below Ds: by 12 mm in this run. A bound, not a guarantee (see README).
-    assert result.metrics.min_pair_distance_m >= DS - 0.015
+    # Algorithm 1 drives along the heading, not the safe planar velocity; the executed
+    # arcs are certified, so Ds holds anyway (without the certificate: 12 mm below).
+    assert result.metrics.min_pair_distance_m >= DS - 1e-9
+    assert result.metrics.collision_steps == 0
 
 
 def test_metrics_and_trajectory_round_trip(tmp_path) -> None:

@@ -210,8 +210,8 @@ def _feasibility_text(records: list[dict[str, Any]]) -> list[str]:
     if exempt:
         text += (
             f" {exempt} row evaluations were not checked because a robot of the pair was "
-            "already closer than Ds to some robot (unicycle runs: the executed motion only "
-            "approximates the safe velocity), where its QP may be infeasible and it brakes."
+            "already closer than Ds to some robot (possible only for unicycles without "
+            "the executed-motion certificate), where its QP may be infeasible and it brakes."
         )
     return [text, ""]
 
@@ -446,10 +446,14 @@ def _safety_text(records: list[dict[str, Any]]) -> list[str]:
     if uni:
         dip = 1e3 * (0.17 - min(r["min_pair_distance_m"] for r in uni))
         lines.append(
-            f"With unicycles, pairs dip below Ds by up to {dip:.1f} mm under both filters: "
-            "the safe planar velocity satisfies the rows (checked above for the local "
-            "filter), but Algorithm 1 drives along the heading, so the executed motion only "
-            "approximates it. Choose Ds with that margin."
+            f"With unicycles, pairs dip below Ds by up to {dip:.1f} mm: the executed motion "
+            "was not certified (`--certificate none`?), so it only approximates the safe "
+            "planar velocity."
+        )
+    elif any(r["dynamics"] == "unicycle" and r["filter"] != "none" for r in records):
+        lines.append(
+            "Unicycles never came closer than Ds either: each robot's executed arc is "
+            "certified against its own rows (cbfswarm/agent/certificate.py)."
         )
     stuck = [r for r in records if r["filter"] != "none" and r["robots_not_at_goal"]]
     if stuck:
