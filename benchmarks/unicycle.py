@@ -20,6 +20,7 @@ without either the baseline is skipped.
 
     python -m benchmarks.unicycle [--seeds 0 1 2 3 4] [--rps DIR | --rps-git DIR]
         [--certificates none turn] [--cases 16:1 32:1 32:2] [--skip-rps]
+        [--mappers near_identity --point-distances 0.17 0.22 0.27]
 """
 
 from __future__ import annotations
@@ -53,7 +54,13 @@ MAPPERS = ("algorithm1", "near_identity")
 
 
 def run_cbfswarm(
-    count: int, radius: float, seed: int, filter_name: str, mapper: str, certificate: str
+    count: int,
+    radius: float,
+    seed: int,
+    filter_name: str,
+    mapper: str,
+    certificate: str,
+    point_distance_m: float | None = None,
 ) -> dict[str, Any]:
     started = time.perf_counter()
     result = simulate(
@@ -63,6 +70,7 @@ def run_cbfswarm(
             dynamics="unicycle",
             mapper=mapper,  # type: ignore[arg-type]
             certificate=certificate,  # type: ignore[arg-type]
+            point_distance_m=point_distance_m,
             max_steps=MAX_STEPS,
         ),
         lone_baseline=False,
@@ -188,6 +196,15 @@ def main() -> None:
     parser.add_argument("--rps", type=Path, default=None, help="checkout holding rps/")
     parser.add_argument("--rps-git", type=Path, default=None, help="bare git dir of rps")
     parser.add_argument("--skip-rps", action="store_true")
+    parser.add_argument(
+        "--point-distances",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="M",
+        help="near-identity only: certified runs with the look-ahead points kept this far "
+        "apart (m) instead of the default (a variant each)",
+    )
     parser.add_argument("--name", default="unicycle")
     args = parser.parse_args()
     cases = [(int(c.split(":")[0]), float(c.split(":")[1])) for c in args.cases]
@@ -197,10 +214,17 @@ def main() -> None:
         for seed in args.seeds:
             for filter_name in args.filters:
                 for mapper in args.mappers:
-                    for certificate in args.certificates:
-                        record = run_cbfswarm(count, radius, seed, filter_name, mapper, certificate)
+                    variants: list[tuple[str, str, float | None]] = [
+                        (c, c, None) for c in args.certificates
+                    ]
+                    if args.point_distances and mapper == "near_identity":
+                        variants = [(f"turn@{d:g}", "turn", d) for d in args.point_distances]
+                    for label, certificate, distance in variants:
+                        record = run_cbfswarm(
+                            count, radius, seed, filter_name, mapper, certificate, distance
+                        )
                         record.update(
-                            variant=certificate,
+                            variant=label,
                             filter=filter_name,
                             mapper=mapper,
                             agents=count,
@@ -210,7 +234,7 @@ def main() -> None:
                         runs.append(record)
                         print(
                             f"N={count} R={radius:g} seed {seed} {filter_name}/{mapper}/"
-                            f"{certificate}: {record['steps']} steps, min "
+                            f"{label}: {record['steps']} steps, min "
                             f"{record['min_distance_m']:.4f} m, {record['steps_below_breach']} "
                             f"steps below Ds-0.1mm ({record['wall_s']:.0f} s)",
                             flush=True,

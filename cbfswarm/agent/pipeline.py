@@ -35,6 +35,7 @@ __all__ = [
     "RobotController",
     "StepCommand",
     "certify_unicycles",
+    "default_execute",
     "filter_points",
     "make_commander",
     "make_deadlock_resolver",

@@ -43,9 +43,10 @@ runs at the predicted heading, along the chord the wheels will actually drive. W
 j does: the single-robot CBF condition, which keeps ``ĥ >= 0`` forward invariant. With
 ``rho_ij = 1/2``, both agents are alive and each keeps its half of a row built from its
 own, recent, view of the other; the inflation absorbs the difference between the two
-views (each is at most ``v_max * age`` off). This is a sketch for the continuous-time,
-single-integrator case, not a proof for the discrete, delayed closed loop: the property
-tests and the multi-process fault tests measure the margin it leaves. Known gap: a
+views (each is at most ``v_max * age`` off). This is a sketch for continuous time, not a
+proof for the discrete, delayed closed loop (for one step with fresh rows it is exact:
+the executed-motion certificate's chain on ``ĥ``); the property tests and the
+multi-process fault tests measure the margin it leaves. Known gap: a
 *frozen* agent (process stopped, session up until its lease expires) still counts as
 alive until Zenoh withdraws its token; meanwhile its robot coasts on its last command
 for at most the driver watchdog's 1 s, which nothing here covers (use a lease <= 1 s

@@ -48,15 +48,11 @@ def test_a_lossy_late_link_keeps_the_swarm_safe_and_it_still_finishes(tmp_path: 
     assert metrics["reached_all"]
 
 
-UNICYCLE_TOLERANCE_M = 0.02
-"""How far below Ds a unicycle pair may dip (Algorithm 1 drives along the heading, so
-the executed velocity only approximates the safe one; documented in the README)."""
-
-
 def test_per_robot_poses_with_jitter_keep_unicycles_apart(tmp_path: Path) -> None:
     """Issue 5, the mocap-like variant: one message per robot (a robot's pose can be
     lost while its neighbours' arrive), 20 % loss, 100 ms delay plus up to 30 ms jitter
-    (messages overtake each other), unicycle robots through Algorithm 1."""
+    (messages overtake each other), unicycle robots through Algorithm 1, their executed
+    motion certified: Ds holds for them as for single integrators."""
     out = tmp_path / "jitter"
     done = launch(
         out,
@@ -86,7 +82,8 @@ def test_per_robot_poses_with_jitter_keep_unicycles_apart(tmp_path: Path) -> Non
     metrics = json.loads((out / "metrics.json").read_text())
     faults = metrics["simulator"]["faults"]
     assert faults["dropped"] > 0 and faults["reordered"] > 0
-    assert metrics["min_pair_distance_m"] >= DS - UNICYCLE_TOLERANCE_M
+    assert metrics["collision_steps"] == 0
+    assert metrics["min_pair_distance_m"] >= DS - 1e-9
     assert metrics["reached_all"]
 
 
