@@ -98,11 +98,14 @@ class NeighborView:
         robots: Their ids.
         positions: (k, 2) positions (m).
         ages_s: (k,) ages of the poses (s, see :meth:`NeighborPose.age_s`).
+        headings_rad: (k,) headings (rad): near-identity unicycles keep the neighbours'
+            look-ahead points apart.
     """
 
     robots: tuple[str, ...]
     positions: FloatArray
     ages_s: FloatArray
+    headings_rad: FloatArray
 
 
 @dataclass(frozen=True)
@@ -263,7 +266,7 @@ class NeighborTable:
                 (p for r, p in self._poses.items() if r != exclude), key=lambda p: p.robot
             )
         if not entries:
-            return NeighborView((), np.zeros((0, 2)), np.zeros(0))
+            return NeighborView((), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
         positions = np.array([p.position_in_world for p in entries])
         gap = positions - position_in_world
         near = (
@@ -276,6 +279,7 @@ class NeighborTable:
             tuple(p.robot for p in chosen),
             positions[near],
             np.array([p.age_s(now_s, now_wall_s) for p in chosen]),
+            np.array([p.heading_rad for p in chosen], dtype=np.float64),
         )
 
     def older_than(self, now_s: float, age_s: float) -> tuple[str, ...]:

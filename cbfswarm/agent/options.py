@@ -47,6 +47,11 @@ class AgentOptions:
             after its first pose is taken with full responsibility (s).
         own_pose_timeout_s: Realtime: with no pose of its own for longer than this, the
             agent brakes and reports ``stale_pose`` (s).
+        own_error_m: Realtime: at least this much error (m) is assumed in the own pose
+            predicted from the stamped one with the commands sent since
+            (:mod:`cbfswarm.agent.prediction`); the stale-data rule keeps it as extra
+            distance to every neighbour. The largest error measured over the last
+            second (new poses against their predictions) is used when larger.
         faults: Faults injected into the wheel commands this agent publishes (testing).
         cell_size_m: Grid cell size for ``pose_source="cells"`` (m); default the
             sensing radius + :data:`cbfswarm.wire.cells.CELL_SWITCH_MARGIN_M`.
@@ -75,6 +80,7 @@ class AgentOptions:
     motion_horizon_s: float = 1.0
     liveliness_grace_s: float = 1.0
     own_pose_timeout_s: float = 0.5
+    own_error_m: float = 0.001
     faults: FaultConfig | None = None
     cell_size_m: float | None = None
     trigger: Literal["timer", "pose"] | None = None
@@ -112,6 +118,8 @@ class AgentReport:
     """Steps that kept an inflated distance from at least one stale neighbour."""
     uncooperative_steps: int = 0
     """Steps that took at least one neighbour's whole row (its agent lost or silent)."""
+    prediction_error_max_m: float = 0.0
+    """Realtime: largest gap between a new own pose and its prediction (m)."""
     agents_lost: dict[str, float] = field(default_factory=dict)
     """Robot -> when (``time.time()``) its liveliness token was withdrawn (last time)."""
     liveliness_events: list[tuple[str, str, float]] = field(default_factory=list)
@@ -142,6 +150,7 @@ class AgentReport:
             "stale_pose_steps": self.stale_pose_steps,
             "stale_neighbor_steps": self.stale_neighbor_steps,
             "uncooperative_steps": self.uncooperative_steps,
+            "prediction_error_max_m": self.prediction_error_max_m,
             "agents_lost": dict(self.agents_lost),
             "liveliness_events": [list(event) for event in self.liveliness_events],
             "stale_pose_episodes": [list(episode) for episode in self.stale_pose_episodes],

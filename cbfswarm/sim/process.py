@@ -12,9 +12,11 @@ clocks:
     integrate one step exactly like :func:`cbfswarm.sim.runner.simulate`. With agents that
     compute the same commands, the trajectory is bitwise the in-process one.
 ``realtime``
-    Wall-clock steps of ``dt_s``: at each tick integrate the latest command of each robot
-    (held), then publish the new poses. Measures pose-to-command latency, ticks whose
-    command was computed from a stale pose, and late ticks.
+    Wall-clock steps of ``dt_s``: at each tick integrate the wall-clock time since the
+    previous one, in which each robot's command acted from the moment it arrived (as on
+    real wheels; the previous command until then), then publish the new poses (the
+    trajectory records the wall-clock times). Measures pose-to-command
+    latency, ticks whose command was computed from a stale pose, and late ticks.
 
 Startup handshake (both clocks): until every robot of the scenario has a liveliness token
 on its ``alive`` key and has published an :class:`~cbfswarm.wire.AgentStatus` with a
@@ -53,7 +55,7 @@ import zenoh
 from numpy.typing import NDArray
 
 from cbfswarm.errors import InvalidParameterError
-from cbfswarm.sim.inbox import NAN_VELOCITIES, Inbox, status_velocities
+from cbfswarm.sim.inbox import NAN_VELOCITIES, Inbox, held_segments, status_velocities
 from cbfswarm.sim.recorder import Recorder
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.sim.saturation import WheelLimits
@@ -428,11 +430,18 @@ class SimulatorProcess:
             self._put(publisher, pose.encode())
 
     def _publish_tick(
-        self, inbox: Inbox, tick: int, positions: FloatArray, headings: FloatArray
+        self,
+        inbox: Inbox,
+        tick: int,
+        positions: FloatArray,
+        headings: FloatArray,
+        measured_s: float | None = None,
     ) -> float:
-        """Open tick ``tick`` for commands, publish SimTick and poses; returns the stamp."""
+        """Open tick ``tick`` for commands, publish SimTick and poses stamped
+        ``measured_s`` (wall clock; default now: the instant the state is of); returns
+        the stamp."""
         inbox.open_tick(tick)
-        stamp_s = time.time()
+        stamp_s = time.time() if measured_s is None else measured_s
         poses = self._poses(positions, headings, tick, stamp_s)
         message = SimTick(tick, tick * self.config.dt_s, stamp_s, tuple(poses))
         self._put(self._tick_publisher, message.encode())
@@ -463,8 +472,17 @@ class SimulatorProcess:
         commands: list[WheelCommand | None],
     ) -> tuple[FloatArray, FloatArray]:
         """One step with the given commands (None = brake), as ``simulate()`` does."""
-        count = self.scenario.count
-        dt = self.config.dt_s
+        return self._integrate_for(positions, headings, commands, self.config.dt_s)
+
+    def _integrate_for(
+        self,
+        positions: FloatArray,
+        headings: FloatArray,
+        commands: list[WheelCommand | None],
+        dt: float,
+    ) -> tuple[FloatArray, FloatArray]:
+        """``commands`` (None = brake) held for ``dt`` (s), exactly."""
+        count = len(commands)
         limits = self._limits  # a motor driver saturates: commands beyond are cut
         if self.config.dynamics == "single":
             velocities = np.zeros((count, 2), dtype=np.float64)
@@ -478,6 +496,36 @@ class SimulatorProcess:
             if command is not None:
                 v[i], omega[i] = limits.unicycle(command.v_mps, command.omega_radps)
         return integrate_unicycle(positions, headings, v, omega, dt)
+
+    def _integrate_held(
+        self,
+        positions: FloatArray,
+        headings: FloatArray,
+        in_force: list[WheelCommand | None],
+        latest: list[WheelCommand | None],
+        arrivals: dict[int, list[tuple[float, WheelCommand]]],
+        begin_s: float,
+        end_s: float,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Realtime: the wall-clock time since the last step, in which each command acted
+        from the moment it arrived (real wheels do not wait for a tick, nor stop when the
+        simulator is late), ``None`` (watchdog, agent gone) braking throughout; exact
+        over every stretch. Agents predict their own poses on that same clock."""
+        dt = end_s - begin_s
+        positions, headings = positions.copy(), headings.copy()
+        for i, command in enumerate(latest):
+            segments = (
+                [(dt, None)]
+                if command is None
+                else held_segments(in_force[i], arrivals.get(i, []), begin_s, end_s, dt)
+            )
+            for duration, held in segments:
+                if held is not None and duration > 0.0:
+                    robot = slice(i, i + 1)
+                    positions[robot], headings[robot] = self._integrate_for(
+                        positions[robot], headings[robot], [held], duration
+                    )
+        return positions, headings
 
     # ----------------------------------------------------------------------------------
 
@@ -551,6 +599,7 @@ class SimulatorProcess:
         loop_start = anchor = time.monotonic()
         last_step_at = loop_start
         nobody_since: float | None = None  # since when no agent is alive
+        in_force: list[WheelCommand | None] = [None] * self.scenario.count
         stamp_s = self._publish_tick(inbox, 0, positions, headings)
         while True:
             if self._done(inbox, record, stop):
@@ -564,6 +613,9 @@ class SimulatorProcess:
                 end = "stopped"
                 break
             now = time.monotonic()
+            # The state integrated to `now` is of this wall-clock instant: its stamp (a
+            # stamp taken after integrating would make agents under-predict their motion).
+            now_wall = time.time()
             late = now - target
             if late > 0.5 * dt:
                 overruns += 1
@@ -590,13 +642,16 @@ class SimulatorProcess:
                     or command.pose_stamp_s < stamp_s
                 ):
                     missed += 1
-            positions, headings = self._integrate(positions, headings, commands)
-            record.add_step(positions, headings)
+            positions, headings = self._integrate_held(
+                positions, headings, in_force, commands, inbox.take_arrivals(), last_step_at, now
+            )
+            in_force = commands
+            record.add_step(positions, headings, now - loop_start)
             last_step_at = now
             record.add_velocities(
                 [NAN_VELOCITIES if s is None else status_velocities(s) for s in statuses]
             )
-            stamp_s = self._publish_tick(inbox, record.steps, positions, headings)
+            stamp_s = self._publish_tick(inbox, record.steps, positions, headings, now_wall)
         elapsed = last_step_at - loop_start
         steps = record.steps
         rate_hz = steps / elapsed if steps and elapsed > 0 else 0.0
@@ -626,7 +681,7 @@ class SimulatorProcess:
             missed,
             overruns,
             rate_hz,
-            record.reach_step,
+            record.reach_time_s,
             started_at,
             True,
             end,
@@ -642,7 +697,7 @@ class SimulatorProcess:
         missed: int,
         overruns: int,
         rate_hz: float,
-        reach_step: int | None,
+        reach_time_s: float | None,
         started_at: float,
         started: bool,
         end: str,
@@ -657,10 +712,8 @@ class SimulatorProcess:
             overruns=overruns,
             latency_median_s=float(np.median(latencies)) if latencies.size else None,
             latency_p99_s=float(np.percentile(latencies, 99)) if latencies.size else None,
-            reached_all=started and reach_step is not None,
-            reach_time_s=reach_step * self.config.dt_s
-            if started and reach_step is not None
-            else None,
+            reached_all=started and reach_time_s is not None,
+            reach_time_s=reach_time_s if started else None,
             wall_time_s=time.monotonic() - started_at,
             decode_errors=decode_errors,
             started=started,

@@ -26,15 +26,26 @@ from tests.support.launching import (
 
 
 @pytest.mark.parametrize(
-    ("filter_name", "topology"),
-    [("local", "mesh"), ("central", "mesh"), ("local", "router"), ("central", "secure")],
+    ("filter_name", "topology", "dynamics", "mapper"),
+    [
+        ("local", "mesh", "single", "algorithm1"),
+        ("central", "mesh", "single", "algorithm1"),
+        ("central", "secure", "single", "algorithm1"),
+        ("local", "router", "single", "algorithm1"),
+        ("local", "mesh", "unicycle", "algorithm1"),
+        ("local", "mesh", "unicycle", "near_identity"),
+        ("central", "mesh", "unicycle", "algorithm1"),
+        ("central", "mesh", "unicycle", "near_identity"),
+    ],
 )
 def test_lockstep_swarm_equals_the_in_process_run(
-    tmp_path: Path, filter_name: str, topology: str
+    tmp_path: Path, filter_name: str, topology: str, dynamics: str, mapper: str
 ) -> None:
     """Lockstep reproduces the in-process run, with every process a peer of a mesh, a
     client of the launcher's router, or (``--secure``) a client of a secured profile's
-    router with its own role's TLS certificate, password and access rules."""
+    router with its own role's TLS certificate, password and access rules; unicycles too
+    (each agent certifies its own wheels' motion: local half rows, or its shares of the
+    coordinator's solve)."""
     out = tmp_path / "lockstep"
     network = ["--secure"] if topology == "secure" else ["--topology", topology]
     done = launch(
@@ -42,6 +53,10 @@ def test_lockstep_swarm_equals_the_in_process_run(
         *network,
         "--filter",
         filter_name,
+        "--dynamics",
+        dynamics,
+        "--mapper",
+        mapper,
         "--agents",
         "4",
         "--scenario",
@@ -63,11 +78,12 @@ def test_lockstep_swarm_equals_the_in_process_run(
     multi = Trajectory.load(out / "trajectory.npz")
     single = simulate(
         circle_swap(4, noise_m=0.001, seed=0),
-        SimConfig(filter=filter_name, gamma_per_s=1.0),  # type: ignore[arg-type]
+        SimConfig(filter=filter_name, gamma_per_s=1.0, dynamics=dynamics, mapper=mapper),  # type: ignore[arg-type]
         lone_baseline=False,
     ).trajectory
     assert multi.positions.shape == single.positions.shape
     np.testing.assert_allclose(multi.positions, single.positions, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(multi.headings_rad, single.headings_rad, atol=1e-9, rtol=0)
     assert metrics["network"]["secured"] == (topology == "secure")
 
 

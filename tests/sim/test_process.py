@@ -18,7 +18,7 @@ import zenoh
 
 from cbfswarm.agent.controller import PController
 from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.mapper import algorithm1_batch
+from cbfswarm.agent.pipeline import certify_unicycles, map_to_unicycle
 from cbfswarm.cli import simulator as simulator_cli
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.process import (
@@ -186,11 +186,13 @@ class Mirror:
         headings = np.array([p.theta_rad for p in tick.poses])
         desired = self.controller.command_batch(positions, self.goals)
         desired, _ = self.resolver.adjust(positions, self.goals, desired)
-        outcome = self.filter(positions, desired)
+        outcome = self.filter(positions, desired, headings)
         self.resolver.observe(outcome.active_rows)
         safe = outcome.velocities
-        v, omega = algorithm1_batch(safe, headings, self.config.mapper_config())
-        omega = np.clip(omega, -self.config.omega_max_radps, self.config.omega_max_radps)
+        v, omega = map_to_unicycle(self.config, safe, headings)
+        # What the wheels execute, certified, as simulate() does.
+        motion = certify_unicycles(self.config, outcome.rows, headings, v, omega)
+        v, omega = motion.v_mps, motion.omega_radps
         replies = {}
         for i, pose in enumerate(tick.poses):
             wheels = WheelCommand(
@@ -417,12 +419,19 @@ def test_realtime_run_keeps_the_rate_and_measures_latency(
     trajectory = Trajectory.load(tmp_path / "trajectory.npz")
     assert trajectory.config["clock"] == "realtime"
     steps = np.diff(trajectory.positions, axis=0)
-    v = np.array([velocity["r0"], velocity["r1"]]) * config.dt_s
-    # Each step applied either the agent's command or a brake.
-    moved = np.isclose(steps, v, atol=1e-12).all(axis=2)
-    still = np.isclose(steps, 0.0, atol=1e-15).all(axis=2)
-    assert (moved | still).all()
-    assert moved.sum() >= 2 * 20 - report.missed_ticks
+    # The realtime world runs on the wall clock (recorded), ticks about dt apart.
+    elapsed = np.diff(trajectory.times_s)
+    assert np.all(elapsed > 0.0) and np.median(elapsed) == pytest.approx(config.dt_s, rel=0.1)
+    v = np.array([velocity["r0"], velocity["r1"]])[None, :, :] * elapsed[:, None, None]
+    # A command acts from the moment it arrives (real wheels do not wait for a tick):
+    # each step is the command over the part of the step after it arrived, and a brake
+    # before it, so a fraction in [0, 1] of a whole step along the command.
+    fraction = (steps * v).sum(axis=2) / (v * v).sum(axis=2)
+    np.testing.assert_allclose(steps, fraction[..., None] * v, atol=1e-12)
+    assert np.all((fraction >= -1e-12) & (fraction <= 1.0 + 1e-12))
+    moved = np.isclose(fraction, 1.0, atol=1e-12)
+    # Only the step in which each robot's first command arrived is partial.
+    assert moved.sum() >= 2 * 20 - report.missed_ticks - 2
 
 
 def test_start_timeout_returns_1_from_the_cli(
