@@ -11,13 +11,24 @@ largest value the left-hand side can take is 4 * alpha * ||d||_1 (centralized ro
 2 * alpha * ||d||_1 (one robot's half), which gives the exact pruning rules below: a row
 whose right-hand side is at least that large is implied by the box, so dropping it leaves
 the feasible set, and therefore the optimum, unchanged.
+
+Speed limit (:class:`SpeedLimit`): the seed's box ``|u|_inf <= alpha`` (``box``, the
+default), or the disc ``||u|| <= alpha`` a robot's forward-speed limit really is
+(``disc``), as an inner regular polygon with :data:`DISC_SIDES` sides whose vertices lie
+on the circle (so the axes are driven at full speed; every edge is at distance
+``alpha cos(pi / sides)``, 0.9952 alpha for 32 sides). The polygon's rows are exact in
+both solvers; the pruning bound ``reach`` uses the circumscribed disc
+(``alpha ||n||``), an upper bound, so pruning stays exact. The box lets a robot drive
+diagonally at up to sqrt(2) alpha, the disc never above alpha.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,9 +37,13 @@ from cbfswarm import _validation
 from cbfswarm.errors import InvalidParameterError
 
 __all__ = [
+    "DISC_SIDES",
+    "SPEED_LIMITS",
     "ClassK",
     "FilterParams",
     "FilterStatus",
+    "SpeedLimit",
+    "SpeedLimitKind",
     "class_k_value",
     "no_bind_radius_m",
     "safe_sensing_radius_m",
@@ -38,6 +53,71 @@ FloatArray = NDArray[np.float64]
 
 BARRIER_ROUNDING_M2 = 1e-8
 """Barrier values in (-this, 0) are rounding noise and read as 0 (m^2)."""
+
+SpeedLimitKind = Literal["box", "disc"]
+SPEED_LIMITS: tuple[SpeedLimitKind, ...] = ("box", "disc")
+DISC_SIDES = 32
+"""Sides of the inner polygon that stands for the disc ``||u|| <= alpha``."""
+
+
+@dataclass(frozen=True)
+class SpeedLimit:
+    """Per-robot speed limit as rows ``L u <= l`` (a convex polygon around 0).
+
+    Attributes:
+        kind: ``box`` (``|u|_inf <= alpha``, the seed's eq. 9) or ``disc``
+            (``||u|| <= alpha``: an inner regular polygon, vertex k at angle
+            ``2 pi k / sides``, so the axes are driven at full speed).
+        alpha_mps: alpha (m/s).
+        sides: Sides of the disc's polygon (>= 8); unused for the box.
+    """
+
+    kind: SpeedLimitKind = "box"
+    alpha_mps: float = 0.2
+    sides: int = DISC_SIDES
+
+    def __post_init__(self) -> None:
+        if self.kind not in SPEED_LIMITS:
+            raise InvalidParameterError("speed_limit", self.kind, f"must be one of {SPEED_LIMITS}")
+        _validation.positive("alpha_mps", self.alpha_mps)
+        if not isinstance(self.sides, int) or self.sides < 8:
+            raise InvalidParameterError("sides", self.sides, "must be an integer >= 8")
+
+    def rows(self) -> tuple[FloatArray, FloatArray]:
+        """(L (m, 2), l (m,)): the limit as rows ``L u <= l`` (the box: +x, -x, +y, -y)."""
+        if self.kind == "box":
+            normals = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+            return normals, np.full(4, self.alpha_mps)
+        sides = self.sides
+        middle = 2.0 * np.pi * (np.arange(sides) + 0.5) / sides  # edge normals
+        normals = np.column_stack([np.cos(middle), np.sin(middle)])
+        return normals, np.full(sides, self.alpha_mps * math.cos(math.pi / sides))
+
+    def vertices(self) -> FloatArray:
+        """(m, 2) vertices, counter-clockwise (m/s)."""
+        a = self.alpha_mps
+        if self.kind == "box":
+            return np.array([[a, -a], [a, a], [-a, a], [-a, -a]], dtype=np.float64)
+        angle = 2.0 * np.pi * np.arange(self.sides) / self.sides
+        return np.column_stack([a * np.cos(angle), a * np.sin(angle)])
+
+    def reach(self, normal: FloatArray) -> FloatArray:
+        """The largest ``normalᵀu`` over the limit, for normals (..., 2): exact for the
+        box (``alpha ||n||_1``), the circumscribed disc's ``alpha ||n||`` for the disc (an
+        upper bound, so pruning with it stays exact)."""
+        if self.kind == "box":
+            return self.alpha_mps * (np.abs(normal[..., 0]) + np.abs(normal[..., 1]))
+        return self.alpha_mps * np.sqrt(normal[..., 0] ** 2 + normal[..., 1] ** 2)
+
+    def corner_factor(self) -> float:
+        """``||u|| <= corner_factor * alpha`` over the limit (sqrt 2 for the box, 1 for
+        the disc): the fastest a robot moves is ``corner_factor * alpha``."""
+        return math.sqrt(2.0) if self.kind == "box" else 1.0
+
+    @property
+    def top_speed_mps(self) -> float:
+        """The fastest a robot moves under the limit (m/s)."""
+        return self.corner_factor() * self.alpha_mps
 
 
 class ClassK(StrEnum):
@@ -79,14 +159,17 @@ class FilterParams:
         gamma_per_s: CBF gain gamma (1/s for the linear class-K function). In discrete
             time with step dt, single-integrator robots keep h >= 0 exactly whenever
             gamma * dt <= 1; the seed's "per-step" gamma equals gamma_per_s * dt.
-        max_speed_mps: alpha, the bound on each velocity component, |u|_inf <= alpha (m/s).
+        max_speed_mps: alpha (m/s): the bound on each velocity component
+            (``|u|_inf <= alpha``, the box) or on the speed (``||u|| <= alpha``, the disc).
         class_k: Which class-K function multiplies gamma.
+        speed_limit: ``box`` or ``disc`` (see :class:`SpeedLimit`).
     """
 
     safety_distance_m: float
     gamma_per_s: float
     max_speed_mps: float
     class_k: ClassK = ClassK.LINEAR
+    speed_limit: SpeedLimitKind = "box"
 
     def __post_init__(self) -> None:
         _validation.positive("safety_distance_m", self.safety_distance_m)
@@ -99,6 +182,14 @@ class FilterParams:
                 "class_k", self.class_k, f"must be one of {[k.value for k in ClassK]}"
             ) from None
         object.__setattr__(self, "class_k", kind)
+        if self.speed_limit not in SPEED_LIMITS:
+            raise InvalidParameterError(
+                "speed_limit", self.speed_limit, f"must be one of {SPEED_LIMITS}"
+            )
+
+    def limit(self) -> SpeedLimit:
+        """The speed limit as a polygon (:class:`SpeedLimit`)."""
+        return _limit(self.speed_limit, self.max_speed_mps)
 
     def pair_terms(
         self, offsets: FloatArray, safety_distance_m: FloatArray | None = None
@@ -131,21 +222,23 @@ def no_bind_radius_m(params: FilterParams, share: float = 0.5) -> float:
     it suffices that ``share * gamma * kappa(r^2 - Ds^2) >= 2 sqrt(2) alpha r``. The
     returned r is the smallest such radius (found by bisection for the cubic kappa). A
     sensing radius at least this large makes each local solution equal to what the same
-    half-shared rows give with every robot included.
+    half-shared rows give with every robot included. With the disc limit the factor
+    sqrt(2) is 1 (the reach is ``alpha ||2d||``), so the radius is smaller.
     """
     _validation.positive("share", share)
     alpha = params.max_speed_mps
     ds = params.safety_distance_m
+    corner = params.limit().corner_factor()
 
     def slack(r: float) -> float:
         h = r * r - ds * ds
         return share * params.gamma_per_s * float(class_k_value(h, params.class_k)) - (
-            2.0 * math.sqrt(2.0) * alpha * r
+            2.0 * corner * alpha * r
         )
 
     if params.class_k is ClassK.LINEAR:
         # share*gamma*(r^2 - Ds^2) = c r with c = 2 sqrt(2) alpha; positive root.
-        c = 2.0 * math.sqrt(2.0) * alpha / (share * params.gamma_per_s)
+        c = 2.0 * corner * alpha / (share * params.gamma_per_s)
         return 0.5 * (c + math.sqrt(c * c + 4.0 * ds * ds))
     lo, hi = ds, ds + 1.0
     while slack(hi) < 0.0:
@@ -159,14 +252,17 @@ def no_bind_radius_m(params: FilterParams, share: float = 0.5) -> float:
 def safe_sensing_radius_m(params: FilterParams, dt_s: float, latency_s: float = 0.0) -> float:
     """Smallest sensing radius that keeps robots safe (m).
 
-    Two robots that do not see each other each move at most sqrt(2) alpha per second
-    (the box's corner), so their distance shrinks by at most 2 sqrt(2) alpha (dt + latency)
-    before either can react. If their distance exceeds ``Ds + 2 sqrt(2) alpha (dt +
-    latency)``, it is still above Ds when they next see each other, and from there the
+    Two robots that do not see each other each move at most v = sqrt(2) alpha per second
+    (the box's corner; v = alpha with the disc), so their distance shrinks by at most
+    2 v (dt + latency) before either can react. If their distance exceeds ``Ds + 2 v (dt
+    + latency)``, it is still above Ds when they next see each other, and from there the
     half-shared rows keep h >= 0 (single integrator, gamma * dt <= 1).
     """
     _validation.positive("dt_s", dt_s)
     _validation.non_negative("latency_s", latency_s)
-    return params.safety_distance_m + 2.0 * math.sqrt(2.0) * params.max_speed_mps * (
-        dt_s + latency_s
-    )
+    return params.safety_distance_m + 2.0 * params.limit().top_speed_mps * (dt_s + latency_s)
+
+
+@functools.lru_cache(maxsize=16)
+def _limit(kind: SpeedLimitKind, alpha_mps: float) -> SpeedLimit:
+    return SpeedLimit(kind, alpha_mps)

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
 from cbfswarm import _validation
-from cbfswarm.cbf import ClassK, FilterParams, no_bind_radius_m
+from cbfswarm.cbf import SPEED_LIMITS, ClassK, FilterParams, SpeedLimitKind, no_bind_radius_m
 from cbfswarm.errors import InvalidParameterError
 
 __all__ = [
@@ -32,11 +32,16 @@ __all__ = [
     "DYNAMICS",
     "FILTERS",
     "MAPPERS",
+    "RESPONSIBILITIES",
+    "SHARE_RANGES",
     "Dynamics",
     "FilterName",
     "MapperConfig",
     "MapperName",
+    "Responsibility",
+    "ShareRange",
     "SwarmConfig",
+    "anchor_problem",
     "config_flags",
     "flag_of",
     "setting",
@@ -47,12 +52,16 @@ Dynamics = Literal["single", "unicycle"]
 MapperName = Literal["algorithm1", "near_identity"]
 ControllerName = Literal["p", "pd"]
 DeadlockRule = Literal["none", "right_hand"]
+Responsibility = Literal["half", "adaptive"]
+ShareRange = Literal["auto", "zero", "anchor"]
 
 FILTERS: tuple[FilterName, ...] = ("none", "central", "local")
 DYNAMICS: tuple[Dynamics, ...] = ("single", "unicycle")
 MAPPERS: tuple[MapperName, ...] = ("algorithm1", "near_identity")
 CONTROLLERS: tuple[ControllerName, ...] = ("p", "pd")
 DEADLOCK_RULES: tuple[DeadlockRule, ...] = ("none", "right_hand")
+RESPONSIBILITIES: tuple[Responsibility, ...] = ("half", "adaptive")
+SHARE_RANGES: tuple[ShareRange, ...] = ("auto", "zero", "anchor")
 
 
 def setting(
@@ -155,6 +164,17 @@ class SwarmConfig:
         omega_max_radps: Turn-rate limit applied after the mapper (rad/s).
         deadlock: ``right_hand`` (detect blocked robots and let them keep right, see
             :mod:`cbfswarm.agent.deadlock`) or ``none`` (the plain formulation).
+        responsibility: Local filter: ``adaptive`` (each pair splits its row by one
+            ADMM iteration per tick, one scalar per neighbour per tick, see
+            :mod:`cbfswarm.agent.shares`) or ``half`` (the seed's fixed 1/2 : 1/2).
+        share_range: Adaptive responsibility: the range each share may take. ``zero``
+            (``[0, b]``: each robot can stop), ``anchor`` (a robot that was retreating may
+            go on retreating, so its neighbour may take more than b; needs exact shared
+            data: single integrators, linear class-K, lockstep), or ``auto`` (``anchor``
+            where its proof holds, else ``zero``; see
+            :func:`cbfswarm.agent.shares.resolve_share_range`).
+        speed_limit: ``box`` (``|u|_inf <= alpha``, the seed's) or ``disc``
+            (``||u|| <= alpha``, a 32-gon inside the circle).
     """
 
     filter: FilterName = setting(
@@ -245,6 +265,29 @@ class SwarmConfig:
         "deadlock handling: right_hand (blocked robots keep right) or none (the plain formulation)",
         choices=DEADLOCK_RULES,
     )
+    responsibility: Responsibility = setting(
+        "adaptive",
+        "--responsibility",
+        "local filter: how a pair splits its row: adaptive (one ADMM iteration per tick, one "
+        "scalar per neighbour per tick; near the centralized optimum) or half (1/2 each, no "
+        "messages)",
+        choices=RESPONSIBILITIES,
+    )
+    share_range: ShareRange = setting(
+        "auto",
+        "--share-range",
+        "adaptive responsibility: range of each share: zero ([0, b], each robot can stop), "
+        "anchor (a retreating robot may keep retreating; single integrators, linear class-K, "
+        "lockstep only) or auto (anchor where its proof holds, else zero)",
+        choices=SHARE_RANGES,
+    )
+    speed_limit: SpeedLimitKind = setting(
+        "box",
+        "--speed-limit",
+        "speed limit: box (|u|_inf <= alpha, the seed's; diagonals up to 1.41 alpha) or disc "
+        "(||u|| <= alpha, a 32-gon inside the circle, as a robot's forward speed)",
+        choices=SPEED_LIMITS,
+    )
 
     def __post_init__(self) -> None:
         _choice("deadlock", self.deadlock, DEADLOCK_RULES)
@@ -252,6 +295,9 @@ class SwarmConfig:
         _choice("dynamics", self.dynamics, DYNAMICS)
         _choice("controller", self.controller, CONTROLLERS)
         _choice("mapper", self.mapper, MAPPERS)
+        _choice("responsibility", self.responsibility, RESPONSIBILITIES)
+        _choice("share_range", self.share_range, SHARE_RANGES)
+        _choice("speed_limit", self.speed_limit, SPEED_LIMITS)
         _validation.positive("dt_s", self.dt_s)
         self.filter_params()  # validates Ds, gamma, speed, class_k
         if self.sensing_radius_m is not None:
@@ -262,11 +308,19 @@ class SwarmConfig:
         _validation.positive("projection_distance_m", self.projection_distance_m)
         _validation.positive("omega_max_radps", self.omega_max_radps)
         self.mapper_config()
+        if self.share_range == "anchor":
+            problem = anchor_problem(self)
+            if problem is not None:
+                raise InvalidParameterError("share_range", "anchor", f"{problem}; use zero or auto")
 
     def filter_params(self) -> FilterParams:
         """The filters' parameters."""
         return FilterParams(
-            self.safety_distance_m, self.gamma_per_s, self.max_speed_mps, ClassK(self.class_k)
+            self.safety_distance_m,
+            self.gamma_per_s,
+            self.max_speed_mps,
+            ClassK(self.class_k),
+            self.speed_limit,
         )
 
     def mapper_config(self) -> MapperConfig:
@@ -287,6 +341,21 @@ class SwarmConfig:
         """Only the control fields (drops what a subclass adds, e.g. a run length)."""
         names = {f.name for f in fields(SwarmConfig)}
         return SwarmConfig(**{k: v for k, v in vars(self).items() if k in names})
+
+
+def anchor_problem(config: SwarmConfig) -> str | None:
+    """Why the anchored share range's proof does not hold for ``config`` (None if it
+    does, as far as the configuration can tell: the clock and faults are checked where
+    they are known, :func:`cbfswarm.agent.shares.resolve_share_range`)."""
+    if config.dynamics != "single":
+        return (
+            "the anchored range needs single integrators (a unicycle's motion is not its command)"
+        )
+    if config.class_k != "linear":
+        return "the anchored range needs the linear class-K function"
+    if config.gamma_per_s * config.dt_s > 1.0:
+        return "the anchored range needs gamma * dt <= 1"
+    return None
 
 
 def _choice(name: str, value: object, allowed: tuple[str, ...]) -> None:

@@ -41,6 +41,8 @@ FEASIBILITY_TOLERANCE = 1e-12  # must equal cbfswarm.agent.qp2d.FEASIBILITY_TOLE
 PARALLEL_TOLERANCE = 1e-12  # |det| below this (relative) means parallel lines
 PARALLEL_TOLERANCE_SQ = PARALLEL_TOLERANCE * PARALLEL_TOLERANCE
 BARRIER_ROUNDING_M2 = 1e-8  # must equal cbfswarm.cbf.BARRIER_ROUNDING_M2
+BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
+"""The box's rows in the order every solver appends them (+x, -x, +y, -y)."""
 
 
 _KERNELS: list[str] = []  # compiled on first use, callees before callers
@@ -256,18 +258,33 @@ def _project_single(target, A, b):
 
 
 @_jit
-def _local_step(positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius):
+def _local_step(
+    positions,
+    desired,
+    share_of,
+    safety_distance,
+    gamma,
+    max_speed,
+    cubic,
+    radius,
+    limit_normals,
+    limit_bounds,
+    disc,
+):
     """One decentralized step for N robots (``LocalFilter.filter_batch``'s exact path).
 
     Robot i keeps, for every j with ||x_i - x_j||^2 <= radius^2, the half row
     ``-2 (x_i - x_j)ᵀ u_i <= share_of[j] * gamma * kappa(h_ij)`` unless it cannot bind
-    under the box (``bound >= alpha * ||2 d||_1``), plus the 4 box rows, and projects
+    under the speed limit (``bound >= reach``: ``alpha * ||2 d||_1`` for the box,
+    ``alpha * ||2 d||`` for the disc), plus the limit's rows, and projects
     ``desired[i]`` onto them. Rows are taken in the order ``filter_batch``'s numpy
     path builds them (j > i ascending, then j < i ascending).
 
     Args:
         radius: Search radius (m), finite; the caller passes the sensing radius or, if
             that is infinite, a radius beyond which no row can bind.
+        limit_normals, limit_bounds: The speed limit's rows (:meth:`SpeedLimit.rows`).
+        disc: Whether the limit is the disc (its reach is ``alpha ||n||``).
 
     Returns:
         (velocities (N, 2), feasible (N,), rows (N,), active_rows (N,)); velocities
@@ -326,16 +343,17 @@ def _local_step(positions, desired, share_of, safety_distance, gamma, max_speed,
         sorted_x[s] = positions[members[s], 0]
         sorted_y[s] = positions[members[s], 1]
 
+    n_limit = limit_bounds.shape[0]
     capacity = 64
     cand = np.empty(capacity, dtype=np.int64)
     key = np.empty(capacity, dtype=np.int64)
-    A = np.empty((capacity + 4, 2))
-    b = np.empty(capacity + 4)
-    nsq = np.empty(capacity + 4)
-    tol = np.empty(capacity + 4)
-    res0 = np.empty(capacity + 4)
-    act = np.empty(capacity + 4, dtype=np.bool_)
-    order = np.empty(capacity + 4, dtype=np.int64)
+    A = np.empty((capacity + n_limit, 2))
+    b = np.empty(capacity + n_limit)
+    nsq = np.empty(capacity + n_limit)
+    tol = np.empty(capacity + n_limit)
+    res0 = np.empty(capacity + n_limit)
+    act = np.empty(capacity + n_limit, dtype=np.bool_)
+    order = np.empty(capacity + n_limit, dtype=np.int64)
     for i in range(count):
         xi = positions[i, 0]
         yi = positions[i, 1]
@@ -360,13 +378,13 @@ def _local_step(positions, desired, share_of, safety_distance, gamma, max_speed,
                         grown[:found] = cand[:found]
                         cand = grown
                         key = np.empty(capacity, dtype=np.int64)
-                        A = np.empty((capacity + 4, 2))
-                        b = np.empty(capacity + 4)
-                        nsq = np.empty(capacity + 4)
-                        tol = np.empty(capacity + 4)
-                        res0 = np.empty(capacity + 4)
-                        act = np.empty(capacity + 4, dtype=np.bool_)
-                        order = np.empty(capacity + 4, dtype=np.int64)
+                        A = np.empty((capacity + n_limit, 2))
+                        b = np.empty(capacity + n_limit)
+                        nsq = np.empty(capacity + n_limit)
+                        tol = np.empty(capacity + n_limit)
+                        res0 = np.empty(capacity + n_limit)
+                        act = np.empty(capacity + n_limit, dtype=np.bool_)
+                        order = np.empty(capacity + n_limit, dtype=np.int64)
                     cand[found] = j
                     found += 1
         # Order: j > i ascending, then j < i ascending (insertion sort, k is small).
@@ -394,25 +412,23 @@ def _local_step(positions, desired, share_of, safety_distance, gamma, max_speed,
             bound = share_of[j] * (gamma * kappa)
             nx2 = 2.0 * dx
             ny2 = 2.0 * dy
-            if not bound < max_speed * (abs(nx2) + abs(ny2)):
+            if disc:
+                reach = max_speed * math.sqrt(nx2 * nx2 + ny2 * ny2)
+            else:
+                reach = max_speed * (abs(nx2) + abs(ny2))
+            if not bound < reach:
                 continue
             A[m, 0] = -nx2  # row normal -2 (x_i - x_j)
             A[m, 1] = -ny2
             b[m] = bound
             m += 1
         rows_out[i] = m
-        A[m, 0] = 1.0
-        A[m, 1] = 0.0
-        A[m + 1, 0] = -1.0
-        A[m + 1, 1] = 0.0
-        A[m + 2, 0] = 0.0
-        A[m + 2, 1] = 1.0
-        A[m + 3, 0] = 0.0
-        A[m + 3, 1] = -1.0
-        for r in range(4):
-            b[m + r] = max_speed
+        for r in range(n_limit):
+            A[m + r, 0] = limit_normals[r, 0]
+            A[m + r, 1] = limit_normals[r, 1]
+            b[m + r] = limit_bounds[r]
         ux, uy, ok = _project_rows(
-            desired[i, 0], desired[i, 1], A, b, m + 4, nsq, tol, res0, act, order
+            desired[i, 0], desired[i, 1], A, b, m + n_limit, nsq, tol, res0, act, order
         )
         velocities[i, 0] = ux
         velocities[i, 1] = uy
@@ -450,9 +466,26 @@ def local_step(
     max_speed: float,
     cubic: bool,
     radius: float,
+    limit_normals: FloatArray | None = None,
+    limit_bounds: FloatArray | None = None,
+    disc: bool = False,
 ) -> tuple[FloatArray, NDArray[np.bool_], NDArray[np.int64], NDArray[np.int64]]:
-    """Compiled :func:`_local_step`: a whole decentralized step for N robots."""
+    """Compiled :func:`_local_step`: a whole decentralized step for N robots (default
+    limit: the box of half-width ``max_speed``)."""
     _compile()
+    if limit_normals is None or limit_bounds is None:
+        limit_normals = BOX_NORMALS
+        limit_bounds = np.full(4, max_speed)
     return _local_step(
-        positions, desired, share_of, safety_distance, gamma, max_speed, cubic, radius
+        positions,
+        desired,
+        share_of,
+        safety_distance,
+        gamma,
+        max_speed,
+        cubic,
+        radius,
+        np.ascontiguousarray(limit_normals, dtype=np.float64),
+        np.ascontiguousarray(limit_bounds, dtype=np.float64),
+        bool(disc),
     )

@@ -115,6 +115,8 @@ class LocalFilter:
             installed. numba adds ~140 MB to a process, so agent processes, which solve
             one small QP per step, run with ``False`` (see
             :class:`cbfswarm.agent.runtime.AgentOptions`).
+        speed_limit: ``box`` (``|u|_inf <= alpha``) or ``disc`` (``||u|| <= alpha`` as a
+            32-gon, see :class:`cbfswarm.cbf.SpeedLimit`).
     """
 
     def __init__(
@@ -126,8 +128,17 @@ class LocalFilter:
         class_k: ClassK | str = ClassK.LINEAR,
         solver: Solver = "exact",
         compiled: bool | None = None,
+        speed_limit: str = "box",
     ) -> None:
-        self.params = FilterParams(safety_distance, gamma, max_speed, class_k)  # type: ignore[arg-type]
+        self.params = FilterParams(
+            safety_distance,
+            gamma,
+            max_speed,
+            class_k,  # type: ignore[arg-type]
+            speed_limit,  # type: ignore[arg-type]
+        )
+        self.limit = self.params.limit()
+        self._limit_normals, self._limit_bounds = self.limit.rows()
         self.sensing_radius_m = _validation.positive_or_inf("sensing_radius", sensing_radius)
         if solver not in ("exact", "proxsuite"):
             raise InvalidParameterError("solver", solver, "must be 'exact' or 'proxsuite'")
@@ -169,7 +180,7 @@ class LocalFilter:
         bound = responsibility * rhs
         distance = np.sqrt(np.einsum("jk,jk->j", offsets, offsets))
         # The largest value -normalᵀu takes over the box is alpha * ||normal||_1.
-        reach = self.params.max_speed_mps * np.abs(normal).sum(axis=1)
+        reach = self.limit.reach(normal)
         robust = np.zeros(len(bound), dtype=bool)
         if neighbor_speed_mps is not None:
             bound = bound - neighbor_speed_mps * 2.0 * distance
@@ -232,10 +243,9 @@ class LocalFilter:
         if speeds is not None and np.any(speeds < 0.0):
             raise InvalidParameterError("neighbor_speed_mps", neighbor_speed_mps, "must be >= 0")
         A_rows, b_rows, index = self.rows(position_a, neighbors, share, distances, speeds)
-        box = self.params.max_speed_mps
         if self.solver == "exact":
-            A = np.concatenate([A_rows, _BOX_NORMALS])
-            b = np.concatenate([b_rows, np.full(4, box)])
+            A = np.concatenate([A_rows, self._limit_normals])
+            b = np.concatenate([b_rows, self._limit_bounds])
             if self.compiled:
                 velocity, feasible, active_all = _kernels.project_single(desired_a, A, b)
                 active_mask = active_all[: len(b_rows)]
@@ -247,7 +257,7 @@ class LocalFilter:
                 velocity = projection.solution[0]
                 active_mask = projection.active[0, : len(b_rows)]
         else:
-            feasible, velocity, active_mask = _solve_proxsuite(desired_a, A_rows, b_rows, box)
+            feasible, velocity, active_mask = self._proxsuite(desired_a, A_rows, b_rows)
         if not feasible:
             velocity = np.zeros(2)
             active_mask = np.zeros(len(b_rows), dtype=bool)
@@ -260,6 +270,21 @@ class LocalFilter:
             rows=len(b_rows),
             modified=modified,
         )
+
+    def _proxsuite(
+        self, desired: FloatArray, A: FloatArray, b: FloatArray
+    ) -> tuple[bool, FloatArray, NDArray[np.bool_]]:
+        """The proxsuite path; the disc's polygon rows join the general rows."""
+        if self.limit.kind == "box":
+            return _solve_proxsuite(desired, A, b, self.params.max_speed_mps)
+        k = len(b)
+        ok, velocity, active = _solve_proxsuite(
+            desired,
+            np.concatenate([A, self._limit_normals]),
+            np.concatenate([b, self._limit_bounds]),
+            self.params.max_speed_mps,
+        )
+        return ok, velocity, active[:k]
 
     def _safety_distances(self, value: ArrayLike | None, count: int) -> FloatArray | None:
         if value is None:
@@ -313,14 +338,22 @@ class LocalFilter:
                 box,
                 self.params.class_k is ClassK.CUBIC,
                 radius,
+                self._limit_normals,
+                self._limit_bounds,
+                self.limit.kind == "disc",
             )
         else:
             A_rows, b_rows, used, _ = self._batch_rows(positions_a, share_of, radius)
             rows_per_robot = used.sum(axis=1)
             if self.solver == "exact":
-                A = np.concatenate([A_rows, np.broadcast_to(_BOX_NORMALS, (count, 4, 2))], axis=1)
-                b = np.concatenate([b_rows, np.full((count, 4), box)], axis=1)
-                mask = np.concatenate([used, np.ones((count, 4), dtype=bool)], axis=1)
+                n_limit = len(self._limit_bounds)
+                A = np.concatenate(
+                    [A_rows, np.broadcast_to(self._limit_normals, (count, n_limit, 2))], axis=1
+                )
+                b = np.concatenate(
+                    [b_rows, np.broadcast_to(self._limit_bounds, (count, n_limit))], axis=1
+                )
+                mask = np.concatenate([used, np.ones((count, n_limit), dtype=bool)], axis=1)
                 projection = project_onto_polygons(desired_a, A, b, mask, compiled=False)
                 feasible = projection.feasible
                 velocities = projection.solution
@@ -331,8 +364,8 @@ class LocalFilter:
                 active = np.zeros(used.shape, dtype=bool)
                 for i in range(count):
                     rows_i = used[i]
-                    ok, vel, act = _solve_proxsuite(
-                        desired_a[i], A_rows[i, rows_i], b_rows[i, rows_i], box
+                    ok, vel, act = self._proxsuite(
+                        desired_a[i], A_rows[i, rows_i], b_rows[i, rows_i]
                     )
                     feasible[i], velocities[i] = ok, vel
                     active[i, np.flatnonzero(rows_i)] = act
@@ -363,7 +396,7 @@ class LocalFilter:
         first, second = _candidate_pairs(positions, radius)
         offsets = positions[first] - positions[second]
         normal, rhs = self.params.pair_terms(offsets)
-        limit = self.params.max_speed_mps * np.abs(normal).sum(axis=1)
+        limit = self.limit.reach(normal)
         # Robot `first` takes share_of[second] of the pair, robot `second` share_of[first].
         owner = np.concatenate([first, second])
         other = np.concatenate([second, first])

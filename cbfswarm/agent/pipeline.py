@@ -14,19 +14,24 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.agent.adaptive_batch import AdaptiveLocalFilter
 from cbfswarm.agent.controller import Commander, PController, PDController
 from cbfswarm.agent.deadlock import DeadlockResolver
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.agent.mapper import algorithm1_batch, near_identity_batch
+from cbfswarm.agent.shares import AgentShares, ShareConfig, resolve_share_range
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
 
 __all__ = [
     "RobotController",
     "StepCommand",
+    "make_adaptive_filter",
+    "make_agent_shares",
     "make_commander",
     "make_deadlock_resolver",
     "make_local_filter",
+    "make_share_config",
     "map_to_unicycle",
 ]
 
@@ -49,6 +54,40 @@ def make_local_filter(config: SwarmConfig, compiled: bool | None = None) -> Loca
         config.effective_sensing_radius_m(),
         config.class_k,
         compiled=compiled,
+        speed_limit=config.speed_limit,
+    )
+
+
+def make_share_config(config: SwarmConfig, exact: bool) -> ShareConfig:
+    """Adaptive responsibility's settings (``exact``: see
+    :func:`cbfswarm.agent.shares.resolve_share_range`)."""
+    return ShareConfig(resolve_share_range(config, exact))
+
+
+def make_adaptive_filter(
+    config: SwarmConfig,
+    robot_ids: tuple[str, ...] | list[str] | None = None,
+    compiled: bool | None = None,
+) -> AdaptiveLocalFilter:
+    """The in-process (batched) filter with adaptive responsibility (exact shared data)."""
+    return AdaptiveLocalFilter(
+        config.filter_params(),
+        config.dt_s,
+        make_share_config(config, exact=True),
+        config.effective_sensing_radius_m(),
+        robot_ids,
+        compiled,
+    )
+
+
+def make_agent_shares(config: SwarmConfig, robot: str, exact: bool) -> AgentShares:
+    """One robot's adaptive responsibility (the agent's twin of the batched filter)."""
+    return AgentShares(
+        robot,
+        config.filter_params(),
+        make_share_config(config, exact),
+        config.dt_s,
+        config.effective_sensing_radius_m(),
     )
 
 

@@ -4,6 +4,10 @@
     subject to -2(x_i - x_j)ᵀu_i + 2(x_i - x_j)ᵀu_j <= gamma * kappa(h_ij)   for all i < j
                |u_i|_inf <= alpha
 
+With the disc limit (``speed_limit="disc"``, ``||u_i|| <= alpha`` as the inner 32-gon of
+:class:`cbfswarm.cbf.SpeedLimit`) each robot's polygon rows join the general rows (and
+the working set); the box of half-width alpha stays as loose simple bounds.
+
 Pairs are pruned only when their row is implied by the box: the left-hand side is at
 most 4 alpha ||x_i - x_j||_1 over the box, so a row with gamma * kappa(h) at least that
 large can never bind and dropping it leaves the feasible set unchanged.
@@ -89,7 +93,7 @@ def central_rows(
     offsets = positions[first] - positions[second]
     normal, rhs = params.pair_terms(offsets)
     if prune:
-        keep = rhs < 2.0 * params.max_speed_mps * np.abs(normal).sum(axis=1)
+        keep = rhs < 2.0 * params.limit().reach(normal)
         first, second, normal, rhs = first[keep], second[keep], normal[keep], rhs[keep]
     rows = np.arange(len(rhs))
     C = np.zeros((len(rhs), 2 * count))
@@ -122,6 +126,7 @@ class CentralFilter:
             ``"proxsuite"``, or ``"auto"`` (daqp when installed, else proxsuite).
         working_set: Solve with a growing, warm-started working set of rows (exact;
             default on; ``False`` solves every row that survives pruning at once).
+        speed_limit: ``box`` or ``disc`` (see the module docstring).
     """
 
     def __init__(
@@ -133,8 +138,15 @@ class CentralFilter:
         prune: bool = True,
         solver: str = "auto",
         working_set: bool | None = None,
+        speed_limit: str = "box",
     ) -> None:
-        self.params = FilterParams(safety_distance, gamma, max_speed, class_k)  # type: ignore[arg-type]
+        self.params = FilterParams(
+            safety_distance,
+            gamma,
+            max_speed,
+            class_k,  # type: ignore[arg-type]
+            speed_limit,  # type: ignore[arg-type]
+        )
         self.prune = bool(prune)
         if solver == "auto":
             solver = "daqp" if _daqp_available() else "proxsuite"
@@ -158,6 +170,7 @@ class CentralFilter:
             config.gamma_per_s,
             config.max_speed_mps,
             config.class_k,
+            speed_limit=config.speed_limit,
             **options,
         )
 
@@ -177,11 +190,12 @@ class CentralFilter:
         count = len(positions_a)
         desired_a = _validation.finite_array("desired", desired, (count, 2))
         C, b, first, second = central_rows(self.params, positions_a, self.prune)
+        C_all, b_all = _with_limit_rows(self.params, count, C, b)
         box = self.params.max_speed_mps
         target = desired_a.reshape(-1)
         status = FilterStatus.OPTIMAL
         iterations = 0
-        if np.all(C @ target <= b) and np.all(np.abs(target) <= box):
+        if np.all(C_all @ target <= b_all) and np.all(np.abs(target) <= box):
             # Already safe: returned exactly, without a solver round-off.
             solution = target.copy()
         else:
@@ -192,13 +206,16 @@ class CentralFilter:
                     if self._warm_count == count
                     else np.zeros(len(b), dtype=bool)
                 )
+                warm = np.concatenate([warm, np.zeros(len(b_all) - len(b), dtype=bool)])
                 warm_box = self._warm_box if self._warm_count == count else None
-                qp, solution = _solve_working_set(target, C, b, box, self.solver, warm, warm_box)
+                qp, solution = _solve_working_set(
+                    target, C_all, b_all, box, self.solver, warm, warm_box
+                )
             else:
-                qp = solve_projection(target, C, b, box, self.solver)
+                qp = solve_projection(target, C_all, b_all, box, self.solver)
                 solution = qp.x
                 if qp.status == "solved":
-                    polished = polish(target, C, b, box, qp.x, qp.z)
+                    polished = polish(target, C_all, b_all, box, qp.x, qp.z)
                     solution = qp.x if polished is None else polished
             iterations = qp.iterations
             if qp.status == "infeasible":
@@ -228,6 +245,22 @@ class CentralFilter:
             iterations=iterations,
             active_rows=active_rows,
         )
+
+
+def _with_limit_rows(
+    params: FilterParams, count: int, C: FloatArray, b: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """The pair rows plus, for the disc, every robot's polygon rows (block diagonal)."""
+    if params.speed_limit == "box":
+        return C, b
+    normals, bounds = params.limit().rows()
+    sides = len(bounds)
+    rows = np.arange(count * sides)
+    robot = np.repeat(np.arange(count), sides)
+    L = np.zeros((count * sides, 2 * count))
+    L[rows, 2 * robot] = np.tile(normals[:, 0], count)
+    L[rows, 2 * robot + 1] = np.tile(normals[:, 1], count)
+    return np.vstack([C, L]), np.concatenate([b, np.tile(bounds, count)])
 
 
 def _meets_rows(x: FloatArray, C: FloatArray, b: FloatArray, box: float, scale: FloatArray) -> bool:

@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfswarm.agent.pipeline import (
+    make_adaptive_filter,
     make_commander,
     make_deadlock_resolver,
     make_local_filter,
@@ -82,6 +83,13 @@ class RunMetrics:
         deadlock_unresolved: Episodes still open at the end of the run.
         deadlock_blocked_s: Robot-seconds spent in open episodes (s).
         deadlock_robots: Robots that were found blocked at least once.
+        share_messages: Adaptive responsibility: scalars sent (one per exchange
+            neighbour per tick).
+        share_pair_ticks: Adaptive responsibility: pair-ticks in the exchange set
+            (``share_messages / (2 share_pair_ticks)`` is messages per neighbour per tick).
+        share_fallbacks: Adaptive responsibility: pair sides that took their lower end.
+        max_pair_excess: Adaptive responsibility: largest ``(y_ij + y_ji - b) / (1 +
+            |b|)`` over the run (<= 0: the shares never exceeded a pair's bound).
     """
 
     agents: int
@@ -110,6 +118,10 @@ class RunMetrics:
     deadlock_unresolved: int = 0
     deadlock_blocked_s: float = 0.0
     deadlock_robots: int = 0
+    share_messages: int = 0
+    share_pair_ticks: int = 0
+    share_fallbacks: int = 0
+    max_pair_excess: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (infinities become None)."""
@@ -154,7 +166,7 @@ def simulate(
     goals = scenario.goals.astype(np.float64)
     dt = config.dt_s
     controller = make_commander(config)
-    step_filter = make_step_filter(config)
+    step_filter = make_step_filter(config, scenario.robot_ids)
     resolver = make_deadlock_resolver(config, scenario.robot_ids)
 
     positions_log = [positions.copy()]
@@ -226,6 +238,15 @@ def simulate(
         lone_time,
         params,
     )
+    shares = getattr(step_filter, "shares", None)
+    if shares is not None:
+        metrics = replace(
+            metrics,
+            share_messages=shares.messages,
+            share_pair_ticks=shares.messages // 2,
+            share_fallbacks=shares.fallbacks,
+            max_pair_excess=shares.max_pair_excess if shares.messages else None,
+        )
     if resolver is not None:
         metrics = replace(
             metrics,
@@ -250,8 +271,11 @@ class _StepOutcome:
     active_rows: NDArray[np.int64]
 
 
-def make_step_filter(config: SwarmConfig) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
-    """One filter step over the whole swarm, as the configuration asks."""
+def make_step_filter(
+    config: SwarmConfig, robot_ids: tuple[str, ...] | None = None
+) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
+    """One filter step over the whole swarm, as the configuration asks (``robot_ids``:
+    the canonical pair order of adaptive responsibility, default the index order)."""
     if config.filter == "none":
         return lambda positions, desired: _StepOutcome(
             desired, 0.0, 0, 0, 0, np.zeros(len(desired), np.int64)
@@ -271,6 +295,8 @@ def make_step_filter(config: SwarmConfig) -> Callable[[FloatArray, FloatArray], 
             )
 
         return central_step
+    if config.responsibility == "adaptive":
+        return _adaptive_step_filter(config, robot_ids)
     local = make_local_filter(config)
 
     def local_step(positions: FloatArray, desired: FloatArray) -> _StepOutcome:
@@ -285,6 +311,26 @@ def make_step_filter(config: SwarmConfig) -> Callable[[FloatArray, FloatArray], 
         )
 
     return local_step
+
+
+def _adaptive_step_filter(
+    config: SwarmConfig, robot_ids: tuple[str, ...] | None
+) -> Callable[[FloatArray, FloatArray], _StepOutcome]:
+    adaptive = make_adaptive_filter(config, robot_ids or None)
+
+    def adaptive_step(positions: FloatArray, desired: FloatArray) -> _StepOutcome:
+        result = adaptive.filter_batch(positions, desired)
+        return _StepOutcome(
+            result.velocities,
+            result.solve_time_s,
+            int(np.count_nonzero(result.modified)),
+            result.infeasible_count,
+            0,
+            result.active_rows,
+        )
+
+    adaptive_step.shares = adaptive  # type: ignore[attr-defined]
+    return adaptive_step
 
 
 def all_reached(positions: FloatArray, goals: FloatArray, config: SimConfig) -> bool:

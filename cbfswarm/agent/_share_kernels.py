@@ -1,0 +1,545 @@
+"""Scalar kernels of adaptive responsibility (:mod:`cbfswarm.agent.shares`), numba-able.
+
+The same functions serve both implementations: the batched in-process filter
+(:func:`adaptive_step`, one compiled call per tick for the whole swarm) and the per-robot
+one an agent runs (:class:`cbfswarm.agent.shares.AgentShares`, which calls the scalar
+helpers below as plain Python unless told to compile them). Because both evaluate the
+same expressions in the same order, N agents in lockstep reproduce the batched
+trajectory (the tests check 1e-9; in practice it is bit for bit).
+
+As in :mod:`cbfswarm.agent._kernels`, numba is optional and imported on the first call
+of :func:`compile_kernels`; until then every function is plain Python.
+
+Notation (see :mod:`cbfswarm.agent.shares` for the algorithm and its proof): a pair is
+always taken in canonical order, ``lo`` the robot whose id sorts first and ``hi`` the
+other; ``d = x_lo - x_hi``, ``n = 2 d``; robot lo's row is ``-nᵀu_lo <= y_lo`` and robot
+hi's ``nᵀu_hi <= y_hi``; the pair bound is ``b = gamma kappa(h)``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from cbfswarm.agent import _kernels
+
+__all__ = ["SHARE_ROUNDING", "adaptive_step", "compile_kernels"]
+
+SHARE_ROUNDING = 1.0 - 2.0**-50
+"""Every share is scaled by this (rounded toward -inf when negative) so that the float
+sum of a pair's two shares never exceeds its bound (the exact sum is b)."""
+BARRIER_ROUNDING_M2 = _kernels.BARRIER_ROUNDING_M2
+POLYGON_TOLERANCE = 1e-15  # inside test of the polygon minimizer (m/s scale)
+
+_KERNELS: list[str] = []
+_compiled = False
+
+
+def _jit(function: Callable[..., Any]) -> Callable[..., Any]:
+    _KERNELS.append(function.__name__)
+    return function
+
+
+def compile_kernels() -> None:
+    """Compile every kernel of this module (and :mod:`._kernels`, which they call)."""
+    global _compiled
+    if _compiled:
+        return
+    import numba
+
+    _kernels._compile()
+    namespace = globals()
+    for name in _KERNELS:
+        namespace[name] = numba.njit(cache=True, nogil=True)(namespace[name])
+    _compiled = True
+
+
+# ------------------------------------------------------------------------ pair terms
+
+
+@_jit
+def pair_bound(dx, dy, safety_distance, gamma, cubic):
+    """b = gamma kappa(h) of a pair with offset (dx, dy) (as ``FilterParams.pair_terms``)."""
+    h = dx * dx + dy * dy - safety_distance * safety_distance
+    if h < 0.0 and h > -BARRIER_ROUNDING_M2:
+        h = 0.0
+    kappa = h * h * h if cubic else h
+    return gamma * kappa
+
+
+@_jit
+def pair_reach(n0, n1, alpha, disc):
+    """Largest ``nᵀu`` over the speed limit (box exact, disc its circumscribed circle)."""
+    if disc:
+        return alpha * math.sqrt(n0 * n0 + n1 * n1)
+    return alpha * (abs(n0) + abs(n1))
+
+
+@_jit
+def anchor_bounds(n0, n1, v_lo_x, v_lo_y, v_hi_x, v_hi_y, bound, kappa):
+    """Lower ends of the anchored range: ``lo_lo = kappa (-n)ᵀv_lo``, ``lo_hi = kappa
+    nᵀv_hi`` with v the robots' velocities over the last tick; both 0 if they would not
+    fit in the bound (never when the lemma's assumptions hold)."""
+    lo_lo = kappa * (-(n0 * v_lo_x + n1 * v_lo_y))
+    lo_hi = kappa * (n0 * v_hi_x + n1 * v_hi_y)
+    if lo_lo + lo_hi > bound:
+        return 0.0, 0.0
+    return lo_lo, lo_hi
+
+
+@_jit
+def project_pair(q_lo, q_hi, bound):
+    """Euclidean projection of (q_lo, q_hi) onto ``{s_lo + s_hi <= b}``."""
+    if q_lo + q_hi > bound:
+        excess = 0.5 * (q_lo + q_hi - bound)
+        s_lo = q_lo - excess
+        return s_lo, bound - s_lo
+    return q_lo, q_hi
+
+
+@_jit
+def round_share(y):
+    """``y`` moved toward -inf by a relative 2^-50 (see :data:`SHARE_ROUNDING`)."""
+    y = y * SHARE_ROUNDING
+    if y < 0.0:
+        y = y / (SHARE_ROUNDING * SHARE_ROUNDING)
+    return y
+
+
+@_jit
+def split_share(bound, s_own, s_other, lo_own, lo_other):
+    """Executed share of a robot that holds both messages: half the bound plus half the
+    difference of the projected messages, clipped to its range ``[lo_own, b - lo_other]``.
+    The two robots' values add up to b (their clips mirror each other)."""
+    y = 0.5 * (bound + s_own - s_other)
+    return min(max(y, lo_own), bound - lo_other)
+
+
+@_jit
+def fresh_share_lo(bound, lo_lo, lo_hi):
+    """Share of robot lo for a pair new to the exchange set (b/2 clipped to its range);
+    robot hi takes ``b - fresh_share_lo`` (computed the same way by both)."""
+    return min(max(0.5 * bound, lo_lo), bound - lo_hi)
+
+
+# ------------------------------------------------------------------------ robot update
+
+
+@_jit
+def polygon_minimizer(q00, q01, q11, r0, r1, vertices):
+    """argmin ``1/2 uᵀQu - rᵀu`` over the convex polygon with ``vertices`` (ccw), exact:
+    the unconstrained minimizer if it lies inside, else the best point of the edges."""
+    det = q00 * q11 - q01 * q01
+    ux = (q11 * r0 - q01 * r1) / det
+    uy = (-q01 * r0 + q00 * r1) / det
+    count = vertices.shape[0]
+    inside = True
+    for k in range(count):
+        ax = vertices[k, 0]
+        ay = vertices[k, 1]
+        bx = vertices[(k + 1) % count, 0]
+        by = vertices[(k + 1) % count, 1]
+        if (bx - ax) * (uy - ay) - (by - ay) * (ux - ax) < -POLYGON_TOLERANCE:
+            inside = False
+            break
+    if inside:
+        return ux, uy
+    best = math.inf
+    px = 0.0
+    py = 0.0
+    for k in range(count):
+        ax = vertices[k, 0]
+        ay = vertices[k, 1]
+        ex = vertices[(k + 1) % count, 0] - ax
+        ey = vertices[(k + 1) % count, 1] - ay
+        qe0 = q00 * ex + q01 * ey
+        qe1 = q01 * ex + q11 * ey
+        curvature = ex * qe0 + ey * qe1
+        slope = ax * qe0 + ay * qe1 - (r0 * ex + r1 * ey)
+        t = -slope / curvature
+        t = min(max(t, 0.0), 1.0)
+        cx = ax + t * ex
+        cy = ay + t * ey
+        value = 0.5 * (q00 * cx * cx + 2.0 * q01 * cx * cy + q11 * cy * cy) - (r0 * cx + r1 * cy)
+        if value < best:
+            best = value
+            px = cx
+            py = cy
+    return px, py
+
+
+@_jit
+def robot_update(desired_x, desired_y, normals, targets, penalties, first, stop, vertices):
+    """One robot's ADMM iterate ``argmin_{u in U} ||u - û||^2 + sum_r rho_r/2 (a_rᵀu -
+    t_r)^2`` over its rows ``first <= r < stop``, exactly over the limit polygon U."""
+    q00 = 2.0
+    q01 = 0.0
+    q11 = 2.0
+    r0 = 2.0 * desired_x
+    r1 = 2.0 * desired_y
+    for r in range(first, stop):
+        ax = normals[r, 0]
+        ay = normals[r, 1]
+        p = penalties[r]
+        q00 += p * ax * ax
+        q01 += p * ax * ay
+        q11 += p * ay * ay
+        r0 += p * ax * targets[r]
+        r1 += p * ay * targets[r]
+    return polygon_minimizer(q00, q01, q11, r0, r1, vertices)
+
+
+# ------------------------------------------------------------------------ batched step
+
+
+@_jit
+def _grid_pairs(positions, rank, radius):
+    """Pairs within ``radius`` as (lo, hi) index arrays, lo the lower rank, sorted by
+    the key ``lo * N + hi`` (uniform grid with cells at least ``radius`` wide)."""
+    count = positions.shape[0]
+    radius_sq = radius * radius
+    xmin = positions[0, 0]
+    xmax = xmin
+    ymin = positions[0, 1]
+    ymax = ymin
+    for i in range(count):
+        xmin = min(xmin, positions[i, 0])
+        xmax = max(xmax, positions[i, 0])
+        ymin = min(ymin, positions[i, 1])
+        ymax = max(ymax, positions[i, 1])
+    cell = max(radius, math.sqrt((xmax - xmin) * (ymax - ymin) / (4.0 * count)))
+    cell = max(cell, (xmax - xmin) / (4.0 * count + 1.0), (ymax - ymin) / (4.0 * count + 1.0))
+    if cell <= 0.0:
+        cell = 1.0
+    nx = int((xmax - xmin) / cell) + 1
+    ny = int((ymax - ymin) / cell) + 1
+    cx = np.empty(count, dtype=np.int64)
+    cy = np.empty(count, dtype=np.int64)
+    cell_of = np.empty(count, dtype=np.int64)
+    for i in range(count):
+        cx[i] = min(int((positions[i, 0] - xmin) / cell), nx - 1)
+        cy[i] = min(int((positions[i, 1] - ymin) / cell), ny - 1)
+        cell_of[i] = cx[i] * ny + cy[i]
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    for i in range(count):
+        start[cell_of[i] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    members = np.empty(count, dtype=np.int64)
+    for i in range(count):
+        members[fill[cell_of[i]]] = i
+        fill[cell_of[i]] += 1
+    capacity = 16 * count + 64
+    keys = np.empty(capacity, dtype=np.int64)
+    found = 0
+    for i in range(count):
+        for gx in range(max(cx[i] - 1, 0), min(cx[i] + 2, nx)):
+            for gy in range(max(cy[i] - 1, 0), min(cy[i] + 2, ny)):
+                c = gx * ny + gy
+                for s in range(start[c], start[c + 1]):
+                    j = members[s]
+                    if j <= i:
+                        continue
+                    dx = positions[i, 0] - positions[j, 0]
+                    dy = positions[i, 1] - positions[j, 1]
+                    if dx * dx + dy * dy > radius_sq:
+                        continue
+                    if found == capacity:
+                        capacity *= 2
+                        grown = np.empty(capacity, dtype=np.int64)
+                        grown[:found] = keys[:found]
+                        keys = grown
+                    if rank[i] < rank[j]:
+                        keys[found] = i * count + j
+                    else:
+                        keys[found] = j * count + i
+                    found += 1
+    keys = np.sort(keys[:found])
+    lo = keys // count
+    hi = keys - lo * count
+    return keys, lo, hi
+
+
+@_jit
+def _lookup(sorted_keys, key):
+    """Index of ``key`` in ``sorted_keys``, or -1."""
+    low = 0
+    high = sorted_keys.shape[0]
+    while low < high:
+        middle = (low + high) // 2
+        if sorted_keys[middle] < key:
+            low = middle + 1
+        else:
+            high = middle
+    if low < sorted_keys.shape[0] and sorted_keys[low] == key:
+        return low
+    return -1
+
+
+@_jit
+def _adaptive_step(
+    positions,
+    desired,
+    velocity_prev,
+    rank,
+    safety_distance,
+    gamma,
+    cubic,
+    alpha,
+    disc,
+    anchored,
+    kappa,
+    rho,
+    radius,
+    limit_normals,
+    limit_bounds,
+    vertices,
+    old_keys,
+    old_q_lo,
+    old_q_hi,
+    old_w_lo,
+    old_w_hi,
+    old_s_lo,
+    old_s_hi,
+    got_lo,
+    got_hi,
+    plan,
+):
+    """One tick of adaptive responsibility for N robots (see :func:`adaptive_step`)."""
+    count = positions.shape[0]
+    if count < 2:
+        keys = np.zeros(0, dtype=np.int64)
+        lo = keys.copy()
+        hi = keys.copy()
+    else:
+        keys, lo, hi = _grid_pairs(positions, rank, radius)
+    pairs = keys.shape[0]
+    normal = np.empty((pairs, 2))
+    y_lo = np.empty(pairs)
+    y_hi = np.empty(pairs)
+    reach = np.empty(pairs)
+    w_lo = np.empty(pairs)
+    w_hi = np.empty(pairs)
+    s_lo = np.empty(pairs)
+    s_hi = np.empty(pairs)
+    fallbacks = 0
+    max_excess = -math.inf
+    min_slack = math.inf
+    for p in range(pairs):
+        a = lo[p]
+        c = hi[p]
+        dx = positions[a, 0] - positions[c, 0]
+        dy = positions[a, 1] - positions[c, 1]
+        bound = pair_bound(dx, dy, safety_distance, gamma, cubic)
+        n0 = 2.0 * dx
+        n1 = 2.0 * dy
+        normal[p, 0] = n0
+        normal[p, 1] = n1
+        reach[p] = pair_reach(n0, n1, alpha, disc)
+        lo_lo = 0.0
+        lo_hi = 0.0
+        if anchored:
+            lo_lo, lo_hi = anchor_bounds(
+                n0,
+                n1,
+                velocity_prev[a, 0],
+                velocity_prev[a, 1],
+                velocity_prev[c, 0],
+                velocity_prev[c, 1],
+                bound,
+                kappa,
+            )
+            min_slack = min(min_slack, bound - lo_lo - lo_hi)
+        k = _lookup(old_keys, keys[p])
+        if k >= 0:
+            sp_lo, sp_hi = project_pair(old_q_lo[k], old_q_hi[k], bound)
+            if got_lo[k]:  # robot lo holds hi's message
+                yl = split_share(bound, sp_lo, sp_hi, lo_lo, lo_hi)
+                w_lo[p] = old_q_lo[k] - sp_lo
+                s_lo[p] = sp_lo
+            else:
+                yl = lo_lo
+                w_lo[p] = old_w_lo[k]
+                s_lo[p] = old_s_lo[k]
+                fallbacks += 1
+            if got_hi[k]:
+                yh = split_share(bound, sp_hi, sp_lo, lo_hi, lo_lo)
+                w_hi[p] = old_q_hi[k] - sp_hi
+                s_hi[p] = sp_hi
+            else:
+                yh = lo_hi
+                w_hi[p] = old_w_hi[k]
+                s_hi[p] = old_s_hi[k]
+                fallbacks += 1
+            yl = round_share(yl)
+            yh = round_share(yh)
+        else:
+            yl = fresh_share_lo(bound, lo_lo, lo_hi)
+            yh = round_share(bound - yl)
+            yl = round_share(yl)
+            w_lo[p] = 0.0
+            w_hi[p] = 0.0
+            s_lo[p] = yl
+            s_hi[p] = yh
+        y_lo[p] = yl
+        y_hi[p] = yh
+        max_excess = max(max_excess, (yl + yh - bound) / (1.0 + abs(bound)))
+
+    # Rows per robot, ordered by the other robot's rank (as an agent orders them).
+    row_start = np.zeros(count + 1, dtype=np.int64)
+    for p in range(pairs):
+        row_start[lo[p] + 1] += 1
+        row_start[hi[p] + 1] += 1
+    for i in range(count):
+        row_start[i + 1] += row_start[i]
+    fill = row_start[:-1].copy()
+    rows = 2 * pairs
+    row_normal = np.empty((rows, 2))
+    row_target = np.empty(rows)
+    row_penalty = np.empty(rows)
+    row_share = np.empty(rows)
+    row_reach = np.empty(rows)
+    row_other_rank = np.empty(rows, dtype=np.int64)
+    row_pair = np.empty(rows, dtype=np.int64)
+    row_is_lo = np.empty(rows, dtype=np.bool_)
+    for p in range(pairs):
+        penalty = rho / (normal[p, 0] * normal[p, 0] + normal[p, 1] * normal[p, 1])
+        for side in range(2):
+            owner = lo[p] if side == 0 else hi[p]
+            r = fill[owner]
+            fill[owner] += 1
+            sign = -1.0 if side == 0 else 1.0
+            row_normal[r, 0] = sign * normal[p, 0]
+            row_normal[r, 1] = sign * normal[p, 1]
+            row_target[r] = (s_lo[p] - w_lo[p]) if side == 0 else (s_hi[p] - w_hi[p])
+            row_penalty[r] = penalty
+            row_share[r] = y_lo[p] if side == 0 else y_hi[p]
+            row_reach[r] = reach[p]
+            row_other_rank[r] = rank[hi[p]] if side == 0 else rank[lo[p]]
+            row_pair[r] = p
+            row_is_lo[r] = side == 0
+    for i in range(count):  # insertion sort of each robot's rows by the other's rank
+        for r in range(row_start[i] + 1, row_start[i + 1]):
+            t = r
+            while t > row_start[i] and row_other_rank[t - 1] > row_other_rank[t]:
+                for field in range(2):
+                    row_normal[t, field], row_normal[t - 1, field] = (
+                        row_normal[t - 1, field],
+                        row_normal[t, field],
+                    )
+                row_target[t], row_target[t - 1] = row_target[t - 1], row_target[t]
+                row_penalty[t], row_penalty[t - 1] = row_penalty[t - 1], row_penalty[t]
+                row_share[t], row_share[t - 1] = row_share[t - 1], row_share[t]
+                row_reach[t], row_reach[t - 1] = row_reach[t - 1], row_reach[t]
+                row_other_rank[t], row_other_rank[t - 1] = row_other_rank[t - 1], row_other_rank[t]
+                row_pair[t], row_pair[t - 1] = row_pair[t - 1], row_pair[t]
+                row_is_lo[t], row_is_lo[t - 1] = row_is_lo[t - 1], row_is_lo[t]
+                t -= 1
+
+    n_limit = limit_bounds.shape[0]
+    width = 0
+    for i in range(count):
+        width = max(width, row_start[i + 1] - row_start[i])
+    A = np.empty((width + n_limit, 2))
+    b = np.empty(width + n_limit)
+    nsq = np.empty(width + n_limit)
+    tol = np.empty(width + n_limit)
+    res0 = np.empty(width + n_limit)
+    act = np.empty(width + n_limit, dtype=np.bool_)
+    order = np.empty(width + n_limit, dtype=np.int64)
+    velocities = np.zeros((count, 2))
+    plans = np.zeros((count, 2))
+    feasible = np.ones(count, dtype=np.bool_)
+    rows_used = np.zeros(count, dtype=np.int64)
+    blocked = np.zeros(count, dtype=np.int64)
+    q_lo = np.empty(pairs)
+    q_hi = np.empty(pairs)
+    for i in range(count):
+        ax, ay = robot_update(
+            desired[i, 0],
+            desired[i, 1],
+            row_normal,
+            row_target,
+            row_penalty,
+            row_start[i],
+            row_start[i + 1],
+            vertices,
+        )
+        plans[i, 0] = ax
+        plans[i, 1] = ay
+        m = 0
+        for r in range(row_start[i], row_start[i + 1]):
+            usage = row_normal[r, 0] * ax + row_normal[r, 1] * ay
+            p = row_pair[r]
+            if row_is_lo[r]:
+                q_lo[p] = usage + w_lo[p]
+            else:
+                q_hi[p] = usage + w_hi[p]
+            if row_share[r] < row_reach[r]:
+                A[m, 0] = row_normal[r, 0]
+                A[m, 1] = row_normal[r, 1]
+                b[m] = row_share[r]
+                m += 1
+        kept = m
+        for r in range(n_limit):
+            A[m, 0] = limit_normals[r, 0]
+            A[m, 1] = limit_normals[r, 1]
+            b[m] = limit_bounds[r]
+            m += 1
+        tx = ax if plan else desired[i, 0]
+        ty = ay if plan else desired[i, 1]
+        ux, uy, ok = _kernels._project_rows(tx, ty, A, b, m, nsq, tol, res0, act, order)
+        feasible[i] = ok
+        if ok:
+            velocities[i, 0] = ux
+            velocities[i, 1] = uy
+        rows_used[i] = kept
+        held = 0
+        for r in range(kept):
+            if act[r] or A[r, 0] * desired[i, 0] + A[r, 1] * desired[i, 1] > b[r]:
+                held += 1
+        blocked[i] = held
+    return (
+        velocities,
+        feasible,
+        rows_used,
+        blocked,
+        plans,
+        keys,
+        q_lo,
+        q_hi,
+        w_lo,
+        w_hi,
+        s_lo,
+        s_hi,
+        fallbacks,
+        max_excess,
+        min_slack,
+    )
+
+
+def adaptive_step(*args: Any, compiled: bool = True) -> tuple[Any, ...]:
+    """One tick of adaptive responsibility for the whole swarm (compiled on request).
+
+    Arguments, in order: positions (N, 2), desired (N, 2), velocity_prev (N, 2; the
+    velocity over the last tick, for the anchored range), rank (N,; canonical order),
+    Ds, gamma, cubic, alpha, disc, anchored, kappa (anchor factor), rho, radius,
+    limit normals (L, 2), limit bounds (L,), limit vertices (V, 2), then the previous
+    tick's pair state (sorted keys, q_lo, q_hi, w_lo, w_hi, s_lo, s_hi, got_lo, got_hi)
+    and ``plan`` (execute the ADMM iterate's projection, else the desired velocity's).
+
+    Returns (velocities, feasible, rows, blocked, plans, keys, q_lo, q_hi, w_lo, w_hi,
+    s_lo, s_hi, fallbacks, max_pair_excess, min_anchor_slack).
+    """
+    if compiled:
+        compile_kernels()
+    return tuple(_adaptive_step(*args))
+
+
+def contiguous(array: Any, dtype: Any = np.float64) -> np.ndarray:
+    """``array`` as a C-contiguous array of ``dtype`` (kernel arguments)."""
+    return np.ascontiguousarray(array, dtype=dtype)

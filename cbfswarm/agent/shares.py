@@ -1,0 +1,475 @@
+"""Adaptive responsibility: each pair splits its CBF row by a distributed ADMM, one
+scalar per neighbour per tick, safe at every tick.
+
+The half-shared filter (:mod:`cbfswarm.agent.local_cbf`) gives each robot half of every
+pair row. Here robot i takes share ``y_ij`` and robot j ``y_ji`` of the pair's bound b,
+with ``y_ij + y_ji <= b`` at every tick, so the two local rows always imply the central
+one; the split moves toward the central QP's (seed eq. 10) by one ADMM iteration per
+tick, warm-started from the previous tick.
+
+Notation: a pair in canonical order (``lo`` the robot whose id sorts first, ``hi`` the
+other), ``d = x_lo - x_hi``, ``n = 2 d``, central row ``-nᵀu_lo + nᵀu_hi <= b`` with
+``b = gamma kappa(h)``; robot lo's own row ``a_lo u_lo <= y_lo`` with ``a_lo = -n``, robot
+hi's ``a_hi u_hi <= y_hi`` with ``a_hi = n``. Both robots compute every pair quantity
+from the same data in the same order, so they get the same floats.
+
+One tick t, robot i, for each neighbour j within the exchange radius (beyond it no row
+can bind at share 1/2, so the pair exchanges nothing and keeps the half split):
+
+1. **Range** ``[lo_i, b - lo_j]`` of i's share, from poses at t-1 and t (no message):
+   ``zero``: ``lo = 0``; ``anchor``: ``lo_i = kappa a_i w_i`` with ``w_i = (x_i^t -
+   x_i^{t-1}) / dt`` and ``kappa = (1 - gamma dt)(1 - 1e-9)``: a robot that was
+   retreating may keep retreating, so its neighbour may take more than b.
+2. **Pair update**, if i holds both messages tagged t-1 (its own q_i and j's q_j):
+   ``(s_lo, s_hi)`` = projection of ``(q_lo, q_hi)`` onto ``{s_lo + s_hi <= b}``; own
+   scaled dual ``w_i <- q_i - s_i``; executed share ``y_i = clip((b + s_i - s_j) / 2,
+   lo_i, b - lo_j)``. The two robots' shares add up to exactly b.
+3. **Fallback**: without j's message for t-1 (lost, late, invalid, wrong sender):
+   ``y_i = lo_i``, the smallest share any rule gives i, so whatever j decided the sum
+   stays within b. w is not updated.
+4. **New pair** (out of the exchange radius at t-1, which both know from poses):
+   ``y_lo = clip(b/2, lo_lo, b - lo_hi)``, ``y_hi = b - y_lo``, ``w = 0``.
+5. **ADMM robot update** over all exchange rows, exact over the speed-limit polygon U:
+   ``u_i^A = argmin_{u in U} ||u - û_i||^2 + sum_j rho_ij/2 (a_ij u - s_ij + w_ij)^2``,
+   ``rho_ij = rho / ||a_ij||^2``.
+6. **Executed command** (``plan``): the exact 2-D projection of ``u_i^A`` onto the rows
+   ``a_ij u <= y_ij`` that can bind and U. A robot the central optimum would move out
+   of a neighbour's way thereby moves, which widens the anchored range of the
+   neighbour at the next tick (the liveness rule; ``desired`` projects û instead).
+7. **Message** ``q_ij = a_ij u_i^A + w_ij`` tagged t, one float per exchange neighbour
+   (:class:`cbfswarm.wire.ShareClaims`).
+
+Safety (single integrator, every command executed):
+
+- *Shares sum to at most b.* The split uses only data both robots hold (tick-tagged
+  messages; poses for b and the range). Both hold both messages: the clips mirror each
+  other, the sum is b. Only one holds them: the other takes ``lo``, and the first at most
+  ``b - lo``. Neither: ``lo_lo + lo_hi <= b`` (anchor lemma below; trivially for zero).
+  New pair: ``clip(b/2, lo_lo, b - lo_hi) + (b - clip(...)) = b``; if one robot thinks
+  the pair is new and the other holds state, the latter holds no message tagged t-1
+  (none was sent) and takes lo. Shares are scaled by ``1 - 2^-50`` (toward -inf), so
+  the float sum never exceeds b.
+- *Every local QP is feasible.* ``kappa w_i`` lies in U (convex, contains 0 and
+  ``w_i``) and meets ``a_ij (kappa w_i) = lo_ij <= y_ij`` for every j (zero range: u = 0).
+  Beyond the exchange radius ``b/2 >= reach``. So the pair rows hold and h stays >= 0
+  for single integrators with ``gamma dt <= 1``.
+- *Anchor lemma* (linear kappa, single integrator). Let ``g = a^{t-1}_ij w_i +
+  a^{t-1}_ji w_j <= b^{t-1}`` (the executed velocities obeyed their shares). Then
+  ``g^t = g - 2 dt ||w_i - w_j||^2 <= g`` and ``b^t = b^{t-1} - gamma dt g + gamma dt^2
+  ||w_i - w_j||^2``, so ``lo_ij + lo_ji = kappa g^t <= (1 - gamma dt) g <= b^{t-1} -
+  gamma dt g <= b^t``. It needs the two pose samples both robots hold, exact
+  single-integrator motion (every command executed: no braking by a watchdog) and the
+  linear kappa. Where that is not guaranteed (realtime clocks, unicycles, noisy poses,
+  the cubic kappa, injected faults) :func:`resolve_share_range` picks ``zero``, whose
+  only assumption is that a robot can stop (``0 <= y``: u = 0 meets every share).
+
+Convergence on a frozen state: this is two-block ADMM on ``min sum ||u_i - û_i||^2``
+subject to ``s = a u``, the pair sets and U; it converges for any rho > 0, and where
+the optimum's split lies in the range the executed command tends to the central
+optimum. Where it does not (a central optimum that needs a robot to start retreating
+faster than it was), the range, not the iteration, bounds what any split can reach.
+
+A neighbour that is not cooperating (agent lost, pose too old; see
+:mod:`cbfswarm.agent.staleness`) gets the existing full-responsibility row instead of a
+share. Received messages are checked at the wire (:class:`cbfswarm.wire.ShareClaims`:
+finite, ``|q| <= MAX_SHARE_CLAIM_M2PS``, key vs sender, roster) and here (tick): every
+rejected one is counted and treated as missing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cbfswarm import _validation
+from cbfswarm.agent import _kernels
+from cbfswarm.agent import _share_kernels as sk
+from cbfswarm.agent.local_cbf import NO_BIND_MARGIN
+from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m
+from cbfswarm.config import SwarmConfig, anchor_problem
+from cbfswarm.errors import InvalidParameterError
+
+__all__ = [
+    "ANCHOR_MARGIN",
+    "DEFAULT_RHO",
+    "AgentShares",
+    "PairShare",
+    "ShareConfig",
+    "ShareCounters",
+    "ShareStep",
+    "anchor_kappa",
+    "exchange_radius_m",
+    "resolve_share_range",
+]
+
+FloatArray = NDArray[np.float64]
+ShareRangeName = Literal["zero", "anchor"]
+Execute = Literal["plan", "desired"]
+
+DEFAULT_RHO = 2.0
+"""ADMM penalty scale (dimensionless; ``rho_ij = rho / ||a_ij||^2``). Measured:
+closed-loop progress is flat over 0.5-8 (benchmarks/README.md)."""
+ANCHOR_MARGIN = 1e-9
+"""Relative shrink of the anchored lower ends (kappa), against rounding."""
+
+
+@dataclass(frozen=True)
+class ShareConfig:
+    """How adaptive responsibility runs.
+
+    Attributes:
+        share_range: ``zero`` or ``anchor`` (already resolved, see
+            :func:`resolve_share_range`).
+        rho: ADMM penalty scale (> 0).
+        execute: ``plan`` (project the ADMM iterate onto the shares: the liveness rule)
+            or ``desired`` (project û).
+    """
+
+    share_range: ShareRangeName = "anchor"
+    rho: float = DEFAULT_RHO
+    execute: Execute = "plan"
+
+    def __post_init__(self) -> None:
+        if self.share_range not in ("zero", "anchor"):
+            raise InvalidParameterError("share_range", self.share_range, "must be zero or anchor")
+        _validation.positive("rho", self.rho)
+        if self.execute not in ("plan", "desired"):
+            raise InvalidParameterError("execute", self.execute, "must be plan or desired")
+
+
+def resolve_share_range(config: SwarmConfig, exact: bool) -> ShareRangeName:
+    """The share range a run uses.
+
+    Args:
+        config: The swarm's configuration (``share_range`` auto, zero or anchor).
+        exact: Whether every robot's command is executed exactly and both robots of a
+            pair see the same poses of the same two ticks: the in-process simulator and
+            a lockstep swarm without fault injection. Realtime clocks, mocap poses and
+            injected faults are not exact.
+
+    ``auto`` gives ``anchor`` where the anchor lemma holds (``exact``, single
+    integrators, linear class-K, gamma dt <= 1), else ``zero``.
+
+    Raises:
+        InvalidParameterError: ``anchor`` was asked for where it does not hold.
+    """
+    problem = anchor_problem(config)
+    if problem is None and not exact:
+        problem = (
+            "the anchored range needs exact shared data (in-process or lockstep without "
+            "injected faults)"
+        )
+    if config.share_range == "zero":
+        return "zero"
+    if config.share_range == "anchor":
+        if problem is not None:
+            raise InvalidParameterError("share_range", "anchor", f"{problem}; use zero or auto")
+        return "anchor"
+    return "anchor" if problem is None else "zero"
+
+
+def anchor_kappa(params: FilterParams, dt_s: float) -> float:
+    """kappa of the anchored range, ``(1 - gamma dt)(1 - ANCHOR_MARGIN)``."""
+    return (1.0 - params.gamma_per_s * dt_s) * (1.0 - ANCHOR_MARGIN)
+
+
+def exchange_radius_m(params: FilterParams, sensing_radius_m: float = math.inf) -> float:
+    """Pairs within this distance exchange messages (m): the no-bind radius at share
+    1/2 (beyond it neither a half row nor the central row can bind), capped by the
+    sensing radius."""
+    return min(sensing_radius_m, no_bind_radius_m(params) * (1.0 + NO_BIND_MARGIN))
+
+
+@dataclass(frozen=True)
+class PairShare:
+    """One pair's split at one tick, as robot i sees it.
+
+    Attributes:
+        share: ``y_ij`` (m^2/s), i's bound on ``a_ij u_i``.
+        bound: ``b`` (m^2/s).
+        low, high: The range ``[lo_i, b - lo_j]`` of the share.
+        rule: ``split`` (both messages), ``fallback`` (no message from j: lo) or
+            ``new`` (pair new to the exchange set).
+    """
+
+    share: float
+    bound: float
+    low: float
+    high: float
+    rule: Literal["split", "fallback", "new"]
+
+
+@dataclass
+class ShareCounters:
+    """What an agent's share exchange counted.
+
+    Attributes:
+        messages_sent: Scalars published (one per exchange neighbour per tick).
+        splits: Pair-ticks with both messages (the adaptive split).
+        fallbacks: Pair-ticks without the neighbour's message for the previous tick.
+        stale: Of those, messages that arrived but carried another tick (late, early).
+        new_pairs: Pairs that entered the exchange set.
+        gaps: Ticks at which this robot had not stepped at the previous tick (first
+            step after a restart, a missed frame): every share was its lower end.
+    """
+
+    messages_sent: int = 0
+    splits: int = 0
+    fallbacks: int = 0
+    stale: int = 0
+    new_pairs: int = 0
+    gaps: int = 0
+
+
+@dataclass(frozen=True)
+class ShareStep:
+    """One robot's tick of adaptive responsibility.
+
+    Attributes:
+        velocity: (2,) executed velocity (m/s); zero if infeasible.
+        plan: (2,) the ADMM iterate ``u^A`` (m/s).
+        status: ``optimal`` or ``infeasible`` (brakes).
+        rows: Neighbour rows in the executed QP.
+        blocked: Rows binding at the velocity or violated by the desired one (the
+            deadlock rule's input).
+        claims: ``(neighbour, q)`` to publish, tagged with this tick (m^2/s).
+        pairs: Neighbour -> its :class:`PairShare`.
+    """
+
+    velocity: FloatArray
+    plan: FloatArray
+    status: FilterStatus
+    rows: int
+    blocked: int
+    claims: tuple[tuple[str, float], ...]
+    pairs: Mapping[str, PairShare]
+
+
+@dataclass
+class _PairState:
+    q: float  # own message of the last tick
+    w: float  # own scaled dual
+    s: float  # own projected target
+    tick: int
+
+
+@dataclass
+class AgentShares:
+    """Adaptive responsibility for one robot (the per-robot twin of
+    :class:`cbfswarm.agent.adaptive_batch.AdaptiveLocalFilter`).
+
+    Args:
+        robot: This robot's id (canonical pair order is id order).
+        params: Filter parameters (speed limit included).
+        config: Range, rho and what to execute.
+        dt_s: Control period (s), for the anchored range.
+        sensing_radius_m: Neighbours beyond are not sensed (m).
+    """
+
+    robot: str
+    params: FilterParams
+    config: ShareConfig
+    dt_s: float
+    sensing_radius_m: float = math.inf
+    counters: ShareCounters = field(default_factory=ShareCounters)
+    _pairs: dict[str, _PairState] = field(default_factory=dict, repr=False)
+    _previous: dict[str, FloatArray] = field(default_factory=dict, repr=False)
+    _previous_tick: int | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        _validation.positive("dt_s", self.dt_s)
+        limit = self.params.limit()
+        self._limit_normals, self._limit_bounds = limit.rows()
+        self._vertices = limit.vertices()
+        self._disc = limit.kind == "disc"
+        self.radius_m = exchange_radius_m(self.params, self.sensing_radius_m)
+        self._kappa = anchor_kappa(self.params, self.dt_s)
+
+    def reset(self) -> None:
+        """Forget every pair and pose (as after a restart: the next tick falls back)."""
+        self._pairs.clear()
+        self._previous.clear()
+        self._previous_tick = None
+
+    def expected(self, tick: int) -> tuple[str, ...]:
+        """Neighbours whose message tagged ``tick - 1`` this robot needs at ``tick``
+        (those it exchanged with at ``tick - 1``)."""
+        return tuple(sorted(j for j, s in self._pairs.items() if s.tick == tick - 1))
+
+    def step(
+        self,
+        tick: int,
+        position: FloatArray,
+        desired: FloatArray,
+        neighbors: Mapping[str, FloatArray],
+        claims: Mapping[str, tuple[int, float]],
+        extra_rows: tuple[FloatArray, FloatArray] | None = None,
+    ) -> ShareStep:
+        """One tick.
+
+        Args:
+            tick: Tick number t (shared by the whole swarm: the simulator's).
+            position: (2,) own position at t (m).
+            desired: (2,) desired velocity û (m/s).
+            neighbors: Cooperating neighbours' positions at t (m), by id.
+            claims: Neighbour -> ``(tick, q)`` of the latest message it sent this robot
+                (checked at the wire already; the tick is checked here).
+            extra_rows: ``(A (k, 2), b (k,))`` rows of neighbours this robot takes alone
+                (not cooperating), added to the executed QP.
+        """
+        x_i = np.asarray(position, dtype=np.float64)
+        desired_a = np.asarray(desired, dtype=np.float64)
+        had_previous = self._previous_tick == tick - 1
+        gap = not had_previous and tick > 0
+        if gap:
+            self.counters.gaps += 1
+        previous = self._previous if had_previous else {}
+        prev_i = previous.get(self.robot)
+        v_i = (x_i - prev_i) / self.dt_s if prev_i is not None else np.zeros(2)
+        anchored = self.config.share_range == "anchor"
+        radius_sq = self.radius_m * self.radius_m
+        params = self.params
+        cubic = params.class_k is ClassK.CUBIC
+
+        admm_normals: list[tuple[float, float]] = []
+        admm_targets: list[float] = []
+        admm_penalties: list[float] = []
+        exec_normals: list[tuple[float, float]] = []
+        exec_bounds: list[float] = []
+        pending: list[tuple[str, float, float, _PairState]] = []
+        pairs: dict[str, PairShare] = {}
+        for j in sorted(neighbors):
+            x_j = np.asarray(neighbors[j], dtype=np.float64)
+            i_is_lo = self.robot < j
+            x_lo, x_hi = (x_i, x_j) if i_is_lo else (x_j, x_i)
+            dx = x_lo[0] - x_hi[0]
+            dy = x_lo[1] - x_hi[1]
+            if dx * dx + dy * dy > radius_sq:
+                continue
+            bound = sk.pair_bound(dx, dy, params.safety_distance_m, params.gamma_per_s, cubic)
+            n0 = 2.0 * dx
+            n1 = 2.0 * dy
+            reach = sk.pair_reach(n0, n1, params.max_speed_mps, self._disc)
+            prev_j = previous.get(j)
+            v_j = (x_j - prev_j) / self.dt_s if prev_j is not None else np.zeros(2)
+            v_lo, v_hi = (v_i, v_j) if i_is_lo else (v_j, v_i)
+            lo_lo = lo_hi = 0.0
+            if anchored:
+                lo_lo, lo_hi = sk.anchor_bounds(
+                    n0, n1, v_lo[0], v_lo[1], v_hi[0], v_hi[1], bound, self._kappa
+                )
+            own_lo, other_lo = (lo_lo, lo_hi) if i_is_lo else (lo_hi, lo_lo)
+            state = self._pairs.get(j)
+            known = state is not None and state.tick == tick - 1
+            message = claims.get(j)
+            got = False
+            q_other = 0.0
+            if message is not None:
+                if message[0] == tick - 1:
+                    got = True
+                    q_other = float(message[1])
+                elif known:
+                    self.counters.stale += 1
+            rule: Literal["split", "fallback", "new"]
+            if known and got:
+                assert state is not None
+                q_lo, q_hi = (state.q, q_other) if i_is_lo else (q_other, state.q)
+                s_lo, s_hi = sk.project_pair(q_lo, q_hi, bound)
+                s_own, s_other = (s_lo, s_hi) if i_is_lo else (s_hi, s_lo)
+                y = sk.split_share(bound, s_own, s_other, own_lo, other_lo)
+                w, s_keep = state.q - s_own, s_own
+                rule = "split"
+                self.counters.splits += 1
+            elif known or gap:
+                # No message for t-1 from j (or this robot missed t-1): the lower end.
+                y = own_lo
+                w = state.w if state is not None and known else 0.0
+                s_keep = state.s if state is not None and known else own_lo
+                rule = "fallback"
+                self.counters.fallbacks += 1
+            else:
+                y_lo = sk.fresh_share_lo(bound, lo_lo, lo_hi)
+                y = y_lo if i_is_lo else bound - y_lo
+                w = 0.0
+                s_keep = math.nan  # set to the rounded share below
+                rule = "new"
+                self.counters.new_pairs += 1
+            y = sk.round_share(y)
+            if rule == "new":
+                s_keep = y
+            pairs[j] = PairShare(y, bound, own_lo, bound - other_lo, rule)
+            a0, a1 = (-n0, -n1) if i_is_lo else (n0, n1)
+            admm_normals.append((a0, a1))
+            admm_targets.append(s_keep - w)
+            admm_penalties.append(self.config.rho / (n0 * n0 + n1 * n1))
+            if y < reach:
+                exec_normals.append((a0, a1))
+                exec_bounds.append(y)
+            pending.append((j, a0, a1, _PairState(0.0, w, s_keep, tick)))
+
+        normals = np.array(admm_normals, dtype=np.float64).reshape(-1, 2)
+        plan_x, plan_y = sk.robot_update(
+            desired_a[0],
+            desired_a[1],
+            normals,
+            np.array(admm_targets, dtype=np.float64),
+            np.array(admm_penalties, dtype=np.float64),
+            0,
+            len(admm_targets),
+            self._vertices,
+        )
+        claims_out = []
+        self._pairs = {}
+        for j, a0, a1, state in pending:
+            state.q = a0 * plan_x + a1 * plan_y + state.w
+            self._pairs[j] = state
+            claims_out.append((j, float(state.q)))
+        self.counters.messages_sent += len(claims_out)
+
+        rows_A = np.array(exec_normals, dtype=np.float64).reshape(-1, 2)
+        rows_b = np.array(exec_bounds, dtype=np.float64)
+        if extra_rows is not None and len(extra_rows[1]):
+            rows_A = np.concatenate([rows_A, np.asarray(extra_rows[0], dtype=np.float64)])
+            rows_b = np.concatenate([rows_b, np.asarray(extra_rows[1], dtype=np.float64)])
+        A = np.ascontiguousarray(np.concatenate([rows_A, self._limit_normals]))
+        b = np.concatenate([rows_b, self._limit_bounds])
+        m = len(b)
+        scratch = [np.empty(m) for _ in range(3)]
+        active = np.empty(m, dtype=np.bool_)
+        order = np.empty(m, dtype=np.int64)
+        target = (plan_x, plan_y) if self.config.execute == "plan" else desired_a
+        ux, uy, ok = _kernels._project_rows(
+            target[0], target[1], A, b, m, scratch[0], scratch[1], scratch[2], active, order
+        )
+        rows = len(rows_b)
+        blocked = 0
+        for r in range(rows):
+            if active[r] or A[r, 0] * desired_a[0] + A[r, 1] * desired_a[1] > b[r]:
+                blocked += 1
+        velocity = np.array([ux, uy]) if ok else np.zeros(2)
+
+        self._previous = {j: np.asarray(neighbors[j], dtype=np.float64) for j in neighbors}
+        self._previous[self.robot] = x_i.copy()
+        self._previous_tick = tick
+        return ShareStep(
+            velocity=velocity,
+            plan=np.array([plan_x, plan_y], dtype=np.float64),
+            status=FilterStatus.OPTIMAL if ok else FilterStatus.INFEASIBLE,
+            rows=rows,
+            blocked=blocked,
+            claims=tuple(claims_out),
+            pairs=pairs,
+        )
+
+
+def sorted_ids(robot_ids: Sequence[str]) -> NDArray[np.int64]:
+    """Rank of each robot in id order (the canonical pair order)."""
+    order = sorted(range(len(robot_ids)), key=lambda i: robot_ids[i])
+    rank = np.empty(len(robot_ids), dtype=np.int64)
+    rank[order] = np.arange(len(robot_ids))
+    return rank
