@@ -158,7 +158,7 @@ class AdaptiveLocalFilter:
         count = len(positions_a)
         desired_a = _validation.finite_array("desired", desired, (count, 2))
         if self.robot_ids is not None and len(self.robot_ids) != count:
-            raise InvalidStateError("positions", f"expected {len(self.robot_ids)} robots", count)
+            raise InvalidStateError("positions", f"expected {len(self.robot_ids)} robots", (count,))
         if velocity_prev is not None:
             velocity = _validation.finite_array("velocity_prev", velocity_prev, (count, 2))
         elif self._previous is None or len(self._previous) != count:

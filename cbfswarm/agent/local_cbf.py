@@ -210,7 +210,8 @@ class LocalFilter:
             neighbor_positions: (k, 2) positions of the other robots it knows (m); those
                 beyond the sensing radius are ignored.
             responsibility: Share of each pair's constraint this robot takes, scalar or
-                (k,), each in (0, 1]; default 1/2.
+                (k,), each in [0, 1] (0: it does not approach that neighbour at all,
+                as adaptive responsibility may decide); default 1/2.
             safety_distance_m: (k,) distance to keep from each neighbour (m), each at
                 least Ds; default Ds. See :meth:`rows` for inflated distances.
             neighbor_speed_mps: (k,) speed bound (m/s, >= 0) of each neighbour that may
@@ -218,7 +219,7 @@ class LocalFilter:
 
         Raises:
             InvalidStateError: shapes are wrong or values non-finite.
-            InvalidParameterError: a responsibility is outside (0, 1], or a safety
+            InvalidParameterError: a responsibility is outside [0, 1], or a safety
                 distance is below Ds.
         """
         started = time.perf_counter()
@@ -520,8 +521,8 @@ def _responsibility(value: ArrayLike | float | None, count: int) -> FloatArray:
     if value is None:
         return np.full(count, DEFAULT_RESPONSIBILITY)
     share = np.broadcast_to(np.asarray(value, dtype=np.float64), (count,)).copy()
-    if not np.all((share > 0.0) & (share <= 1.0)):
-        raise InvalidParameterError("responsibility", value, "each share must be in (0, 1]")
+    if not np.all((share >= 0.0) & (share <= 1.0)):
+        raise InvalidParameterError("responsibility", value, "each share must be in [0, 1]")
     return share
 
 

@@ -59,6 +59,10 @@ class AgentOptions:
         compiled_kernels: Solve with the numba kernels (a few µs instead of ~100 µs per
             step, but numba adds ~140 MB to the process); off by default: one agent per
             robot, often on a small on-board computer.
+        share_faults: Faults injected into the adaptive-responsibility messages this
+            agent publishes (testing; ``faults`` is for its wheel commands).
+        share_wait_s: Lockstep: how long a step waits for the neighbours' share
+            messages of the previous tick before falling back without them (s).
     """
 
     robot: str
@@ -79,6 +83,8 @@ class AgentOptions:
     status_period_s: float | None = None
     known_robots: frozenset[str] | None = None
     compiled_kernels: bool = False
+    share_faults: FaultConfig | None = None
+    share_wait_s: float = 1.0
 
 
 @dataclass

@@ -9,6 +9,8 @@ simulator builds its batched parts with the same ones.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +21,8 @@ from cbfswarm.agent.controller import Commander, PController, PDController
 from cbfswarm.agent.deadlock import DeadlockResolver
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.agent.mapper import algorithm1_batch, near_identity_batch
-from cbfswarm.agent.shares import AgentShares, ShareConfig, resolve_share_range
+from cbfswarm.agent.shares import AgentShares, ShareConfig, ShareStep, resolve_share_range
+from cbfswarm.agent.staleness import NeighborTrust
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
 
@@ -146,12 +149,21 @@ class RobotController:
     """
 
     def __init__(
-        self, config: SwarmConfig, robot: str = "r0", compiled: bool | None = None
+        self,
+        config: SwarmConfig,
+        robot: str = "r0",
+        compiled: bool | None = None,
+        exact_shares: bool = True,
     ) -> None:
         self.config = config
+        self.robot = robot
         self.commander = make_commander(config)
         self.resolver = make_deadlock_resolver(config, [robot])
         self.filter = make_local_filter(config, compiled)
+        self.shares: AgentShares | None = None
+        if config.filter == "local" and config.responsibility == "adaptive":
+            self.shares = make_agent_shares(config, robot, exact_shares)
+        self._held: dict[str, tuple[int, float]] = {}  # realtime: last tick's fractions
 
     @property
     def deadlock_events(self) -> int:
@@ -204,6 +216,109 @@ class RobotController:
             active_rows,
             perturbed,
         )
+
+    def step_shared(
+        self,
+        tick: int,
+        position_in_world: FloatArray,
+        heading_rad: float,
+        goal_in_world: FloatArray,
+        neighbor_ids: tuple[str, ...],
+        neighbor_positions: FloatArray,
+        claims: Mapping[str, tuple[int, float]],
+        trust: NeighborTrust | None = None,
+        lockstep: bool = True,
+    ) -> tuple[StepCommand, ShareStep]:
+        """A whole step with adaptive responsibility (:mod:`cbfswarm.agent.shares`).
+
+        Neighbours ``trust`` calls uncooperative get the existing full-responsibility
+        rows; the others share their rows. In lockstep the shares are the executed
+        bounds (the batched filter's twin). In realtime the shares become
+        responsibilities ``y / b`` in [0, 1] (zero range), each the smaller of this
+        tick's and the previous tick's (so two commands one tick apart still add up to
+        at most the pair's row), and go through the stale-data rule's inflated rows
+        like the half-shared filter's.
+        """
+        assert self.shares is not None, "step_shared needs responsibility adaptive"
+        started = time.perf_counter()
+        desired, perturbed = self.desired(position_in_world, goal_in_world)
+        cooperative = (
+            np.ones(len(neighbor_ids), dtype=bool)
+            if trust is None
+            else ~np.asarray(trust.uncooperative, dtype=bool)
+        )
+        sharing = {
+            robot: neighbor_positions[k] for k, robot in enumerate(neighbor_ids) if cooperative[k]
+        }
+        alone = np.flatnonzero(~cooperative)
+        extra = None
+        if len(alone) and trust is not None:
+            A, b, _ = self.filter.rows(
+                position_in_world,
+                neighbor_positions[alone],
+                trust.responsibility[alone],
+                trust.safety_distance_m[alone],
+                trust.neighbor_speed_mps[alone],
+            )
+            extra = (A, b)
+        shared = self.shares.step(tick, position_in_world, desired, sharing, claims, extra)
+        if lockstep:
+            safe, status, blocked = shared.velocity, shared.status, shared.blocked
+        else:
+            safe, status, blocked = self._realtime_shares(
+                tick, position_in_world, desired, shared, neighbor_ids, neighbor_positions, trust
+            )
+        command = self.finish(
+            desired,
+            safe,
+            heading_rad,
+            status,
+            blocked,
+            time.perf_counter() - started,
+            perturbed,
+        )
+        return command, shared
+
+    def _realtime_shares(
+        self,
+        tick: int,
+        position: FloatArray,
+        desired: FloatArray,
+        shared: ShareStep,
+        neighbor_ids: tuple[str, ...],
+        neighbor_positions: FloatArray,
+        trust: NeighborTrust | None,
+    ) -> tuple[FloatArray, FilterStatus, int]:
+        count = len(neighbor_ids)
+        responsibility = (
+            np.full(count, 0.5) if trust is None else np.array(trust.responsibility, dtype=float)
+        )
+        held: dict[str, tuple[int, float]] = {}
+        for k, robot in enumerate(neighbor_ids):
+            pair = shared.pairs.get(robot)
+            if pair is None or (trust is not None and trust.uncooperative[k]):
+                continue
+            fraction = 0.5 if pair.bound <= 0.0 else min(max(pair.share / pair.bound, 0.0), 1.0)
+            held[robot] = (tick, fraction)
+            before = self._held.get(robot)
+            if before is not None and before[0] == tick - 1:
+                fraction = min(fraction, before[1])
+            responsibility[k] = fraction
+        self._held = held
+        distances = None if trust is None else trust.safety_distance_m
+        speeds = None if trust is None else trust.neighbor_speed_mps
+        result = self.filter.filter(
+            position, shared.plan, neighbor_positions, responsibility, distances, speeds
+        )
+        A, b, _ = self.filter.rows(
+            position,
+            neighbor_positions,
+            responsibility,
+            distances,
+            speeds,
+        )
+        held_back = int(np.count_nonzero(A @ desired > b))
+        return result.velocity, result.status, max(len(result.active_neighbors), held_back)
 
     def step(
         self,

@@ -38,6 +38,7 @@ from cbfswarm.agent.neighbors import NeighborPose, NeighborTable
 from cbfswarm.agent.options import AgentOptions, AgentReport
 from cbfswarm.agent.pipeline import RobotController, StepCommand
 from cbfswarm.agent.pose_sources import PoseSource, SourceLink, make_pose_source
+from cbfswarm.agent.share_link import ShareLink
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
 from cbfswarm.agent.status import StatusInputs, agent_status
 from cbfswarm.cbf import FilterStatus
@@ -93,7 +94,11 @@ class Agent:
             options.static_after_s,
             options.motion_horizon_s,
         )
-        self.controller = RobotController(config, self.robot, compiled=options.compiled_kernels)
+        # The anchored share range needs every command executed: lockstep, no faults.
+        exact = options.clock == "lockstep" and not (options.faults and options.faults.active)
+        self.controller = RobotController(
+            config, self.robot, compiled=options.compiled_kernels, exact_shares=exact
+        )
         self.neighbors = NeighborTable()
         self.report = AgentReport()
         self._lock = threading.Lock()
@@ -126,6 +131,11 @@ class Agent:
                 options.central_timeout_s,
             )
             if config.filter == "central"
+            else None
+        )
+        self.shares = (
+            ShareLink(session, self.swarm, self.robot, self.receiver, options.share_faults)
+            if self.controller.shares is not None
             else None
         )
         self._trust: NeighborTrust | None = None
@@ -265,6 +275,8 @@ class Agent:
         )
         if self.central is not None:
             self.central.declare(self._loop)
+        if self.shares is not None:
+            self.shares.declare(self._loop)
         # Lockstep: a dropped status or command stalls a tick; block instead of dropping.
         self._status_publisher = self.session.declare_publisher(
             wire.status_key(swarm, self.robot),
@@ -321,7 +333,7 @@ class Agent:
         neighbor_positions = np.array(others, dtype=np.float64).reshape(-1, 2)
         # A tick's poses are all of that tick: age zero.
         trust = self._trust_in(tuple(ids), np.zeros(len(ids)), 0.0, now)
-        await self._step(own, neighbor_positions, tick.tick, trust)
+        await self._step(own, neighbor_positions, tick.tick, trust, tuple(ids))
 
     def _trust_in(
         self, robots: tuple[str, ...], ages_s: FloatArray, own_age_s: float, now_s: float
@@ -389,7 +401,7 @@ class Agent:
             self._publish_status(None, filter_status="awaiting_cell")
             return
         trust = self._trust_in(view.robots, view.ages_s, own_age, now)
-        await self._step(own, view.positions, own.tick, trust)
+        await self._step(own, view.positions, own.tick, trust, view.robots)
 
     async def _guarded(self, step: Coroutine[Any, Any, None]) -> None:
         """Run one step; an unexpected exception brakes the robot and is reported, and
@@ -431,6 +443,7 @@ class Agent:
         neighbor_positions: FloatArray,
         tick: int | None,
         trust: NeighborTrust | None = None,
+        neighbor_ids: tuple[str, ...] = (),
     ) -> None:
         position = own.position_in_world
         with self._lock:
@@ -441,7 +454,15 @@ class Agent:
         if goal is None:
             goal = position  # no goal yet: hold position
         self._trust = trust
-        if self.config.filter == "local":
+        if self.shares is not None and tick is not None:
+            command = await self.shares.step(
+                self.controller,
+                tick,
+                (position, own.heading_rad, goal),
+                (neighbor_ids, neighbor_positions, trust),
+                self.options.share_wait_s if self.options.clock == "lockstep" else None,
+            )
+        elif self.config.filter == "local":
             command = self.controller.step(
                 position,
                 own.heading_rad,
@@ -541,6 +562,7 @@ class Agent:
             last_error=last_error,
             uptime_s=time.monotonic() - self._started,
             deadlock_events=self.controller.deadlock_events,
+            shares=None if self.controller.shares is None else self.controller.shares.counters,
         )
         self._status_publisher.put(status.encode())
 
@@ -561,6 +583,8 @@ class Agent:
                 self.source.close()
             if self.central is not None:
                 self.central.close()
+            if self.shares is not None:
+                self.shares.close()
             if self._status_publisher is not None:
                 with contextlib.suppress(Exception):
                     self._status_publisher.undeclare()

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 from cbfswarm import wire
 from cbfswarm.agent.neighbors import NeighborPose
 from cbfswarm.agent.pipeline import StepCommand
+from cbfswarm.agent.shares import ShareCounters
 from cbfswarm.agent.staleness import NeighborTrust
 
 __all__ = ["StatusInputs", "agent_status"]
@@ -59,6 +60,7 @@ def agent_status(
     last_error: str | None,
     uptime_s: float,
     deadlock_events: int,
+    shares: ShareCounters | None = None,
 ) -> wire.AgentStatus:
     """The status message of ``inputs`` and the agent's counters."""
     command, own, goal, trust = inputs.command, inputs.own, inputs.goal_in_world, inputs.trust
@@ -98,4 +100,7 @@ def agent_status(
         deadlock_events=deadlock_events,
         stale_neighbors=int(trust.stale.sum()) if trust is not None else 0,
         uncooperative_neighbors=int(trust.uncooperative.sum()) if trust is not None else 0,
+        share_messages=shares.messages_sent if shares is not None else 0,
+        share_fallbacks=shares.fallbacks if shares is not None else 0,
+        share_stale=shares.stale if shares is not None else 0,
     )

@@ -115,6 +115,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     options.add_config_options(parser, SwarmConfig)
     options.add_zenoh_options(parser)
     options.add_fault_options(parser)
+    options.add_share_fault_options(parser)
     _add_driver_options(parser)
 
 
@@ -232,6 +233,8 @@ def run(args: argparse.Namespace) -> int:
         trigger=args.trigger,
         status_period_s=None if not args.status_rate else 1.0 / args.status_rate,
         compiled_kernels=args.compiled_kernels,
+        share_faults=options.share_faults_from_args(args),
+        share_wait_s=args.share_wait,
         known_robots=(
             None
             if args.known_robots is None

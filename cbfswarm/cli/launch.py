@@ -81,6 +81,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     options.add_scenario_options(parser)
     options.add_config_options(parser, SimConfig)
     options.add_fault_options(parser)
+    options.add_share_fault_options(parser)
     options.add_output_options(parser, "results/swarm")
 
 
@@ -104,7 +105,12 @@ def run(args: argparse.Namespace) -> int:
         agent += ["--status-rate", str(args.status_rate)]
     flags = ChildFlags(
         world=[*options.scenario_flags(args), *config_flags(config, SimConfig), *network],
-        agent=[*config_flags(config, SwarmConfig), *network, *agent],
+        agent=[
+            *config_flags(config, SwarmConfig),
+            *network,
+            *agent,
+            *options.share_fault_flags(args),
+        ],
         faults=options.fault_flags(args),
     )
     return launch(args, scenario, config, flags)

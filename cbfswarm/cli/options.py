@@ -373,6 +373,69 @@ def fault_flags(args: argparse.Namespace) -> list[str]:
     return flags + ([] if faults.seed is None else ["--fault-seed", str(faults.seed)])
 
 
+def add_share_fault_options(parser: argparse.ArgumentParser) -> None:
+    """``--share-drop``, ``--share-delay-ms``, ``--share-jitter-ms``, ``--share-wait``."""
+    group = parser.add_argument_group(
+        "adaptive responsibility messages (testing: faults on the share messages an agent "
+        "publishes; seed --fault-seed)"
+    )
+    group.add_argument(
+        "--share-drop",
+        type=non_negative_float,
+        default=0.0,
+        metavar="P",
+        help="probability a share message is lost [default: 0]",
+    )
+    group.add_argument(
+        "--share-delay-ms",
+        type=non_negative_float,
+        default=0.0,
+        metavar="MS",
+        help="delay added to share messages [default: 0]",
+    )
+    group.add_argument(
+        "--share-jitter-ms",
+        type=non_negative_float,
+        default=0.0,
+        metavar="MS",
+        help="extra uniform random delay of share messages in [0, MS) [default: 0]",
+    )
+    group.add_argument(
+        "--share-wait",
+        type=positive_float,
+        default=1.0,
+        metavar="S",
+        help="lockstep: how long a step waits for the neighbours' share messages of the "
+        "previous tick before it falls back without them [default: 1]",
+    )
+
+
+def share_faults_from_args(args: argparse.Namespace) -> FaultConfig | None:
+    """The configured share-message faults, or ``None``."""
+    from cbfswarm.wire.faults import FaultConfig
+
+    config = FaultConfig(
+        drop=getattr(args, "share_drop", 0.0),
+        delay_ms=getattr(args, "share_delay_ms", 0.0),
+        jitter_ms=getattr(args, "share_jitter_ms", 0.0),
+        seed=getattr(args, "fault_seed", None),
+    )
+    return config if config.active else None
+
+
+def share_fault_flags(args: argparse.Namespace) -> list[str]:
+    """The share-fault flags of ``args`` again, for an agent process."""
+    flags = ["--share-wait", repr(getattr(args, "share_wait", 1.0))]
+    faults = share_faults_from_args(args)
+    if faults is None:
+        return flags
+    flags += ["--share-drop", str(faults.drop), "--share-delay-ms", str(faults.delay_ms)]
+    flags += ["--share-jitter-ms", str(faults.jitter_ms)]
+    if faults.seed is not None and not fault_flags(args):
+        flags += ["--fault-seed", str(faults.seed)]
+    return flags
+
+
 # ------------------------------------------------------------------ outputs
 def add_output_options(
     parser: argparse.ArgumentParser, default_out: str, *, plots: bool = True

@@ -241,6 +241,10 @@ def launch(
     with telemetry.lock:
         infeasible = sum(s.infeasible_count for s in telemetry.latest.values())
         deadlock_events = sum(s.deadlock_events for s in telemetry.latest.values())
+        share_totals = {
+            name: sum(getattr(s, name) for s in telemetry.latest.values())
+            for name in ("share_messages", "share_fallbacks", "share_stale")
+        }
     metrics = replace(
         metrics_from_trajectory(
             trajectory,
@@ -265,6 +269,8 @@ def launch(
         )
         / 1024,
         "telemetry_decode_errors": telemetry.decode_errors,
+        "agent_decode_errors": sum(s.decode_errors for s in telemetry.latest.values()),
+        **share_totals,
         "agent_restarts": {c.name: c.restarts for c in children if c.restarts},
         # Each agent keeps its deadlock rule's state to itself; only detections are
         # reported (in its status), so episode figures are unknown here.

@@ -10,6 +10,7 @@ swarm and one per robot::
     cbfswarm/<swarm>/<robot>/status          AgentStatus    agent -> operator
     cbfswarm/<swarm>/<robot>/desired         DesiredVelocity  agent -> coordinator
     cbfswarm/<swarm>/<robot>/safe_velocity   SafeVelocity   coordinator -> agent
+    cbfswarm/<swarm>/<robot>/shares          ShareClaims    agent -> its neighbours' agents
     cbfswarm/<swarm>/<robot>/alive           liveliness token of the agent
     cbfswarm/<swarm>/sim/tick                SimTick        simulator -> all
     cbfswarm/<swarm>/sim/cell/<mm>/<i>/<j>   SimTick        simulator -> agents in cell
@@ -41,6 +42,7 @@ __all__ = [
     "RESERVED_ROBOT_IDS",
     "ROBOT_TOPICS",
     "SAFE_VELOCITY_TOPIC",
+    "SHARES_TOPIC",
     "SIM_CELL_TOPIC",
     "SIM_NAMESPACE",
     "SIM_TICK_TOPIC",
@@ -58,6 +60,7 @@ __all__ = [
     "pose_key",
     "robot_key",
     "safe_velocity_key",
+    "shares_key",
     "sim_cell_key",
     "sim_tick_key",
     "status_key",
@@ -119,6 +122,7 @@ GOAL_ACK_TOPIC = "goal_ack"
 STATUS_TOPIC = "status"
 DESIRED_TOPIC = "desired"
 SAFE_VELOCITY_TOPIC = "safe_velocity"
+SHARES_TOPIC = "shares"
 ALIVE_TOPIC = "alive"
 SIM_TICK_TOPIC = "tick"
 
@@ -131,6 +135,7 @@ ROBOT_TOPICS = frozenset(
         STATUS_TOPIC,
         DESIRED_TOPIC,
         SAFE_VELOCITY_TOPIC,
+        SHARES_TOPIC,
         ALIVE_TOPIC,
     }
 )
@@ -230,6 +235,11 @@ def desired_key(swarm: str, robot: str) -> str:
 def safe_velocity_key(swarm: str, robot: str) -> str:
     """Key of a robot's :class:`SafeVelocity`: ``cbfswarm/<swarm>/<robot>/safe_velocity``."""
     return robot_key(swarm, robot, SAFE_VELOCITY_TOPIC)
+
+
+def shares_key(swarm: str, robot: str) -> str:
+    """Key of a robot's :class:`ShareClaims`: ``cbfswarm/<swarm>/<robot>/shares``."""
+    return robot_key(swarm, robot, SHARES_TOPIC)
 
 
 def alive_key(swarm: str, robot: str) -> str:

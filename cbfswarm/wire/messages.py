@@ -13,7 +13,7 @@ from types import MappingProxyType
 from typing import Any, NamedTuple, TypeAlias
 
 from cbfswarm.errors import DecodeError
-from cbfswarm.wire.keys import is_valid_id
+from cbfswarm.wire.keys import invalid_parameter, is_valid_id
 from cbfswarm.wire.schema import (
     DUTY,
     FINITE,
@@ -28,6 +28,7 @@ from cbfswarm.wire.schema import (
     bool_check,
     check_version,
     choice,
+    float_check,
     int_check,
     message,
     optional,
@@ -40,6 +41,8 @@ from cbfswarm.wire.schema import (
 )
 
 __all__ = [
+    "MAX_SHARE_CLAIMS",
+    "MAX_SHARE_CLAIM_M2PS",
     "MAX_SIM_TICK_PAYLOAD_BYTES",
     "MAX_SIM_TICK_POSES",
     "MESSAGE_TYPES",
@@ -52,6 +55,7 @@ __all__ = [
     "Message",
     "Pose",
     "SafeVelocity",
+    "ShareClaims",
     "SimTick",
     "WheelCommand",
     "decode_any",
@@ -62,6 +66,13 @@ MAX_SIM_TICK_PAYLOAD_BYTES = 4 << 20
 
 MAX_SIM_TICK_POSES = 10_000
 """Largest number of poses in one :class:`SimTick`."""
+
+MAX_SHARE_CLAIMS = 1024
+"""Most neighbours one :class:`ShareClaims` message may address."""
+
+MAX_SHARE_CLAIM_M2PS = 1e3
+"""Largest accepted ``|q|`` of a share claim (m^2/s). Physical values are below
+``2 * 2 * alpha * exchange radius`` (about 1 m^2/s); anything beyond is corrupt."""
 
 POSE_SOURCES = frozenset({"sim", "mocap", "odometry"})
 """Allowed values of :attr:`Pose.source`."""
@@ -263,6 +274,11 @@ class AgentStatus(MessageBase):
         uncooperative_neighbors: Neighbours in range this robot takes full
             responsibility for (agent dead or frozen, no liveliness token, or pose
             older than the static threshold) (>= 0).
+        share_messages: Adaptive responsibility: scalars this agent has published
+            (one per exchange neighbour per tick) (>= 0).
+        share_fallbacks: Pair-ticks it took its share's lower end for lack of the
+            neighbour's message of the previous tick (>= 0).
+        share_stale: Of those, messages that came but carried another tick (>= 0).
     """
 
     robot: str = wire_field("r", ROBOT)
@@ -294,6 +310,9 @@ class AgentStatus(MessageBase):
     deadlock_events: int = wire_field("dl", int_check, default=0)
     stale_neighbors: int = wire_field("stn", int_check, default=0)
     uncooperative_neighbors: int = wire_field("unc", int_check, default=0)
+    share_messages: int = wire_field("shm", int_check, default=0)
+    share_fallbacks: int = wire_field("shf", int_check, default=0)
+    share_stale: int = wire_field("shx", int_check, default=0)
 
 
 @message("desired")
@@ -409,8 +428,92 @@ class SimTick(MessageBase):
     )
 
 
+def _check_neighbours(value: object) -> tuple[str, ...]:
+    if not isinstance(value, tuple | list):
+        raise FieldError(f"must be an array of robot ids, got {type_name(value)}")
+    if len(value) > MAX_SHARE_CLAIMS:
+        raise FieldError(f"at most {MAX_SHARE_CLAIMS} neighbours, got {len(value)}")
+    ids = tuple(ROBOT(v) for v in value)
+    if len(set(ids)) != len(ids):
+        raise FieldError("duplicate neighbour id")
+    return ids
+
+
+def _check_claims(value: object) -> tuple[float, ...]:
+    if not isinstance(value, tuple | list):
+        raise FieldError(f"must be an array of numbers, got {type_name(value)}")
+    if len(value) > MAX_SHARE_CLAIMS:
+        raise FieldError(f"at most {MAX_SHARE_CLAIMS} claims, got {len(value)}")
+    claims = tuple(SHARE_CLAIM(v) for v in value)
+    return claims
+
+
+SHARE_CLAIM = float_check(-MAX_SHARE_CLAIM_M2PS, MAX_SHARE_CLAIM_M2PS)
+
+
+@message("shares")
+class ShareClaims(MessageBase):
+    """One robot's adaptive-responsibility messages of one tick (topic ``shares``, type
+    tag ``"shares"``; see :mod:`cbfswarm.agent.shares`).
+
+    One scalar per neighbour in the exchange set: ``claims[k]`` is robot ``robot``'s
+    message ``q`` (m^2/s) to ``neighbors[k]`` for the pair's split at ``tick + 1``. A
+    receiver reads only its own entry and drops the message (counted) if the key's
+    robot is not ``robot``, the sender is not on the roster, or a value is out of range.
+
+    Attributes:
+        robot: Sender's id (must be the key's robot).
+        tick: Tick the messages were computed at (the simulator's tick), >= 0.
+        stamp_s: Time of publication, seconds (>= 0).
+        neighbors: Ids of the neighbours addressed (distinct, not ``robot``).
+        claims: One ``q`` per neighbour, finite, ``|q| <=`` :data:`MAX_SHARE_CLAIM_M2PS`.
+    """
+
+    robot: str = wire_field("r", ROBOT)
+    tick: int = wire_field("k", int_check)
+    stamp_s: float = wire_field("s", NON_NEGATIVE)
+    neighbors: tuple[str, ...] = wire_field("n", _check_neighbours, default=())
+    claims: tuple[float, ...] = wire_field("q", _check_claims, default=())
+
+    def __post_init__(self) -> None:
+        MessageBase.__post_init__(self)
+        try:
+            _check_share_entries(self.robot, self.neighbors, self.claims)
+        except FieldError as error:
+            raise invalid_parameter("claims", self.claims, error.reason) from None
+
+    @classmethod
+    def from_wire(cls, data: dict[Any, Any], n_header: int) -> ShareClaims:
+        # (the slotted dataclass is a new class: zero-argument super() would not find it)
+        message = super(ShareClaims, cls).from_wire(data, n_header)  # noqa: UP008
+        _check_share_entries(message.robot, message.neighbors, message.claims)
+        return message
+
+    def claim_for(self, robot: str) -> float | None:
+        """The message for ``robot``, or None if it is not addressed."""
+        try:
+            return self.claims[self.neighbors.index(robot)]
+        except ValueError:
+            return None
+
+
+def _check_share_entries(robot: str, neighbors: tuple[str, ...], claims: tuple[float, ...]) -> None:
+    if len(neighbors) != len(claims):
+        raise FieldError(f"{len(neighbors)} neighbours but {len(claims)} claims")
+    if robot in neighbors:
+        raise FieldError(f"robot {robot!r} addresses itself")
+
+
 Message: TypeAlias = (
-    Pose | WheelCommand | Goal | GoalAck | AgentStatus | DesiredVelocity | SafeVelocity | SimTick
+    Pose
+    | WheelCommand
+    | Goal
+    | GoalAck
+    | AgentStatus
+    | DesiredVelocity
+    | SafeVelocity
+    | SimTick
+    | ShareClaims
 )
 """Any message of the protocol."""
 
@@ -426,6 +529,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             DesiredVelocity,
             SafeVelocity,
             SimTick,
+            ShareClaims,
         )
     }
 )

@@ -7,7 +7,7 @@ who                 may put (router ingress)
 ==================  =========================================================
 coordinator         ``cbfswarm/S/*/goal``, ``cbfswarm/S/*/safe_velocity``
 simulator           ``cbfswarm/S/*/pose``, ``cbfswarm/S/sim/tick``, ``cbfswarm/S/sim/cell/**``
-agent of robot R    ``cbfswarm/S/R/{wheels,goal_ack,status,desired}`` and the
+agent of robot R    ``cbfswarm/S/R/{wheels,goal_ack,status,desired,shares}`` and the
                     liveliness token ``cbfswarm/S/R/alive``
 every role          subscribe (and liveliness-subscribe/query) to ``cbfswarm/S/**``
 ==================  =========================================================
@@ -97,6 +97,7 @@ def access_control(swarm: str, robots: Sequence[str]) -> dict[str, Any]:
                     wire.goal_ack_key(swarm, robot),
                     wire.status_key(swarm, robot),
                     wire.desired_key(swarm, robot),
+                    wire.shares_key(swarm, robot),
                 ],
             }
         )
