@@ -53,6 +53,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="safety filter of every run [default: local]",
     )
     parser.add_argument(
+        "--responsibility",
+        choices=("adaptive", "half"),
+        default="adaptive",
+        help="local filter: adaptive or half-shared responsibility [default: adaptive]",
+    )
+    parser.add_argument(
+        "--speed-limit",
+        choices=("box", "disc"),
+        default="box",
+        help="speed limit of every run: box (|u|_inf <= 0.2) or disc (||u|| <= 0.2) [default: box]",
+    )
+    parser.add_argument(
+        "--mix",
+        choices=("default", "hard"),
+        default="default",
+        help="default: the deadlock suite (N <= 24, gamma 1); hard: issue 13's families (grid "
+        "permutations at pitch 1.3-2.5 Ds, goals 1.6 Ds apart, circle swaps, grid to circle; "
+        "N 2-48, gamma 0.1-3, dt 0.01-0.05) [default: default]",
+    )
+    parser.add_argument(
         "--deadlock",
         choices=("right_hand", "none"),
         default="right_hand",
@@ -104,8 +124,8 @@ def run(args: argparse.Namespace) -> int:
     jobs = args.jobs if args.jobs is not None else max(1, min(2, os.cpu_count() or 1))
     if args.fail_below is not None and not 0.0 <= args.fail_below <= 1.0:
         raise InvalidParameterError("fail_below", args.fail_below, "must be in [0, 1]")
-    cases = draw_suite(args.count, args.seed, args.goal_spacing)
-    cases += [] if args.no_named else named_cases()
+    cases = draw_suite(args.count, args.seed, args.goal_spacing, args.mix)
+    cases += [] if args.no_named or args.mix == "hard" else named_cases()
     if args.only:
         known = {case.name for case in cases}
         missing = sorted(set(args.only) - known)
@@ -113,8 +133,10 @@ def run(args: argparse.Namespace) -> int:
             raise InvalidParameterError("only", missing, "no such case in this suite")
         cases = [case for case in cases if case.name in set(args.only)]
     command = (
-        f"cbfswarm suite --count {args.count} --seed {args.seed} --filter {args.filter} "
-        f"--deadlock {args.deadlock} --goal-spacing {args.goal_spacing:g}"
+        f"cbfswarm suite --count {args.count} --seed {args.seed} --mix {args.mix} "
+        f"--filter {args.filter} --responsibility {args.responsibility} "
+        f"--speed-limit {args.speed_limit} --deadlock {args.deadlock} "
+        f"--goal-spacing {args.goal_spacing:g}"
         + (" --no-named" if args.no_named else "")
         + "".join(f" --only {name}" for name in args.only or [])
         + f" --out {args.out}"
@@ -124,7 +146,15 @@ def run(args: argparse.Namespace) -> int:
     update, close = progress_bar(len(cases), "suite", args.quiet, unit="case")
     started = time.perf_counter()
     try:
-        records = run_suite(cases, args.filter, args.deadlock, jobs, update)
+        records = run_suite(
+            cases,
+            args.filter,
+            args.deadlock,
+            jobs,
+            update,
+            responsibility=args.responsibility,
+            speed_limit=args.speed_limit,
+        )
     finally:
         close()
     summary = summarize(records)
@@ -135,6 +165,9 @@ def run(args: argparse.Namespace) -> int:
         "count": args.count,
         "goal_spacing_factor": args.goal_spacing,
         "filter": args.filter,
+        "responsibility": args.responsibility,
+        "speed_limit": args.speed_limit,
+        "mix": args.mix,
         "deadlock": args.deadlock,
         "jobs": jobs,
         "wall_time_s": time.perf_counter() - started,

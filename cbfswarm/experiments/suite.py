@@ -25,6 +25,12 @@ Filter: local by default. Named extra cases (not part of the randomized count, r
 apart) add the dense circle of 64 robots on a 2 m radius and the exactly symmetric
 head-on pair and circle swaps.
 
+``--mix hard`` draws issue 13's harder families instead (grid permutations at pitches
+down to 1.3 Ds, random goals 1.6 Ds apart, circle swaps, grid-to-circle formation changes;
+N up to 48, gamma 0.1-3 1/s, dt 0.01-0.05 s; see :mod:`.suite_families`). Every record
+carries a verdict: ``finished``, ``stuck`` (no robot moved 1 mm in the last 5 s) or
+``out_of_time``.
+
 Per case the suite records whether it finished, the makespan, the smallest pair
 distance, collisions, deadlock detections, episodes, resolutions, unresolved episodes
 and the time robots spent blocked. Outputs in ``--out``: ``suite.json`` and
@@ -46,11 +52,14 @@ from numpy.typing import NDArray
 
 from cbfswarm import _validation
 from cbfswarm.errors import InvalidParameterError
+from cbfswarm.experiments import suite_families as hard
 from cbfswarm.sim.runner import SimConfig, simulate
 from cbfswarm.sim.scenarios import Scenario, circle_swap, crossing_groups, head_on
 
 __all__ = [
+    "ALL_KINDS",
     "KINDS",
+    "MIXES",
     "SuiteCase",
     "draw_case",
     "draw_suite",
@@ -62,10 +71,14 @@ __all__ = [
 ]
 
 FloatArray = NDArray[np.float64]
-Kind = Literal["random", "circle", "head_on", "antipodal", "crossing"]
+Kind = Literal["random", "circle", "head_on", "antipodal", "crossing", "grid_perm", "grid_circle"]
 Dynamics = Literal["single", "unicycle"]
+Mix = Literal["default", "hard"]
 
 KINDS: tuple[Kind, ...] = ("random", "circle", "head_on", "antipodal", "crossing")
+"""Kinds of the default mix."""
+ALL_KINDS: tuple[Kind, ...] = (*KINDS, "grid_perm", "grid_circle")
+MIXES: tuple[Mix, ...] = ("default", "hard")
 KIND_WEIGHTS = (0.40, 0.25, 0.10, 0.15, 0.10)
 SAFETY_DISTANCE_M = 0.17
 """Ds of every suite run (the default of :class:`~cbfswarm.sim.runner.SimConfig`)."""
@@ -111,6 +124,9 @@ class SuiteCase:
             goals (m).
         distance_m: ``crossing``: distance of each group from the origin (m).
         named: A named extra case, reported apart from the randomized ones.
+        pitch_m: ``grid_perm``/``grid_circle``: grid pitch (m).
+        gamma_per_s: CBF gain of the case (1/s); ``None``: SimConfig's default.
+        dt_s: Control step of the case (s); ``None``: SimConfig's default.
     """
 
     name: str
@@ -126,10 +142,13 @@ class SuiteCase:
     spacing_m: float = 0.0
     distance_m: float = 0.0
     named: bool = False
+    pitch_m: float = 0.0
+    gamma_per_s: float | None = None
+    dt_s: float | None = None
 
     def __post_init__(self) -> None:
-        if self.kind not in KINDS:
-            raise InvalidParameterError("kind", self.kind, f"must be one of {KINDS}")
+        if self.kind not in ALL_KINDS:
+            raise InvalidParameterError("kind", self.kind, f"must be one of {ALL_KINDS}")
         if self.dynamics not in ("single", "unicycle"):
             raise InvalidParameterError("dynamics", self.dynamics, "must be single or unicycle")
         if not isinstance(self.max_steps, int) or self.max_steps < 1:
@@ -151,6 +170,14 @@ class SuiteCase:
             cos, sin = math.cos(self.angle_rad), math.sin(self.angle_rad)
             turn = np.array([[cos, sin], [-sin, cos]])
             scenario = _scenario(self.name, line.start_positions @ turn, line.goals @ turn)
+        elif self.kind == "grid_perm":
+            starts, goals = hard.grid_permutation_points(rng, self.agents, self.pitch_m)
+            scenario = _scenario(self.name, starts, goals)
+        elif self.kind == "grid_circle":
+            starts, goals = hard.grid_circle_points(
+                rng, self.agents, self.pitch_m, SAFETY_DISTANCE_M
+            )
+            scenario = _scenario(self.name, starts, goals)
         elif self.kind == "antipodal":
             starts = _antipodal_starts(rng, self.agents, self.radius_m)
             goals = -starts  # exact antipodes (negation is exact in floating point)
@@ -167,10 +194,21 @@ class SuiteCase:
             scenario.robot_ids,
         )
 
-    def config(self, filter_name: str = "local", deadlock: str = "right_hand") -> SimConfig:
+    def config(
+        self,
+        filter_name: str = "local",
+        deadlock: str = "right_hand",
+        responsibility: str = "adaptive",
+        speed_limit: str = "box",
+    ) -> SimConfig:
         """The simulator settings of the case (defaults apart from these)."""
+        defaults = SimConfig()
         return SimConfig(
             filter=filter_name,  # type: ignore[arg-type]
+            responsibility=responsibility,  # type: ignore[arg-type]
+            speed_limit=speed_limit,  # type: ignore[arg-type]
+            gamma_per_s=defaults.gamma_per_s if self.gamma_per_s is None else self.gamma_per_s,
+            dt_s=defaults.dt_s if self.dt_s is None else self.dt_s,
             dynamics=self.dynamics,
             max_steps=self.max_steps,
             deadlock=deadlock,  # type: ignore[arg-type]
@@ -328,12 +366,62 @@ def _with(case: SuiteCase, **changes: Any) -> SuiteCase:
     return SuiteCase(**{**asdict(case), **changes})
 
 
+def draw_hard_case(suite_seed: int, index: int) -> SuiteCase:
+    """Case ``index`` of the hard mix (:mod:`.suite_families`), from
+    ``default_rng([suite_seed, 13, index])``."""
+    rng = np.random.default_rng([suite_seed, 13, index])
+    drawn = hard.draw_hard_parameters(rng)
+    kind: Kind = drawn["kind"]  # type: ignore[assignment]
+    agents = int(drawn["agents"])
+    gamma, dt = float(drawn["gamma"]), float(drawn["dt"])
+    ds = SAFETY_DISTANCE_M
+    seed = int(rng.integers(0, 2**31 - 1))
+    name = f"h{index:03d}-{kind}{agents}"
+    common = {"gamma_per_s": gamma, "dt_s": dt}
+    if kind in ("grid_perm", "grid_circle"):
+        pitch = round(float(rng.uniform(*hard.PITCH_RANGE_DS)) * ds, 5)
+        case = SuiteCase(name, kind, agents, seed, pitch_m=pitch, **common)
+    elif kind == "random":
+        goal_spacing = round(hard.HARD_GOAL_SPACING_DS * ds, 6)
+        density = float(rng.uniform(0.04, 0.22))
+        arena = max(
+            1.0,
+            math.sqrt(agents * math.pi * (ds / 2.0) ** 2 / density),
+            math.sqrt(agents * math.pi * (goal_spacing / 2.0) ** 2 / GOAL_COVERAGE),
+        )
+        case = SuiteCase(
+            name, kind, agents, seed, arena_m=round(arena, 4), spacing_m=goal_spacing, **common
+        )
+    else:
+        noise = float(rng.choice([0.0, 0.001, 0.01]))
+        smallest = max(0.5, 1.25 * ds / (2.0 * math.sin(math.pi / agents)))
+        radius = round(smallest + float(rng.uniform(0.0, 0.6)), 4)
+        case = SuiteCase(name, kind, agents, seed, radius_m=radius, noise_m=noise, **common)
+    scenario = case.build()
+    for _ in range(100):
+        if _apart(scenario.start_positions) and _apart(scenario.goals):
+            break
+        case = _with(case, seed=int(rng.integers(0, 2**31 - 1)))
+        scenario = case.build()
+    else:  # pragma: no cover - the spacings above leave room
+        raise InvalidParameterError("case", case.name, "no valid draw in 100 tries")
+    return _with(case, max_steps=_budget(scenario.start_positions, scenario.goals, dt))
+
+
 def draw_suite(
-    count: int = DEFAULT_COUNT, seed: int = 0, goal_spacing_factor: float = GOAL_SPACING_FACTOR
+    count: int = DEFAULT_COUNT,
+    seed: int = 0,
+    goal_spacing_factor: float = GOAL_SPACING_FACTOR,
+    mix: Mix = "default",
 ) -> list[SuiteCase]:
-    """The randomized suite: cases ``0 .. count-1`` of the suite with this seed."""
+    """The randomized suite: cases ``0 .. count-1`` of the suite with this seed (``mix``:
+    ``default`` or issue 13's ``hard`` families)."""
     if not isinstance(count, int) or isinstance(count, bool) or count < 1:
         raise InvalidParameterError("count", count, "must be an integer >= 1")
+    if mix not in MIXES:
+        raise InvalidParameterError("mix", mix, f"must be one of {MIXES}")
+    if mix == "hard":
+        return [draw_hard_case(seed, index) for index in range(count)]
     return [draw_case(seed, index, goal_spacing_factor) for index in range(count)]
 
 
@@ -351,15 +439,25 @@ def named_cases() -> list[SuiteCase]:
 
 
 def run_case(
-    case: SuiteCase, filter_name: str = "local", deadlock: str = "right_hand"
+    case: SuiteCase,
+    filter_name: str = "local",
+    deadlock: str = "right_hand",
+    responsibility: str = "adaptive",
+    speed_limit: str = "box",
 ) -> dict[str, Any]:
     """Simulate one case and return its record (JSON-ready)."""
     scenario = case.build()
-    config = case.config(filter_name, deadlock)
+    config = case.config(filter_name, deadlock, responsibility, speed_limit)
     started = time.perf_counter()
-    metrics = simulate(scenario, config, lone_baseline=False).metrics
+    result = simulate(scenario, config, lone_baseline=False, stop=hard.stuck_stopper(config.dt_s))
+    metrics = result.metrics
+    speeds = np.linalg.norm(result.trajectory.safe, axis=2) if metrics.steps else np.zeros(0)
     return {
         **asdict(case),
+        "filter": filter_name,
+        "responsibility": responsibility if filter_name == "local" else None,
+        "speed_limit": speed_limit,
+        "verdict": hard.verdict(metrics.reached_all, result.trajectory.positions, config.dt_s),
         "finished": metrics.reached_all,
         "makespan_s": metrics.reach_time_s,
         "steps": metrics.steps,
@@ -375,11 +473,14 @@ def run_case(
         "deadlock_unresolved": metrics.deadlock_unresolved,
         "deadlock_blocked_s": metrics.deadlock_blocked_s,
         "perturbed_fraction": metrics.perturbed_fraction,
+        "robot_steps_above_speed": int(np.count_nonzero(speeds > SPEED_MPS * (1.0 + 1e-9))),
+        "share_fallbacks": metrics.share_fallbacks,
+        "max_pair_excess": metrics.max_pair_excess,
         "wall_time_s": time.perf_counter() - started,
     }
 
 
-def _run_one(job: tuple[SuiteCase, str, str]) -> dict[str, Any]:
+def _run_one(job: tuple[SuiteCase, str, str, str, str]) -> dict[str, Any]:
     return run_case(*job)
 
 
@@ -389,12 +490,19 @@ def run_suite(
     deadlock: str = "right_hand",
     jobs: int = 1,
     progress: Callable[[int], None] | None = None,
+    responsibility: str = "adaptive",
+    speed_limit: str = "box",
 ) -> list[dict[str, Any]]:
     """Run every case (``jobs`` worker processes) and return the records in order."""
     if not isinstance(jobs, int) or jobs < 1:
         raise InvalidParameterError("jobs", jobs, "must be an integer >= 1")
-    SimConfig(filter=filter_name, deadlock=deadlock)  # type: ignore[arg-type]  # validates
-    work = [(case, filter_name, deadlock) for case in cases]
+    SimConfig(
+        filter=filter_name,  # type: ignore[arg-type]
+        deadlock=deadlock,  # type: ignore[arg-type]
+        responsibility=responsibility,  # type: ignore[arg-type]
+        speed_limit=speed_limit,  # type: ignore[arg-type]
+    )  # validates
+    work = [(case, filter_name, deadlock, responsibility, speed_limit) for case in cases]
     records: list[dict[str, Any]] = []
     results: Iterator[dict[str, Any]]
     if jobs == 1:
@@ -438,6 +546,8 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
         return {
             "cases": len(rows),
             "finished": len(finished),
+            "stuck": sum(1 for r in rows if r.get("verdict") == "stuck"),
+            "out_of_time": sum(1 for r in rows if r.get("verdict") == "out_of_time"),
             "completion_rate": len(finished) / len(rows) if rows else None,
             "median_makespan_s": float(np.median(makespans)) if makespans else None,
             "max_makespan_s": max(makespans) if makespans else None,
@@ -454,7 +564,9 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
     single = [r for r in randomized if r["dynamics"] == "single"]
     return {
         "overall": block(randomized),
-        "by_kind": {kind: block([r for r in randomized if r["kind"] == kind]) for kind in KINDS},
+        "by_kind": {
+            kind: block([r for r in randomized if r["kind"] == kind]) for kind in ALL_KINDS
+        },
         "by_dynamics": {
             "single": block(single),
             "unicycle": block([r for r in randomized if r["dynamics"] == "unicycle"]),
@@ -478,7 +590,7 @@ def markdown(document: dict[str, Any]) -> str:
     def row(label: str, b: dict[str, Any]) -> str:
         rate = b["completion_rate"]
         return (
-            f"| {label} | {b['cases']} | {b['finished']} | "
+            f"| {label} | {b['cases']} | {b['finished']} | {b['stuck']} | {b['out_of_time']} | "
             f"{_percent(rate)} | {num(b['median_makespan_s'], 1)} | "
             f"{num(b['max_makespan_s'], 1)} | {num(b['min_distance_m'], 4)} | "
             f"{b['collision_cases']} | {b['deadlock_events']} | {b['deadlock_episodes']} | "
@@ -491,22 +603,32 @@ def markdown(document: dict[str, Any]) -> str:
         "# cbfswarm suite",
         "",
         f"Command: `{document['command']}`  ",
-        f"{overall['cases']} randomized cases, seed {document['seed']}, filter "
-        f"{document['filter']}, deadlock rule {document['deadlock']}; "
+        f"{overall['cases']} randomized cases ({document.get('mix', 'default')} mix), seed "
+        f"{document['seed']}, filter {document['filter']}"
+        + (
+            f" ({document.get('responsibility')} responsibility)"
+            if document["filter"] == "local"
+            else ""
+        )
+        + f", speed limit {document.get('speed_limit', 'box')}, deadlock rule "
+        f"{document['deadlock']}; "
         f"{document['wall_time_s']:.0f} s wall time with {document['jobs']} jobs.",
         "",
         f"**Completion: {overall['finished']}/{overall['cases']} = "
         f"{_percent(overall['completion_rate'])}** (target {100 * TARGET_RATE:.0f} %).",
         "",
-        "Finished: every robot within the goal tolerance before the case's step limit. "
+        "Finished: every robot within the goal tolerance before the case's step limit; "
+        "stuck: not finished and no robot moved 1 mm in the last 5 s; out of time: the "
+        "others (still moving). "
         "Makespan: time until then (s). Collisions: cases with a pair closer than Ds "
         "(single integrators never; unicycles can dip below, see README). Deadlock: "
         "detections, episodes (a robot found blocked), resolved (it then got "
         "`resolved_m` closer to its goal), unresolved at the end, robot-seconds blocked.",
         "",
-        "| cases | n | finished | rate | median makespan | max makespan | min distance "
-        "| collision cases | detections | episodes | resolved | unresolved | blocked s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| cases | n | finished | stuck | out of time | rate | median makespan | max makespan "
+        "| min distance | collision cases | detections | episodes | resolved | unresolved "
+        "| blocked s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         row("all", overall),
     ]
     lines += [row(kind, b) for kind, b in summary["by_kind"].items() if b["cases"]]
@@ -533,7 +655,7 @@ def markdown(document: dict[str, Any]) -> str:
         lines.append("None.")
     for r in unfinished:
         lines.append(
-            f"- `{r['name']}` ({r['dynamics']}, seed {r['seed']}): "
+            f"- `{r['name']}` ({r['dynamics']}, seed {r['seed']}, {r.get('verdict')}): "
             f"{r['agents_at_goal']}/{r['agents']} at goal after {r['steps']} steps, "
             f"{r['deadlock_unresolved']} unresolved episodes; rerun with "
             f"`cbfswarm suite --seed {document['seed']} --only {r['name']}`"

@@ -146,6 +146,7 @@ def simulate(
     progress: Callable[[int], None] | None = None,
     lone_baseline: bool = True,
     observer: Callable[[int, FloatArray, FloatArray, FloatArray], None] | None = None,
+    stop: Callable[[int, FloatArray], bool] | None = None,
 ) -> SimResult:
     """Run a scenario in-process and return its trajectory and metrics.
 
@@ -158,6 +159,8 @@ def simulate(
             local solution with the central optimum in the same state).
         lone_baseline: Also run every robot alone (filter ``none``) to get the lone
             reach time that ``reach_time_ratio`` compares against.
+        stop: Called after each step as ``stop(steps, positions)``; the run ends early
+            when it returns true (e.g. a suite's stuck detection).
     """
     count = scenario.count
     params = config.filter_params()
@@ -208,6 +211,8 @@ def simulate(
             reach_step = step + 1
         if progress is not None:
             progress(step + 1)
+        if stop is not None and reach_step is None and stop(step + 1, positions):
+            break
 
     steps = len(desired_log)
     trajectory = Trajectory(
