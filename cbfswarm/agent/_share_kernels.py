@@ -125,6 +125,14 @@ def fresh_share_lo(bound, lo_lo, lo_hi):
     return min(max(0.5 * bound, lo_lo), bound - lo_hi)
 
 
+@_jit
+def message(usage, target, dual, relaxation):
+    """The message ``q = r a u^A + (1 - r) s + w`` (over-relaxed ADMM; r = 1: plain)."""
+    if relaxation == 1.0:
+        return usage + dual
+    return relaxation * usage + (1.0 - relaxation) * target + dual
+
+
 # ------------------------------------------------------------------------ robot update
 
 
@@ -308,6 +316,7 @@ def _adaptive_step(
     got_lo,
     got_hi,
     plan,
+    relaxation,
 ):
     """One tick of adaptive responsibility for N robots (see :func:`adaptive_step`)."""
     count = positions.shape[0]
@@ -389,7 +398,9 @@ def _adaptive_step(
         y_hi[p] = yh
         max_excess = max(max_excess, (yl + yh - bound) / (1.0 + abs(bound)))
 
-    # Rows per robot, ordered by the other robot's rank (as an agent orders them).
+    # Rows per robot, ordered by the other robot's rank (as an agent orders them): each
+    # robot's slots in pair order, then an insertion sort of slot indices by rank (no
+    # swaps when the rank is the index order, the pairs' own order).
     row_start = np.zeros(count + 1, dtype=np.int64)
     for p in range(pairs):
         row_start[lo[p] + 1] += 1
@@ -398,47 +409,47 @@ def _adaptive_step(
         row_start[i + 1] += row_start[i]
     fill = row_start[:-1].copy()
     rows = 2 * pairs
+    slot_pair = np.empty(rows, dtype=np.int64)  # pair of each slot; side: sign of index
+    slot_key = np.empty(rows, dtype=np.int64)
+    for p in range(pairs):
+        r = fill[lo[p]]
+        fill[lo[p]] += 1
+        slot_pair[r] = 2 * p
+        slot_key[r] = rank[hi[p]]
+        r = fill[hi[p]]
+        fill[hi[p]] += 1
+        slot_pair[r] = 2 * p + 1
+        slot_key[r] = rank[lo[p]]
+    for i in range(count):
+        for r in range(row_start[i] + 1, row_start[i + 1]):
+            key = slot_key[r]
+            value = slot_pair[r]
+            t = r - 1
+            while t >= row_start[i] and slot_key[t] > key:
+                slot_key[t + 1] = slot_key[t]
+                slot_pair[t + 1] = slot_pair[t]
+                t -= 1
+            slot_key[t + 1] = key
+            slot_pair[t + 1] = value
     row_normal = np.empty((rows, 2))
     row_target = np.empty(rows)
     row_penalty = np.empty(rows)
     row_share = np.empty(rows)
     row_reach = np.empty(rows)
-    row_other_rank = np.empty(rows, dtype=np.int64)
     row_pair = np.empty(rows, dtype=np.int64)
     row_is_lo = np.empty(rows, dtype=np.bool_)
-    for p in range(pairs):
-        penalty = rho / (normal[p, 0] * normal[p, 0] + normal[p, 1] * normal[p, 1])
-        for side in range(2):
-            owner = lo[p] if side == 0 else hi[p]
-            r = fill[owner]
-            fill[owner] += 1
-            sign = -1.0 if side == 0 else 1.0
-            row_normal[r, 0] = sign * normal[p, 0]
-            row_normal[r, 1] = sign * normal[p, 1]
-            row_target[r] = (s_lo[p] - w_lo[p]) if side == 0 else (s_hi[p] - w_hi[p])
-            row_penalty[r] = penalty
-            row_share[r] = y_lo[p] if side == 0 else y_hi[p]
-            row_reach[r] = reach[p]
-            row_other_rank[r] = rank[hi[p]] if side == 0 else rank[lo[p]]
-            row_pair[r] = p
-            row_is_lo[r] = side == 0
-    for i in range(count):  # insertion sort of each robot's rows by the other's rank
-        for r in range(row_start[i] + 1, row_start[i + 1]):
-            t = r
-            while t > row_start[i] and row_other_rank[t - 1] > row_other_rank[t]:
-                for field in range(2):
-                    row_normal[t, field], row_normal[t - 1, field] = (
-                        row_normal[t - 1, field],
-                        row_normal[t, field],
-                    )
-                row_target[t], row_target[t - 1] = row_target[t - 1], row_target[t]
-                row_penalty[t], row_penalty[t - 1] = row_penalty[t - 1], row_penalty[t]
-                row_share[t], row_share[t - 1] = row_share[t - 1], row_share[t]
-                row_reach[t], row_reach[t - 1] = row_reach[t - 1], row_reach[t]
-                row_other_rank[t], row_other_rank[t - 1] = row_other_rank[t - 1], row_other_rank[t]
-                row_pair[t], row_pair[t - 1] = row_pair[t - 1], row_pair[t]
-                row_is_lo[t], row_is_lo[t - 1] = row_is_lo[t - 1], row_is_lo[t]
-                t -= 1
+    for r in range(rows):
+        p = slot_pair[r] // 2
+        is_lo = slot_pair[r] % 2 == 0
+        sign = -1.0 if is_lo else 1.0
+        row_normal[r, 0] = sign * normal[p, 0]
+        row_normal[r, 1] = sign * normal[p, 1]
+        row_target[r] = (s_lo[p] - w_lo[p]) if is_lo else (s_hi[p] - w_hi[p])
+        row_penalty[r] = rho / (normal[p, 0] * normal[p, 0] + normal[p, 1] * normal[p, 1])
+        row_share[r] = y_lo[p] if is_lo else y_hi[p]
+        row_reach[r] = reach[p]
+        row_pair[r] = p
+        row_is_lo[r] = is_lo
 
     n_limit = limit_bounds.shape[0]
     width = 0
@@ -476,9 +487,9 @@ def _adaptive_step(
             usage = row_normal[r, 0] * ax + row_normal[r, 1] * ay
             p = row_pair[r]
             if row_is_lo[r]:
-                q_lo[p] = usage + w_lo[p]
+                q_lo[p] = message(usage, s_lo[p], w_lo[p], relaxation)
             else:
-                q_hi[p] = usage + w_hi[p]
+                q_hi[p] = message(usage, s_hi[p], w_hi[p], relaxation)
             if row_share[r] < row_reach[r]:
                 A[m, 0] = row_normal[r, 0]
                 A[m, 1] = row_normal[r, 1]
@@ -530,7 +541,8 @@ def adaptive_step(*args: Any, compiled: bool = True) -> tuple[Any, ...]:
     Ds, gamma, cubic, alpha, disc, anchored, kappa (anchor factor), rho, radius,
     limit normals (L, 2), limit bounds (L,), limit vertices (V, 2), then the previous
     tick's pair state (sorted keys, q_lo, q_hi, w_lo, w_hi, s_lo, s_hi, got_lo, got_hi)
-    and ``plan`` (execute the ADMM iterate's projection, else the desired velocity's).
+    ``plan`` (execute the ADMM iterate's projection, else the desired velocity's) and the
+    over-relaxation factor (1: plain ADMM).
 
     Returns (velocities, feasible, rows, blocked, plans, keys, q_lo, q_hi, w_lo, w_hi,
     s_lo, s_hi, fallbacks, max_pair_excess, min_anchor_slack).

@@ -109,6 +109,7 @@ class AdaptiveLocalFilter:
         self.config = config or ShareConfig()
         self.sensing_radius_m = _validation.positive_or_inf("sensing_radius_m", sensing_radius_m)
         self.robot_ids = None if robot_ids is None else tuple(robot_ids)
+        self._rank = None if self.robot_ids is None else sorted_ids(self.robot_ids)
         self.compiled = _kernels.AVAILABLE if compiled is None else bool(compiled)
         if self.compiled and not _kernels.AVAILABLE:
             raise InvalidParameterError("compiled", compiled, "numba is not installed")
@@ -167,11 +168,7 @@ class AdaptiveLocalFilter:
             velocity = (positions_a - self._previous) / self.dt_s
         if self._previous is not None and len(self._previous) != count:
             self.reset()
-        rank = (
-            sorted_ids(self.robot_ids)
-            if self.robot_ids is not None
-            else np.arange(count, dtype=np.int64)
-        )
+        rank = self._rank if self._rank is not None else np.arange(count, dtype=np.int64)
         params = self.params
         out = sk.adaptive_step(
             sk.contiguous(positions_a),
@@ -200,6 +197,7 @@ class AdaptiveLocalFilter:
             self._got_lo,
             self._got_hi,
             self.config.execute == "plan",
+            self.config.relaxation,
             compiled=self.compiled,
         )
         (velocities, feasible, rows, blocked, plans, keys, q_lo, q_hi, w_lo, w_hi, s_lo, s_hi) = (

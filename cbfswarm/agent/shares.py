@@ -36,8 +36,9 @@ can bind at share 1/2, so the pair exchanges nothing and keeps the half split):
    ``a_ij u <= y_ij`` that can bind and U. A robot the central optimum would move out
    of a neighbour's way thereby moves, which widens the anchored range of the
    neighbour at the next tick (the liveness rule; ``desired`` projects û instead).
-7. **Message** ``q_ij = a_ij u_i^A + w_ij`` tagged t, one float per exchange neighbour
-   (:class:`cbfswarm.wire.ShareClaims`).
+7. **Message** ``q_ij = r a_ij u_i^A + (1 - r) s_ij + w_ij`` tagged t (over-relaxed
+   ADMM, ``r`` = :data:`DEFAULT_RELAXATION`; r = 1 is plain ADMM, ``q`` then "usage plus
+   scaled price"), one float per exchange neighbour (:class:`cbfswarm.wire.ShareClaims`).
 
 Safety (single integrator, every command executed):
 
@@ -96,6 +97,7 @@ from cbfswarm.errors import InvalidParameterError
 
 __all__ = [
     "ANCHOR_MARGIN",
+    "DEFAULT_RELAXATION",
     "DEFAULT_RHO",
     "AgentShares",
     "PairShare",
@@ -114,6 +116,10 @@ Execute = Literal["plan", "desired"]
 DEFAULT_RHO = 2.0
 """ADMM penalty scale (dimensionless; ``rho_ij = rho / ||a_ij||^2``). Measured:
 closed-loop progress is flat over 0.5-8 (benchmarks/README.md)."""
+DEFAULT_RELAXATION = 1.8
+"""ADMM over-relaxation factor. Measured on five compare cases (circle 16 and 32, swaps,
+crossing, circle 16 at gamma 3): closed-loop deviation cost above central 13/15/4/19/33 %
+against 21/19/6/38/52 % without (1.0), makespans equal or shorter."""
 ANCHOR_MARGIN = 1e-9
 """Relative shrink of the anchored lower ends (kappa), against rounding."""
 
@@ -128,11 +134,14 @@ class ShareConfig:
         rho: ADMM penalty scale (> 0).
         execute: ``plan`` (project the ADMM iterate onto the shares: the liveness rule)
             or ``desired`` (project û).
+        relaxation: ADMM over-relaxation factor in (0, 2) (1: plain ADMM); the message
+            becomes ``q = r a u^A + (1 - r) s + w``.
     """
 
     share_range: ShareRangeName = "anchor"
     rho: float = DEFAULT_RHO
     execute: Execute = "plan"
+    relaxation: float = DEFAULT_RELAXATION
 
     def __post_init__(self) -> None:
         if self.share_range not in ("zero", "anchor"):
@@ -140,6 +149,8 @@ class ShareConfig:
         _validation.positive("rho", self.rho)
         if self.execute not in ("plan", "desired"):
             raise InvalidParameterError("execute", self.execute, "must be plan or desired")
+        if not 0.0 < self.relaxation < 2.0:
+            raise InvalidParameterError("relaxation", self.relaxation, "must be in (0, 2)")
 
 
 def resolve_share_range(config: SwarmConfig, exact: bool) -> ShareRangeName:
@@ -425,8 +436,9 @@ class AgentShares:
         )
         claims_out = []
         self._pairs = {}
+        relaxation = self.config.relaxation
         for j, a0, a1, state in pending:
-            state.q = a0 * plan_x + a1 * plan_y + state.w
+            state.q = sk.message(a0 * plan_x + a1 * plan_y, state.s, state.w, relaxation)
             self._pairs[j] = state
             claims_out.append((j, float(state.q)))
         self.counters.messages_sent += len(claims_out)

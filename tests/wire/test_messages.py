@@ -28,6 +28,7 @@ from cbfswarm.wire import (
     Pose,
     RobotKey,
     SafeVelocity,
+    ShareClaims,
     SimTick,
     WheelCommand,
     decode_any,
@@ -144,7 +145,21 @@ sim_ticks = st.builds(
     stamp_s=non_negative,
     poses=st.lists(poses, max_size=8, unique_by=lambda p: p.robot).map(tuple),
 )
+def _share_claims(draw: st.DrawFn) -> ShareClaims:
+    robot = draw(robot_ids)
+    neighbours = draw(
+        st.lists(robot_ids.filter(lambda r: r != robot), max_size=8, unique=True).map(tuple)
+    )
+    claims = tuple(
+        draw(st.floats(-proto.MAX_SHARE_CLAIM_M2PS, proto.MAX_SHARE_CLAIM_M2PS))
+        for _ in neighbours
+    )
+    return ShareClaims(robot, draw(counts), draw(non_negative), neighbours, claims)
+
+
+share_claims = st.composite(_share_claims)()
 messages: st.SearchStrategy[Message] = st.one_of(
+    share_claims,
     poses,
     wheel_commands,
     goals,
@@ -170,6 +185,7 @@ def _valid_examples() -> list[Message]:
         AgentStatus(robot="db01", stamp_s=5.0, tick=9, filter_status="ok", pose_age_s=0.01),
         DesiredVelocity("db01", 6.0, 10, 0.1, 0.2),
         SafeVelocity("db01", 6.5, 10, 0.05, 0.1, "ok"),
+        ShareClaims("db01", 7, 100.0, ("db02", "db03"), (0.012, -0.5)),
         SimTick(7, 0.7, 100.0, (pose, Pose("db02", 12.5, "world", 0.0, 0.0, 0.0, "sim", 7))),
     ]
 
@@ -228,6 +244,7 @@ def test_message_types_cover_every_class() -> None:
         "desired",
         "safe_velocity",
         "sim_tick",
+        "shares",
     }
     for tag, cls in MESSAGE_TYPES.items():
         assert tag == cls.TYPE_TAG
@@ -896,3 +913,45 @@ def test_decode_for_reply_fuzz(data: st.DataObject, goal: Goal, value: object) -
 def test_decode_for_reply_of_random_bytes_raises_only_decode_error(payload: bytes) -> None:
     with contextlib.suppress(DecodeError):
         Goal.decode_for_reply(payload)
+
+
+# --------------------------------------------------------------------------------------
+# ShareClaims (adaptive responsibility)
+# --------------------------------------------------------------------------------------
+
+_SHARES = {"v": 1, "t": "shares", "r": "db01", "k": 7, "s": 1.0, "n": ["db02"], "q": [0.25]}
+
+
+@pytest.mark.parametrize(
+    ("changes", "reason"),
+    [
+        ({"q": [float("nan")]}, "finite"),
+        ({"q": [float("inf")]}, "finite"),
+        ({"q": [1e9]}, "must be in"),
+        ({"q": [True]}, "number"),
+        ({"q": ["0.1"]}, "number"),
+        ({"q": [0.1, 0.2]}, "1 neighbours but 2 claims"),
+        ({"n": ["db02", "db02"], "q": [0.1, 0.2]}, "duplicate"),
+        ({"n": ["db01"]}, "addresses itself"),
+        ({"n": ["sim"]}, "reserved"),
+        ({"n": ["a/b"]}, "does not match"),
+        ({"k": -1}, "tick"),
+        ({"n": "db02"}, "array"),
+    ],
+)
+def test_bad_share_claims_are_rejected(changes: dict[str, Any], reason: str) -> None:
+    error = _decode_error(ShareClaims.decode, _pack({**_SHARES, **changes}))
+    assert error.kind == "shares"
+    assert reason in str(error)
+
+
+def test_share_claims_are_read_per_receiver() -> None:
+    message = ShareClaims.decode(_pack(_SHARES))
+    assert message.claim_for("db02") == 0.25
+    assert message.claim_for("db03") is None
+    with pytest.raises(InvalidParameterError):
+        ShareClaims("db01", 0, 0.0, ("db02",), ())
+    with pytest.raises(InvalidParameterError):
+        ShareClaims("db01", 0, 0.0, ("db02",), (2e3,))
+    assert proto.shares_key("s", "db01") == "cbfswarm/s/db01/shares"
+    assert proto.parse_robot_key("cbfswarm/s/db01/shares").topic == "shares"

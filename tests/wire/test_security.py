@@ -246,6 +246,9 @@ def test_init_refuses_bad_arguments_and_existing_output(tmp_path: Path) -> None:
         init_profile(tmp_path / "file", ["r0"])
 
 
+AGENT_TOPICS = ("wheels", "goal_ack", "status", "desired", "shares")
+
+
 def test_access_rules_give_each_role_only_its_keys() -> None:
     acl = access_control(SWARM, ROBOTS)
     assert acl["enabled"] and acl["default_permission"] == "deny"
@@ -260,8 +263,8 @@ def test_access_rules_give_each_role_only_its_keys() -> None:
     assert allowed == {
         "coordinator": {f"{PREFIX}/*/goal", f"{PREFIX}/*/safe_velocity"},
         "simulator": {f"{PREFIX}/*/pose", f"{PREFIX}/sim/tick", f"{PREFIX}/sim/cell/**"},
-        "agent-r0": {f"{PREFIX}/r0/{t}" for t in ("wheels", "goal_ack", "status", "desired")},
-        "agent-r1": {f"{PREFIX}/r1/{t}" for t in ("wheels", "goal_ack", "status", "desired")},
+        "agent-r0": {f"{PREFIX}/r0/{t}" for t in AGENT_TOPICS},
+        "agent-r1": {f"{PREFIX}/r1/{t}" for t in AGENT_TOPICS},
     }
     assert all(rule["permission"] == "allow" for rule in acl["rules"])
     subjects = {s["id"]: s for s in acl["subjects"]}
