@@ -43,6 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="number of seeds for the seeded cases [default: 2, --quick: 1]",
     )
+    parser.add_argument(
+        "--speed-limit",
+        choices=("box", "disc"),
+        default="box",
+        help="speed limit of every run (every filter gets the same): box (|u|_inf <= alpha) "
+        "or disc (||u|| <= alpha) [default: box]",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar, no table")
 
 
@@ -54,14 +61,17 @@ def run(args: argparse.Namespace) -> int:
     prepare_out_dir(args.out)
 
     if args.quick:
-        runs = quick_suite(args.seeds or 1)
+        runs = quick_suite(args.seeds or 1, speed_limit=args.speed_limit)
     else:
-        runs = default_suite(args.seeds or 2, multiprocess=not args.no_multiprocess)
+        runs = default_suite(
+            args.seeds or 2, multiprocess=not args.no_multiprocess, speed_limit=args.speed_limit
+        )
     command = "cbfswarm compare" + " ".join(
         [""]
         + (["--quick"] if args.quick else [])
         + (["--no-multiprocess"] if args.no_multiprocess and not args.quick else [])
         + ([f"--seeds {args.seeds}"] if args.seeds is not None else [])
+        + ([f"--speed-limit {args.speed_limit}"] if args.speed_limit != "box" else [])
         + [f"--out {args.out}"]
     )
     if not args.quiet:

@@ -24,13 +24,20 @@ from tests.support.launching import (
 
 
 @pytest.mark.parametrize(
-    ("filter_name", "topology"), [("local", "mesh"), ("central", "mesh"), ("local", "router")]
+    ("filter_name", "topology", "responsibility", "agents"),
+    [
+        ("local", "mesh", "adaptive", 4),
+        ("local", "mesh", "half", 4),
+        ("central", "mesh", "adaptive", 4),
+        ("local", "router", "adaptive", 8),
+    ],
 )
 def test_lockstep_swarm_equals_the_in_process_run(
-    tmp_path: Path, filter_name: str, topology: str
+    tmp_path: Path, filter_name: str, topology: str, responsibility: str, agents: int
 ) -> None:
     """Lockstep reproduces the in-process run, with every process a peer of a mesh or
-    a client of the launcher's router."""
+    a client of the launcher's router; adaptive responsibility's messages go over Zenoh
+    (anchored range: lockstep without faults)."""
     out = tmp_path / "lockstep"
     done = launch(
         out,
@@ -38,8 +45,10 @@ def test_lockstep_swarm_equals_the_in_process_run(
         topology,
         "--filter",
         filter_name,
+        "--responsibility",
+        responsibility,
         "--agents",
-        "4",
+        str(agents),
         "--scenario",
         "circle",
         "--clock",
@@ -56,14 +65,53 @@ def test_lockstep_swarm_equals_the_in_process_run(
     assert metrics["collision_steps"] == 0 and metrics["reached_all"]
     assert metrics["min_pair_distance_m"] >= DS - 1e-9
     assert metrics["simulator"]["timeouts"] == 0
+    sharing = filter_name == "local" and responsibility == "adaptive"
+    assert (metrics["share_messages"] > 0) is sharing
+    assert metrics["share_fallbacks"] == 0 and metrics["agent_decode_errors"] == 0
     multi = Trajectory.load(out / "trajectory.npz")
     single = simulate(
-        circle_swap(4, noise_m=0.001, seed=0),
-        SimConfig(filter=filter_name, gamma_per_s=1.0),  # type: ignore[arg-type]
+        circle_swap(agents, noise_m=0.001, seed=0),
+        SimConfig(filter=filter_name, gamma_per_s=1.0, responsibility=responsibility),  # type: ignore[arg-type]
         lone_baseline=False,
     ).trajectory
     assert multi.positions.shape == single.positions.shape
     np.testing.assert_allclose(multi.positions, single.positions, atol=1e-9, rtol=0)
+
+
+def test_lockstep_adaptive_swarm_with_lost_and_late_share_messages(tmp_path: Path) -> None:
+    """Share messages dropped (20 %) and delayed past the agents' wait (jitter up to
+    300 ms, wait 50 ms) over real Zenoh: the lost and late ones are counted, the robots
+    fall back to their lower ends, and no pair gets closer than Ds."""
+    out = tmp_path / "share-faults"
+    done = launch(
+        out,
+        "--agents",
+        "8",
+        "--scenario",
+        "circle",
+        "--clock",
+        "lockstep",
+        "--seed",
+        "1",
+        "--no-plots",
+        "--max-steps",
+        "700",
+        "--share-drop",
+        "0.2",
+        "--share-jitter-ms",
+        "300",
+        "--share-wait",
+        "0.05",
+        "--fault-seed",
+        "3",
+    )
+    assert done.returncode == 0, done.stderr
+    assert_all_stopped(out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["collision_steps"] == 0
+    assert metrics["min_pair_distance_m"] >= DS - 1e-9
+    assert metrics["share_fallbacks"] > 0 and metrics["share_stale"] > 0
+    assert metrics["simulator"]["timeouts"] == 0
 
 
 def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:

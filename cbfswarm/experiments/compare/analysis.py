@@ -309,7 +309,7 @@ def count_stalls(trajectory: Trajectory, config: SimConfig) -> tuple[int, int]:
 
 def scaling_runs(records: list[dict[str, Any]], kind: str) -> list[dict[str, Any]]:
     """Circle runs at the suite's reference settings (gamma = 1 if present, single
-    integrators, default sensing radius) of one filter."""
+    integrators, default sensing radius, adaptive responsibility) of one filter."""
     gammas = {r["gamma_per_s"] for r in records if r["scenario"] == "circle"}
     gamma = 1.0 if 1.0 in gammas else (min(gammas) if gammas else None)
     return [
@@ -320,6 +320,7 @@ def scaling_runs(records: list[dict[str, Any]], kind: str) -> list[dict[str, Any
         and r["dynamics"] == "single"
         and r["gamma_per_s"] == gamma
         and "-R" not in r["variant"]
+        and "-half" not in r["variant"]
     ]
 
 

@@ -129,6 +129,7 @@ def report_markdown(
     ]
     lines += _feasibility_text(records)
     lines += _far_rows_text(records)
+    lines += _responsibility_text(records)
     lines += _conservativeness_text(records)
     lines += _scaling_text(records, fits)
     lines += _safety_text(records)
@@ -273,8 +274,72 @@ def _far_rows_text(records: list[dict[str, Any]]) -> list[str]:
     return [text, ""]
 
 
+def _responsibility_text(records: list[dict[str, Any]]) -> list[str]:
+    """Adaptive vs half-shared responsibility, side by side on the same cases."""
+    by_case: dict[str, dict[str, dict[str, Any]]] = {}
+    for r in records:
+        by_case.setdefault(r["case"], {})[r["variant"]] = r
+    rows = []
+    summary: dict[str, dict[str, list[float]]] = {
+        "local": {"gap": [], "ratio": []},
+        "local-half": {"gap": [], "ratio": []},
+    }
+    finished = {"local": 0, "local-half": 0}
+    for case, variants in by_case.items():
+        central = variants.get("central")
+        adaptive, half = variants.get("local"), variants.get("local-half")
+        if central is None or adaptive is None or half is None:
+            continue
+        cells = [case, _steps(central)]
+        for name, run in (("local", adaptive), ("local-half", half)):
+            finished[name] += bool(run["reached_all"])
+            gap, ratio = run["gap_relative"], run["makespan_ratio_vs_central"]
+            if gap is not None:
+                summary[name]["gap"].append(gap)
+            summary[name]["ratio"].append(ratio if ratio else math.inf)
+            cells += [
+                _steps(run),
+                "-" if ratio is None else f"{ratio:.2f}x",
+                "-" if gap is None else f"{100 * gap:.0f} %",
+            ]
+        rows.append("| " + " | ".join(cells) + " |")
+    if not rows:
+        return []
+    limit = records[0].get("speed_limit", "box")
+    lines = [
+        f"**Adaptive vs half-shared responsibility** (speed limit {limit} for every filter). "
+        "Deviation cost above the central optimum on the same states (gap) and makespan "
+        "over the central one, per case:",
+        "",
+        "| case | central steps | adaptive steps | adaptive / central | adaptive gap | half "
+        "steps | half / central | half gap |",
+        "|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+    for name, label in (("local", "adaptive"), ("local-half", "half-shared")):
+        gaps, ratios = summary[name]["gap"], summary[name]["ratio"]
+        lines.append(
+            f"- {label}: finished {finished[name]} of {len(rows)}; median gap "
+            f"{100 * _median(gaps):.1f} % (range {100 * min(gaps):.1f}-{100 * max(gaps):.1f} %); "
+            f"makespan / central median {_median(ratios):.2f}x (max "
+            f"{max(ratios):.2f}x; inf = not finished)."
+            if gaps
+            else f"- {label}: no gap computed."
+        )
+    return [*lines, ""]
+
+
+def _steps(run: dict[str, Any]) -> str:
+    return str(run["steps"]) if run["reached_all"] else f"not finished ({run['steps']})"
+
+
 def _conservativeness_text(records: list[dict[str, Any]]) -> list[str]:
-    local = [r for r in _local(records) if r["filter"] == "local" and "-R" not in r["variant"]]
+    local = [
+        r
+        for r in _local(records)
+        if r["filter"] == "local" and "-R" not in r["variant"] and "-half" not in r["variant"]
+    ]
     gaps = [r["gap_relative"] for r in local if r["gap_relative"] is not None]
     ratios = [r["makespan_ratio_vs_central"] for r in local if r["makespan_ratio_vs_central"]]
     if not local:
@@ -291,16 +356,17 @@ def _conservativeness_text(records: list[dict[str, Any]]) -> list[str]:
     worst = max(local, key=lambda r: r["gap_relative"] or 0.0)
     unfinished = [r["run_id"] for r in local if not r["reached_all"]]
     lines = [
-        "**How much more conservative the local filter is.** Optimality gap: over the "
+        "**How much more conservative the local filter (adaptive responsibility) is.** "
+        "Optimality gap: over the "
         f"{len(local)} in-process local runs at the no-bind radius, the local solution's "
         "total deviation cost Σ_i ||u_i - û_i||² exceeds the central optimum for the same "
         f"states by a median {100 * _median(gaps):.1f} % (range "
         f"{100 * min(gaps):.1f} to {100 * max(gaps):.1f} %; largest in {worst['run_id']}, "
         f"mean absolute gap {worst['gap_mean_m2ps2']:.4f} m²/s², max "
-        f"{worst['gap_max_m2ps2']:.4f} m²/s²). {sampling}. Each robot takes only half of "
-        "every pair's bound, even when its partner could have taken more, so the velocity "
-        "sets the local QPs allow are a subset of the central feasible set, and the "
-        "closest point in them is farther from û."
+        f"{worst['gap_max_m2ps2']:.4f} m²/s²). {sampling}. Each pair's split moves toward "
+        "the central optimum's by one ADMM iteration per tick, within the range where both "
+        "local QPs stay feasible; the velocity sets the local QPs allow are a subset of the "
+        "central feasible set, and the closest point in them can be farther from û."
         if gaps
         else "No optimality gap was computed.",
         "",

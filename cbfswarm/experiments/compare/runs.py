@@ -73,6 +73,8 @@ def _base_record(spec: RunSpec) -> dict[str, Any]:
         "scenario": spec.scenario,
         "agents": spec.agents,
         "filter": spec.filter,
+        "responsibility": spec.responsibility if spec.is_local else None,
+        "speed_limit": spec.speed_limit,
         "gamma_per_s": spec.gamma_per_s,
         "dynamics": spec.dynamics,
         "seed": spec.seed,
@@ -184,6 +186,10 @@ def _launch_argv(spec: RunSpec, out: Path) -> list[str]:
         spec.dynamics,
         "--max-steps",
         str(spec.max_steps),
+        "--responsibility",
+        spec.responsibility,
+        "--speed-limit",
+        spec.speed_limit,
     ]
     if spec.sensing_radius_m is not None:
         argv += ["--sensing-radius", repr(spec.sensing_radius_m)]

@@ -7,6 +7,7 @@ the runs of one case together and checks that run ids are unique.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -55,6 +56,9 @@ class RunSpec:
         max_steps: Step limit of the run.
         gap_every: Optimality gap every this many steps; ``None``: automatic (every step
             up to N = 32, see :data:`GAP_TARGET_PAIRS`).
+        responsibility: Local filters: ``adaptive`` (the default) or ``half``
+            (variant name ``local-half``), run side by side on every case.
+        speed_limit: ``box`` or ``disc``, the same for every filter of the suite.
     """
 
     scenario: str
@@ -67,6 +71,8 @@ class RunSpec:
     sensing_radius_m: float | None = None
     max_steps: int = 6000
     gap_every: int | None = None
+    responsibility: Literal["adaptive", "half"] = "adaptive"
+    speed_limit: Literal["box", "disc"] = "box"
 
     def __post_init__(self) -> None:
         if self.filter not in ("none", "central", "local", "local-mp"):
@@ -80,6 +86,10 @@ class RunSpec:
         if self.sensing_radius_m is not None and not self.is_local:
             raise InvalidParameterError(
                 "sensing_radius_m", self.sensing_radius_m, "only local filters sense"
+            )
+        if self.responsibility != "adaptive" and not self.is_local:
+            raise InvalidParameterError(
+                "responsibility", self.responsibility, "only local filters share rows"
             )
         if self.gap_every is not None and self.gap_every < 1:
             raise InvalidParameterError("gap_every", self.gap_every, "must be >= 1")
@@ -101,10 +111,12 @@ class RunSpec:
 
     @property
     def variant(self) -> str:
-        """The filter, with the sensing radius if it is not the default."""
+        """The filter (``-half`` for half-shared responsibility), with the sensing radius
+        if it is not the default."""
+        name = self.filter + ("-half" if self.responsibility == "half" else "")
         if self.sensing_radius_m is None:
-            return self.filter
-        return f"{self.filter}-R{self.sensing_radius_m:g}"
+            return name
+        return f"{name}-R{self.sensing_radius_m:g}"
 
     @property
     def run_id(self) -> str:
@@ -119,6 +131,8 @@ class RunSpec:
             gamma_per_s=self.gamma_per_s,
             sensing_radius_m=self.sensing_radius_m,
             max_steps=self.max_steps,
+            responsibility=self.responsibility,
+            speed_limit=self.speed_limit,
         )
 
     def build(self) -> Scenario:
@@ -156,10 +170,19 @@ def _case(
 ) -> list[RunSpec]:
     if scenario == "circle":
         options.setdefault("radius_m", _circle_radius(agents))
-    return [RunSpec(scenario, agents, kind, **options) for kind in filters]
+    runs = [RunSpec(scenario, agents, kind, **options) for kind in filters]
+    # Every in-process local run has its half-shared twin (same case, same limit).
+    runs += [
+        RunSpec(scenario, agents, kind, responsibility="half", **options)
+        for kind in filters
+        if kind == "local"
+    ]
+    return runs
 
 
-def default_suite(seeds: int = 2, multiprocess: bool = True) -> list[RunSpec]:
+def default_suite(
+    seeds: int = 2, multiprocess: bool = True, speed_limit: str = "box"
+) -> list[RunSpec]:
     """The full comparison (about 4 to 6 minutes on 2 cores; see ``docs/compare.md``).
 
     - circle swap N = 4, 8, 16, 32, 64 at gamma = 1 (scaling; seeds for N <= 16);
@@ -168,7 +191,9 @@ def default_suite(seeds: int = 2, multiprocess: bool = True) -> list[RunSpec]:
     - random swaps and crossing groups, 16 robots, every seed;
     - the local filter with a 0.5 m sensing radius (below the no-bind radius) on
       circle 32, swaps 16 and crossing 16;
-    - multi-process local runs (``cbfswarm launch``) of circle 4 and 8.
+    - multi-process local runs (``cbfswarm launch``) of circle 4 and 8;
+    - every in-process local run twice: adaptive and half-shared responsibility;
+    - every run with the same speed limit (``box`` or ``disc``).
     """
     if seeds < 1:
         raise InvalidParameterError("seeds", seeds, "must be >= 1")
@@ -193,10 +218,18 @@ def default_suite(seeds: int = 2, multiprocess: bool = True) -> list[RunSpec]:
     if multiprocess:
         runs += _case("circle", 4, ("local-mp",))
         runs += _case("circle", 8, ("local-mp",))
-    return sorted_runs(runs)
+    return sorted_runs(_with_limit(runs, speed_limit))
 
 
-def quick_suite(seeds: int = 1, multiprocess: bool = False) -> list[RunSpec]:
+def _with_limit(runs: list[RunSpec], speed_limit: str) -> list[RunSpec]:
+    if speed_limit == "box":
+        return runs
+    return [dataclasses.replace(spec, speed_limit=speed_limit) for spec in runs]  # type: ignore[arg-type]
+
+
+def quick_suite(
+    seeds: int = 1, multiprocess: bool = False, speed_limit: str = "box"
+) -> list[RunSpec]:
     """A small suite that finishes in seconds: circle 4 and 8 at gamma = 1, single
     integrators, plus the local filter with a 0.5 m sensing radius on circle 8."""
     if seeds < 1:
@@ -208,7 +241,7 @@ def quick_suite(seeds: int = 1, multiprocess: bool = False) -> list[RunSpec]:
     runs += _case("circle", 8, ("local",), sensing_radius_m=SMALL_SENSING_RADIUS_M)
     if multiprocess:
         runs += _case("circle", 4, ("local-mp",))
-    return sorted_runs(runs)
+    return sorted_runs(_with_limit(runs, speed_limit))
 
 
 def sorted_runs(runs: list[RunSpec]) -> list[RunSpec]:
@@ -225,6 +258,7 @@ def sorted_runs(runs: list[RunSpec]) -> list[RunSpec]:
         key=lambda s: (
             cases[s.case],
             order[s.filter],
+            s.responsibility != "adaptive",
             s.sensing_radius_m is not None,
             s.sensing_radius_m or 0.0,
         ),
