@@ -377,7 +377,7 @@ def draw_hard_case(suite_seed: int, index: int) -> SuiteCase:
     ds = SAFETY_DISTANCE_M
     seed = int(rng.integers(0, 2**31 - 1))
     name = f"h{index:03d}-{kind}{agents}"
-    common = {"gamma_per_s": gamma, "dt_s": dt}
+    common: dict[str, Any] = {"gamma_per_s": gamma, "dt_s": dt}
     if kind in ("grid_perm", "grid_circle"):
         pitch = round(float(rng.uniform(*hard.PITCH_RANGE_DS)) * ds, 5)
         case = SuiteCase(name, kind, agents, seed, pitch_m=pitch, **common)

@@ -28,9 +28,7 @@ from cbfswarm.sim.scenarios import circle_swap
 
 DS = 0.17
 SPEED = 0.2
-PROPERTY = settings(
-    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow]
-)
+PROPERTY = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 def _spread(rng: np.random.Generator, count: int, side_m: float, spacing_m: float) -> np.ndarray:
@@ -263,7 +261,8 @@ def test_agents_in_lockstep_equal_the_batched_filter(share_range: str) -> None:
     x = scenario.start_positions.copy()
     batched = [x.copy()]
     for _ in range(steps):
-        x = x + 0.033 * adaptive.filter_batch(x, controller.command_batch(x, scenario.goals)).velocities
+        desired = controller.command_batch(x, scenario.goals)
+        x = x + 0.033 * adaptive.filter_batch(x, desired).velocities
         batched.append(x.copy())
     np.testing.assert_allclose(agents_trajectory, np.array(batched), atol=1e-12, rtol=0)
     assert worst <= 0.0

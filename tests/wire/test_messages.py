@@ -145,14 +145,15 @@ sim_ticks = st.builds(
     stamp_s=non_negative,
     poses=st.lists(poses, max_size=8, unique_by=lambda p: p.robot).map(tuple),
 )
+
+
 def _share_claims(draw: st.DrawFn) -> ShareClaims:
     robot = draw(robot_ids)
     neighbours = draw(
         st.lists(robot_ids.filter(lambda r: r != robot), max_size=8, unique=True).map(tuple)
     )
     claims = tuple(
-        draw(st.floats(-proto.MAX_SHARE_CLAIM_M2PS, proto.MAX_SHARE_CLAIM_M2PS))
-        for _ in neighbours
+        draw(st.floats(-proto.MAX_SHARE_CLAIM_M2PS, proto.MAX_SHARE_CLAIM_M2PS)) for _ in neighbours
     )
     return ShareClaims(robot, draw(counts), draw(non_negative), neighbours, claims)
 
