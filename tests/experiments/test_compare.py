@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from cbfswarm.agent.adaptive_batch import AdaptiveLocalFilter
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.cbf import FilterParams, no_bind_radius_m
 from cbfswarm.cli import compare as compare_cli
@@ -186,18 +187,21 @@ def test_local_batch_solutions_pass_the_checker(seed: int) -> None:
     assert check.violations == 0, check
 
 
+@pytest.mark.parametrize("responsibility", ["half", "adaptive"])
 def test_a_local_filter_that_breaks_the_rows_makes_the_suite_fail(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, responsibility: str
 ) -> None:
-    original = LocalFilter.filter_batch
+    kind: Any = LocalFilter if responsibility == "half" else AdaptiveLocalFilter
+    original = kind.filter_batch
 
-    def reckless(self: LocalFilter, positions: Any, desired: Any, cooperative: Any = None) -> Any:
-        result = original(self, positions, desired, cooperative)
+    def reckless(self: Any, positions: Any, desired: Any, *args: Any) -> Any:
+        result = original(self, positions, desired, *args)
         return type(result)(**{**result.__dict__, "velocities": np.asarray(desired).copy()})
 
-    monkeypatch.setattr(LocalFilter, "filter_batch", reckless)
+    monkeypatch.setattr(kind, "filter_batch", reckless)
     with pytest.raises(LocalFeasibilityError, match=r"violates \d+ centralized pair row"):
-        run_suite([RunSpec("circle", 4, "local", max_steps=200)], tmp_path)
+        spec = RunSpec("circle", 4, "local", max_steps=200, responsibility=responsibility)  # type: ignore[arg-type]
+        run_suite([spec], tmp_path)
 
 
 def test_suites() -> None:

@@ -72,13 +72,24 @@ def test_head_on_finishes_with_the_right_hand_rule() -> None:
     assert result.metrics.min_pair_distance_m >= DS - 1e-9
 
 
-@pytest.mark.parametrize(("filter_name", "escapes"), [("local", False), ("central", True)])
-def test_circle_swap_without_noise_is_recorded(filter_name: str, escapes: bool) -> None:
+@pytest.mark.parametrize(
+    ("filter_name", "responsibility", "escapes"),
+    [("local", "half", False), ("local", "adaptive", True), ("central", "adaptive", True)],
+)
+def test_circle_swap_without_noise_is_recorded(
+    filter_name: str, responsibility: str, escapes: bool
+) -> None:
     # With --noise 0 the circle is symmetric to the last bit, plain formulation. What
     # happens, pinned down here: the central QP's rounding breaks the symmetry and all
-    # robots arrive (after ~54 s, 3x slower than with noise); the local filters keep
-    # it exactly, and the ring jams at the centre for good.
-    config = SimConfig(filter=filter_name, max_steps=2000, deadlock="none")  # type: ignore[arg-type]
+    # robots arrive (after ~54 s, 3x slower than with noise); so does adaptive
+    # responsibility's ADMM (canonical pair order is id order, not symmetric); the
+    # half-shared local filter keeps the symmetry exactly, and the ring jams for good.
+    config = SimConfig(
+        filter=filter_name,  # type: ignore[arg-type]
+        max_steps=2000,
+        deadlock="none",
+        responsibility=responsibility,  # type: ignore[arg-type]
+    )
     result = simulate(circle_swap(8, noise_m=0.0), config, lone_baseline=False)
     assert result.metrics.min_pair_distance_m >= DS - 1e-9
     assert result.metrics.reached_all is escapes
