@@ -355,6 +355,14 @@ def anchor_problem(config: SwarmConfig) -> str | None:
         return "the anchored range needs the linear class-K function"
     if config.gamma_per_s * config.dt_s > 1.0:
         return "the anchored range needs gamma * dt <= 1"
+    sensing = config.sensing_radius_m
+    if sensing is not None and sensing < no_bind_radius_m(config.filter_params()):
+        # Pairs beyond a smaller sensing radius keep no row, so their velocities may
+        # break the pair row the lemma starts from when they come into range.
+        return (
+            "the anchored range needs the sensing radius at least the no-bind radius "
+            f"({no_bind_radius_m(config.filter_params()):.3f} m)"
+        )
     return None
 
 

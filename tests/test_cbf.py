@@ -65,3 +65,42 @@ def test_rounding_level_overlap_reads_as_contact() -> None:
     assert rhs == 0.0
     _, rhs = params.pair_terms(np.array([0.16, 0.0]))
     assert rhs < 0.0
+
+
+@pytest.mark.parametrize("kind", ["box", "disc"])
+def test_speed_limit_polygon_rows_vertices_and_reach_agree(kind: str) -> None:
+    from cbfswarm.cbf import SpeedLimit
+
+    limit = SpeedLimit(kind, 0.2)  # type: ignore[arg-type]
+    normals, bounds = limit.rows()
+    vertices = limit.vertices()
+    # Every vertex meets every row, and lies on two of them.
+    slack = bounds[None, :] - vertices @ normals.T
+    assert slack.min() >= -1e-15
+    assert np.all(np.sum(np.abs(slack) <= 1e-15, axis=1) == 2)
+    # Counter-clockwise: each vertex turns left around the origin.
+    following = np.roll(vertices, -1, axis=0)
+    assert np.all(vertices[:, 0] * following[:, 1] - vertices[:, 1] * following[:, 0] > 0)
+    speeds = np.linalg.norm(vertices, axis=1)
+    if kind == "disc":
+        np.testing.assert_allclose(speeds, 0.2)  # inscribed: never faster than alpha
+        assert limit.corner_factor() == 1.0
+        np.testing.assert_allclose(bounds, 0.2 * np.cos(np.pi / 32))
+    else:
+        np.testing.assert_allclose(speeds, 0.2 * np.sqrt(2))
+    # reach bounds n.u over the polygon (exact for the box).
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(200, 2))
+    best = (n @ vertices.T).max(axis=1)
+    assert np.all(limit.reach(n) >= best - 1e-15)
+    if kind == "box":
+        np.testing.assert_allclose(limit.reach(n), best)
+
+
+def test_disc_limit_shrinks_the_radii() -> None:
+    box = FilterParams(0.17, 1.0, 0.2)
+    disc = FilterParams(0.17, 1.0, 0.2, speed_limit="disc")
+    assert no_bind_radius_m(disc) < no_bind_radius_m(box)
+    assert safe_sensing_radius_m(disc, 0.033) < safe_sensing_radius_m(box, 0.033)
+    with pytest.raises(InvalidParameterError):
+        FilterParams(0.17, 1.0, 0.2, speed_limit="square")  # type: ignore[arg-type]

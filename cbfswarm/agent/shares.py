@@ -59,8 +59,13 @@ Safety (single integrator, every command executed):
   ``g^t = g - 2 dt ||w_i - w_j||^2 <= g`` and ``b^t = b^{t-1} - gamma dt g + gamma dt^2
   ||w_i - w_j||^2``, so ``lo_ij + lo_ji = kappa g^t <= (1 - gamma dt) g <= b^{t-1} -
   gamma dt g <= b^t``. It needs the two pose samples both robots hold, exact
-  single-integrator motion (every command executed: no braking by a watchdog) and the
-  linear kappa. Where that is not guaranteed (realtime clocks, unicycles, noisy poses,
+  single-integrator motion (every command executed: no braking by a watchdog), the
+  linear kappa, and ``g <= b^{t-1}`` for every pair, also those that were outside the
+  exchange set at t-1: true at the no-bind radius (beyond it the pair row cannot bind,
+  so any velocities meet it), not with a smaller sensing radius (found by the compare
+  suite's row check: a pair entering a 0.5 m radius had lo_ij + lo_ji > b, the guard
+  zeroed both, a retreating robot lost its certificate, braked and broke its negative
+  share). Where that is not guaranteed (realtime clocks, unicycles, noisy poses,
   the cubic kappa, injected faults) :func:`resolve_share_range` picks ``zero``, whose
   only assumption is that a robot can stop (``0 <= y``: u = 0 meets every share).
 

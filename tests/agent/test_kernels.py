@@ -89,15 +89,16 @@ def test_grid_pairs_equal_brute_force(seed: int, count: int, spread: float, radi
     count=st.integers(2, 90),
     gamma=st.sampled_from([0.45, 1.0, 5.0, 30.0]),
     class_k=st.sampled_from(["linear", "cubic"]),
+    limit=st.sampled_from(["box", "disc"]),
 )
 def test_compiled_batch_equals_numpy_batch(
-    radius: float, seed: int, count: int, gamma: float, class_k: str
+    radius: float, seed: int, count: int, gamma: float, class_k: str, limit: str
 ) -> None:
     rng = np.random.default_rng(seed)
     positions = random_swarm(rng, count, density=0.4)
     desired = random_desired(rng, count)
     cooperative = rng.random(count) < 0.8
-    local = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, radius, class_k)
+    local = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, radius, class_k, speed_limit=limit)
     compiled = local.filter_batch(positions, desired, cooperative)
     try:
         _kernels.AVAILABLE = False

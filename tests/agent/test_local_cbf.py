@@ -69,12 +69,20 @@ def test_half_shared_results_satisfy_every_central_row(
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)
-@given(seed=seeds, count=counts, gamma=gammas, class_k=class_ks)
-def test_matches_exact_reference(seed: int, count: int, gamma: float, class_k: str) -> None:
+@given(
+    seed=seeds,
+    count=counts,
+    gamma=gammas,
+    class_k=class_ks,
+    limit=st.sampled_from(["box", "disc"]),
+)
+def test_matches_exact_reference(
+    seed: int, count: int, gamma: float, class_k: str, limit: str
+) -> None:
     rng = np.random.default_rng(seed)
     positions = random_swarm(rng, count)
     desired = random_desired(rng, count)
-    local = _filter(gamma, class_k)
+    local = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k=class_k, speed_limit=limit)
     batch = local.filter_batch(positions, desired)
     for i in range(count):
         others = np.delete(positions, i, axis=0)

@@ -11,19 +11,43 @@ from cbfswarm.sim.scenarios import circle_swap
 from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
 
 
-def run_per_robot(scenario, config: SimConfig) -> np.ndarray:
-    """The lockstep protocol without the network: each robot steps on its own."""
-    controllers = [RobotController(config, robot) for robot in scenario.robot_ids]
+def run_per_robot(scenario, config: SimConfig, lockstep: bool = True) -> np.ndarray:
+    """The lockstep protocol without the network: each robot steps on its own (with
+    adaptive responsibility, each tick's share messages reach every neighbour)."""
+    ids = scenario.robot_ids
+    controllers = [RobotController(config, robot) for robot in ids]
     positions = scenario.start_positions.copy()
     headings = scenario.start_headings.copy()
     log = [positions.copy()]
-    for _ in range(config.max_steps):
+    inbox: list[dict[str, tuple[int, float]]] = [{} for _ in ids]
+    for tick in range(config.max_steps):
         if np.all(np.linalg.norm(positions - scenario.goals, axis=1) <= config.goal_tolerance_m):
             break
         commands = []
+        outgoing = []
         for i, controller in enumerate(controllers):
             others = np.delete(positions, i, axis=0)
-            commands.append(controller.step(positions[i], headings[i], scenario.goals[i], others))
+            if controller.shares is None:
+                commands.append(
+                    controller.step(positions[i], headings[i], scenario.goals[i], others)
+                )
+                continue
+            command, shared = controller.step_shared(
+                tick,
+                positions[i],
+                headings[i],
+                scenario.goals[i],
+                tuple(r for r in ids if r != ids[i]),
+                others,
+                inbox[i],
+                lockstep=lockstep,
+            )
+            commands.append(command)
+            outgoing.append((ids[i], shared.claims))
+        inbox = [{} for _ in ids]
+        for sender, claims in outgoing:
+            for neighbour, q in claims:
+                inbox[ids.index(neighbour)][sender] = (tick, q)
         if config.dynamics == "single":
             positions = integrate_single_integrator(
                 positions, np.array([c.safe for c in commands]), config.dt_s
@@ -40,11 +64,30 @@ def run_per_robot(scenario, config: SimConfig) -> np.ndarray:
     return np.array(log)
 
 
+@pytest.mark.parametrize("responsibility", ["adaptive", "half"])
 @pytest.mark.parametrize("dynamics", ["single", "unicycle"])
-def test_per_robot_steps_equal_the_batched_simulation(dynamics: str) -> None:
+def test_per_robot_steps_equal_the_batched_simulation(dynamics: str, responsibility: str) -> None:
     scenario = circle_swap(6, noise_m=0.001, seed=2)
-    config = SimConfig(filter="local", dynamics=dynamics, gamma_per_s=1.0, max_steps=800)  # type: ignore[arg-type]
+    config = SimConfig(
+        filter="local",
+        dynamics=dynamics,  # type: ignore[arg-type]
+        gamma_per_s=1.0,
+        max_steps=800,
+        responsibility=responsibility,  # type: ignore[arg-type]
+    )
     batched = simulate(scenario, config, lone_baseline=False).trajectory.positions
     per_robot = run_per_robot(scenario, config)
     assert per_robot.shape == batched.shape
     np.testing.assert_allclose(per_robot, batched, atol=1e-9, rtol=0)
+
+
+def test_realtime_shares_are_responsibilities_that_hold_the_smaller_of_two_ticks() -> None:
+    """Realtime (zero range): each share becomes y / b in [0, 1], the smaller of this and
+    the previous tick's, through the stale-data rule's rows; the run stays safe."""
+    scenario = circle_swap(6, noise_m=0.001, seed=2)
+    config = SimConfig(share_range="zero", gamma_per_s=1.0, max_steps=900)
+    trajectory = run_per_robot(scenario, config, lockstep=False)
+    first, second = np.triu_indices(6, 1)
+    distances = np.linalg.norm(trajectory[:, first] - trajectory[:, second], axis=2)
+    assert distances.min() >= 0.17 - 1e-9
+    assert np.all(np.linalg.norm(trajectory[-1] - scenario.goals, axis=1) <= 0.05)

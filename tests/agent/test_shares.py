@@ -97,7 +97,11 @@ def swarms(draw: st.DrawFn) -> dict:
     side = max(0.6, math.sqrt(count) * 0.3)
     limit = draw(st.sampled_from(["box", "disc"]))
     cubic = draw(st.booleans())
-    share_range = "zero" if cubic else draw(st.sampled_from(["zero", "anchor"]))
+    # A sensing radius below the no-bind radius voids the anchor lemma: zero range then.
+    sensing = draw(st.sampled_from([math.inf, math.inf, 0.35, 0.6]))
+    share_range = (
+        "zero" if cubic or sensing < math.inf else draw(st.sampled_from(["zero", "anchor"]))
+    )
     return {
         "starts": _spread(rng, count, side, 1.02 * DS),
         "goals": _spread(rng, count, side, 1.02 * DS),
@@ -107,6 +111,7 @@ def swarms(draw: st.DrawFn) -> dict:
         "class_k": "cubic" if cubic else "linear",
         "range": share_range,
         "drop": draw(st.sampled_from([0.0, 0.0, 0.3, 0.7])),
+        "sensing": sensing,
         "seed": seed,
     }
 
@@ -121,6 +126,7 @@ def test_batched_shares_never_exceed_a_pair_bound_and_no_pair_gets_closer_than_d
         params,
         case["dt"],
         ShareConfig(case["range"]),
+        sensing_radius_m=case["sensing"],
         drop_probability=case["drop"],
         seed=case["seed"],
     )
@@ -316,9 +322,16 @@ def test_the_share_range_is_chosen_where_its_proof_holds() -> None:
     assert resolve_share_range(SwarmConfig(dynamics="unicycle"), exact=True) == "zero"
     assert resolve_share_range(SwarmConfig(class_k="cubic"), exact=True) == "zero"
     assert resolve_share_range(SwarmConfig(share_range="zero"), exact=True) == "zero"
+    assert resolve_share_range(SwarmConfig(sensing_radius_m=0.5), exact=True) == "zero"
+    assert resolve_share_range(SwarmConfig(sensing_radius_m=5.0), exact=True) == "anchor"
     with pytest.raises(InvalidParameterError, match="exact shared data"):
         resolve_share_range(SwarmConfig(share_range="anchor"), exact=False)
-    for bad in ({"dynamics": "unicycle"}, {"class_k": "cubic"}, {"gamma_per_s": 40.0}):
+    for bad in (
+        {"dynamics": "unicycle"},
+        {"class_k": "cubic"},
+        {"gamma_per_s": 40.0},
+        {"sensing_radius_m": 0.5},
+    ):
         with pytest.raises(InvalidParameterError, match="anchored range"):
             SwarmConfig(share_range="anchor", **bad)  # type: ignore[arg-type]
     with pytest.raises(InvalidParameterError):

@@ -24,19 +24,29 @@ gammas = st.sampled_from([0.45, 1.0, 5.0, 30.0])
 class_ks = st.sampled_from(["linear", "cubic"])
 
 
-def _filter(gamma: float, class_k: str = "linear", prune: bool = True) -> CentralFilter:
-    return CentralFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k, prune=prune)
+def _filter(
+    gamma: float, class_k: str = "linear", prune: bool = True, limit: str = "box"
+) -> CentralFilter:
+    return CentralFilter(
+        SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k, prune=prune, speed_limit=limit
+    )
 
 
 @settings(max_examples=100, deadline=None, derandomize=True)
-@given(seed=seeds, count=st.integers(2, 16), gamma=gammas, class_k=class_ks)
+@given(
+    seed=seeds,
+    count=st.integers(2, 16),
+    gamma=gammas,
+    class_k=class_ks,
+    limit=st.sampled_from(["box", "disc"]),
+)
 def test_matches_exact_reference_and_satisfies_rows(
-    seed: int, count: int, gamma: float, class_k: str
+    seed: int, count: int, gamma: float, class_k: str, limit: str
 ) -> None:
     rng = np.random.default_rng(seed)
     positions = random_swarm(rng, count, density=0.6)
     desired = random_desired(rng, count)
-    central = _filter(gamma, class_k)
+    central = _filter(gamma, class_k, limit=limit)
     result = central.filter(positions, desired)
     expected = central_reference(central.params, positions, desired)
     assert expected is not None
@@ -44,6 +54,8 @@ def test_matches_exact_reference_and_satisfies_rows(
     np.testing.assert_allclose(result.velocities, expected, atol=1e-6)
     assert central_violation(central.params, positions, result.velocities) <= 1e-8
     assert np.max(np.abs(result.velocities)) <= MAX_SPEED_MPS + 1e-8
+    if limit == "disc":  # never faster than alpha (the polygon lies inside the circle)
+        assert np.max(np.linalg.norm(result.velocities, axis=1)) <= MAX_SPEED_MPS + 1e-8
 
 
 @settings(max_examples=100, deadline=None, derandomize=True)

@@ -67,6 +67,14 @@ def central_reference(
             row[2 * j : 2 * j + 2] = normal
             rows.append(row)
             rhs.append(float(bound))
+    if params.speed_limit == "disc":  # the polygon's rows; the box stays, loose
+        normals, bounds = params.limit().rows()
+        for i in range(count):
+            for normal, bound in zip(normals, bounds, strict=True):
+                row = np.zeros(2 * count)
+                row[2 * i : 2 * i + 2] = normal
+                rows.append(row)
+                rhs.append(float(bound))
     solution = quadprog_projection(
         desired.reshape(-1),
         np.array(rows).reshape(-1, 2 * count),
@@ -89,6 +97,10 @@ def local_reference(
         normal, bound = params.pair_terms(position - other)
         rows.append(-normal)
         rhs.append(share * float(bound))
+    if params.speed_limit == "disc":
+        normals, bounds = params.limit().rows()
+        rows += list(normals)
+        rhs += list(bounds)
     return quadprog_projection(
         desired, np.array(rows).reshape(-1, 2), np.array(rhs), params.max_speed_mps
     )
