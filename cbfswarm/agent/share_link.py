@@ -92,6 +92,8 @@ class ShareLink:
         )
 
     def _on_claims(self, sample: zenoh.Sample) -> None:
+        if self.receiver.key_robot(sample, wire.SHARES_TOPIC) is None:
+            return  # not a share key (dropped, counted)
         message = self.receiver.decode(sample, wire.ShareClaims, robot_key=True)
         if message is None or message.robot == self.robot:
             return

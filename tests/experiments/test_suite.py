@@ -200,3 +200,61 @@ def test_bad_cases_are_rejected() -> None:
         draw_suite(0)
     with pytest.raises(InvalidParameterError):
         run_suite(draw_suite(1), jobs=0)
+
+
+# ----------------------------------------------------------------------- the hard mix
+
+
+@pytest.mark.parametrize("index", range(0, 40, 3))
+def test_hard_cases_are_valid_and_reproducible(index: int) -> None:
+    from cbfswarm.experiments.suite import ALL_KINDS, draw_hard_case
+    from cbfswarm.experiments.suite_families import HARD_KINDS
+
+    case = draw_hard_case(0, index)
+    assert case.kind in HARD_KINDS and case.kind in ALL_KINDS
+    assert 2 <= case.agents <= 48
+    assert case.gamma_per_s is not None and 0.1 <= case.gamma_per_s <= 3.0
+    assert case.dt_s is not None and 0.01 <= case.dt_s <= 0.05
+    scenario = case.build()
+    assert scenario.count == case.agents
+    if case.agents > 1:
+        assert scenario.min_start_distance_m() >= 0.17
+    if case.kind in ("grid_perm", "grid_circle"):
+        assert 1.3 * 0.17 - 1e-9 <= case.pitch_m <= 2.5 * 0.17 + 1e-9
+    again = draw_hard_case(0, index).build()
+    np.testing.assert_array_equal(again.start_positions, scenario.start_positions)
+    np.testing.assert_array_equal(again.goals, scenario.goals)
+    config = case.config()
+    assert config.gamma_per_s == case.gamma_per_s and config.dt_s == case.dt_s
+
+
+def test_hard_mix_covers_every_family() -> None:
+    from cbfswarm.experiments.suite_families import HARD_KINDS
+
+    kinds = {case.kind for case in draw_suite(40, 0, mix="hard")}
+    assert kinds == set(HARD_KINDS)
+
+
+def test_verdicts_separate_stuck_from_out_of_time() -> None:
+    from cbfswarm.experiments.suite_families import STUCK_WINDOW_S, verdict
+
+    dt = 0.05
+    steps = int(STUCK_WINDOW_S / dt) + 10
+    still = np.zeros((steps, 3, 2))
+    moving = np.zeros((steps, 3, 2))
+    moving[:, 0, 0] = np.linspace(0.0, 0.1, steps)
+    creeping = np.zeros((steps, 3, 2))
+    creeping[:, 1, 1] = np.linspace(0.0, 0.0005, steps)  # under 1 mm in 5 s
+    assert verdict(True, still, dt) == "finished"
+    assert verdict(False, still, dt) == "stuck"
+    assert verdict(False, creeping, dt) == "stuck"
+    assert verdict(False, moving, dt) == "out_of_time"
+
+
+def test_a_stuck_run_stops_early_with_the_stuck_verdict() -> None:
+    # The plain formulation (no deadlock rule) jams the exactly symmetric head-on pair
+    # (half-shared): it is stopped 20 s after the last motion, not at its budget.
+    case = SuiteCase("pair", "head_on", 2, 0, radius_m=1.0, max_steps=20000)
+    record = run_case(case, deadlock="none", responsibility="half")
+    assert record["verdict"] == "stuck"
+    assert record["steps"] < 20000
