@@ -956,3 +956,18 @@ def test_share_claims_are_read_per_receiver() -> None:
         ShareClaims("db01", 0, 0.0, ("db02",), (2e3,))
     assert proto.shares_key("s", "db01") == "cbfswarm/s/db01/shares"
     assert proto.parse_robot_key("cbfswarm/s/db01/shares").topic == "shares"
+
+
+def test_protocol_doc_lists_every_field_of_every_message() -> None:
+    """docs/protocol.md is the contract for non-Python clients: every message's tag and
+    every wire key appear in its section."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text()
+    for tag, cls in MESSAGE_TYPES.items():
+        heading = f"### {cls.__name__}"
+        assert heading in doc, heading
+        section = doc.split(heading, 1)[1].split("\n### ", 1)[0].split("\n## ", 1)[0]
+        assert f'`"{tag}"`' in section, (cls.__name__, tag)
+        for field in cls.FIELDS:
+            assert f"| `{field.wire}` | `{field.attr}` |" in section, (cls.__name__, field.wire)
