@@ -20,8 +20,11 @@ SWARM = "t"
 
 
 @pytest.mark.asyncio
-async def test_lockstep_agent_answers_ticks_with_the_pipeline_command() -> None:
-    config = SimConfig(filter="local", gamma_per_s=1.0)
+@pytest.mark.parametrize("responsibility", ["adaptive", "half"])
+async def test_lockstep_agent_answers_ticks_with_the_pipeline_command(
+    responsibility: str,
+) -> None:
+    config = SimConfig(filter="local", gamma_per_s=1.0, responsibility=responsibility)  # type: ignore[arg-type]
     with session_pair() as (agent_session, sim, _):
         wheels = Inbox(wire.WheelCommand.decode)
         acks = Inbox(wire.GoalAck.decode)
@@ -50,9 +53,15 @@ async def test_lockstep_agent_answers_ticks_with_the_pipeline_command() -> None:
                 wire.SimTick(tick=0, sim_time_s=0.0, stamp_s=time.time(), poses=poses).encode(),
             )
             command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 0)
-            expected = RobotController(config).step(
-                np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([[0.4, 0.05]])
-            )
+            controller = RobotController(config)
+            if responsibility == "half":
+                expected = controller.step(
+                    np.zeros(2), 0.0, np.array([1.0, 0.0]), np.array([[0.4, 0.05]])
+                )
+            else:  # tick 0: a new pair, nothing to wait for
+                expected, _ = controller.step_shared(
+                    0, np.zeros(2), 0.0, np.array([1.0, 0.0]), ("r1",), np.array([[0.4, 0.05]]), {}
+                )
             assert command.vx_mps == expected.safe[0] and command.vy_mps == expected.safe[1]
             status = await asyncio.to_thread(
                 statuses.wait_for, lambda s: s.tick == 0 and s.filter_status == "optimal"

@@ -24,15 +24,20 @@ from tests.support.waiting import until
 from tests.support.zenoh import Inbox, put_until_acked, session_pair
 
 SWARM = "t"
-# No deadlock rule: each step's command depends on that step's poses only.
-CONFIG = SimConfig(filter="local", gamma_per_s=1.0, deadlock="none")
+# No deadlock rule: each step's command depends on that step's poses only. The stale-data
+# rule's shares are those of half-shared rows (adaptive responsibility has its own tests
+# below: its silent neighbours fall back, lost ones are taken alone the same way).
+CONFIG = SimConfig(filter="local", gamma_per_s=1.0, deadlock="none", responsibility="half")
+ADAPTIVE = SimConfig(filter="local", gamma_per_s=1.0, deadlock="none")
 GOAL = wire.Goal(robot="r0", x_m=1.0, y_m=0.0, heading_rad=None, stamp_s=1.0, issuer="test")
 NEIGHBOUR = (0.3, 0.02)  # close enough ahead that r0's row toward it binds
 
 
 @contextlib.asynccontextmanager
 async def running_agent(
-    options: AgentOptions, driver: Callable[[zenoh.Session], WheelDriver] | None = None
+    options: AgentOptions,
+    driver: Callable[[zenoh.Session], WheelDriver] | None = None,
+    config: SimConfig = CONFIG,
 ) -> AsyncIterator[tuple[Agent, zenoh.Session, Inbox, Inbox]]:
     """An agent with its goal acknowledged, and the other session with inboxes for its
     wheel commands and statuses (``driver`` builds its wheel driver from its session)."""
@@ -46,7 +51,7 @@ async def running_agent(
             tool.declare_subscriber(wire.goal_ack_key(SWARM, "r0"), acks),
         ]
         agent = Agent(
-            options, CONFIG, agent_session, None if driver is None else driver(agent_session)
+            options, config, agent_session, None if driver is None else driver(agent_session)
         )
         stop = asyncio.Event()
         task = asyncio.create_task(agent.run(stop))
@@ -277,3 +282,29 @@ async def test_poses_of_robots_outside_the_roster_are_dropped_and_counted() -> N
         command = await tick(tool, wheels, 1)  # r0 and r1 only: answered
         assert (command.vx_mps, command.vy_mps) == tuple(expected_command(0.5))
         assert not [c for c in wheels.items if c.tick == 0]
+
+
+@pytest.mark.asyncio
+async def test_adaptive_agent_falls_back_for_a_silent_neighbour_and_takes_a_lost_one_alone() -> (
+    None
+):
+    """r1 never sends share messages: from tick 1 on, r0 takes its lower end (the
+    anchored range from the poses: here r1 stands still, so 0); once r1's agent is lost,
+    r1 gets the full-responsibility robust row instead of a share."""
+    options = AgentOptions("r0", SWARM, clock="lockstep", share_wait_s=0.05)
+    async with running_agent(options, config=ADAPTIVE) as (agent, tool, wheels, statuses):
+        token = tool.liveliness().declare_token(wire.alive_key(SWARM, "r1"))
+        await until(lambda: bool(agent.neighbors.cooperative(("r1",), time.monotonic(), 0.0)[0]))
+        new_pair = await tick(tool, wheels, 0)
+        silent = await tick(tool, wheels, 1)
+        status = await asyncio.to_thread(statuses.wait_for, lambda s: s.tick == 1)
+        assert status.share_fallbacks >= 1 and status.share_messages >= 2
+        # Share 0 toward r1 (it stood still): r0 may not approach it at all.
+        d = -np.array(NEIGHBOUR)
+        assert -2 * d @ np.array([silent.vx_mps, silent.vy_mps]) <= 1e-12
+        assert -2 * d @ np.array([new_pair.vx_mps, new_pair.vy_mps]) > 1e-6  # b/2 at tick 0
+        token.undeclare()
+        await until(lambda: "r1" in agent.report.agents_lost)
+        lost = await tick(tool, wheels, 2)
+        whole = expected_command(1.0, V_MAX)
+        assert (lost.vx_mps, lost.vy_mps) == pytest.approx((whole[0], whole[1]), abs=1e-12)
