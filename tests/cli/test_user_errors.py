@@ -76,6 +76,9 @@ def test_unusable_endpoints_are_one_line_errors(
         (["--safety-distance", "0"], "invalid --safety-distance 0.0: must be > 0"),
         (["--max-steps", "0"], "invalid --max-steps 0"),
         (["--theta-max", "4"], "invalid --theta-max 4.0"),
+        (["--share-range", "anchor", "--dynamics", "unicycle"], "invalid --share-range 'anchor'"),
+        (["--share-range", "anchor", "--class-k", "cubic"], "needs the linear class-K"),
+        (["--share-range", "anchor", "--sensing-radius", "0.4"], "no-bind radius"),
     ],
 )
 def test_errors_name_the_flag_the_user_typed(
