@@ -209,6 +209,7 @@ def ours(
         "speed_limit": limit,
         "gamma_per_s": gamma,
         "ms_median": 1e3 * float(np.median(times)),
+        "ms_min": 1e3 * float(np.min(times)),
         "ms_p90": 1e3 * float(np.percentile(times, 90)),
         "rows_per_robot_median": float(np.median(rows)),
         "mean_progress_m": float(progress.mean()),
@@ -256,6 +257,7 @@ def orca(count: int, steps: int, neighbour_distance_m: float, task_name: str) ->
         "method": "orca",
         "speed_limit": "disc (ORCA's own)",
         "ms_median": 1e3 * float(np.median(times)),
+        "ms_min": 1e3 * float(np.min(times)),
         "ms_p90": 1e3 * float(np.percentile(times, 90)),
         "neighbour_distance_m": neighbour_distance_m,
         "max_neighbours": 10,
@@ -302,7 +304,8 @@ def main() -> None:
     )
     print(
         f"  ORCA (RVO2, disc)           {theirs['mean_progress_m']:.3f} m  "
-        f"{theirs['ms_median']:.3f} ms  {theirs['pair_steps_below_ds']}"
+        f"{theirs['ms_median']:.3f} ms (min {theirs['ms_min']:.3f})  "
+        f"{theirs['pair_steps_below_ds']}"
     )
     for mine in mine_all:
         half = next(
@@ -310,10 +313,10 @@ def main() -> None:
         )
         print(
             f"  {mine['method']:<8} {mine['speed_limit']:<4} gamma {mine['gamma_per_s']:g}  "
-            f"{mine['mean_progress_m']:.3f} m  {mine['ms_median']:.3f} ms "
-            f"({mine['ms_median'] / half['ms_median']:.2f}x half, "
-            f"{theirs['ms_median'] / mine['ms_median']:.2f}x faster than ORCA)  "
-            f"{mine['pair_steps_below_ds']}"
+            f"{mine['mean_progress_m']:.3f} m  {mine['ms_median']:.3f} ms (min "
+            f"{mine['ms_min']:.3f}; {mine['ms_median'] / half['ms_median']:.2f}x half's median, "
+            f"{mine['ms_min'] / half['ms_min']:.2f}x its min; ORCA / this "
+            f"{theirs['ms_median'] / mine['ms_median']:.2f}x)  {mine['pair_steps_below_ds']}"
         )
     path = write(
         "local",

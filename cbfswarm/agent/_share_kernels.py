@@ -204,9 +204,10 @@ def robot_update(desired_x, desired_y, normals, targets, penalties, first, stop,
 
 
 @_jit
-def _grid_pairs(positions, rank, radius):
-    """Pairs within ``radius`` as (lo, hi) index arrays, lo the lower rank, sorted by
-    the key ``lo * N + hi`` (uniform grid with cells at least ``radius`` wide)."""
+def _grid_pairs(positions, radius):
+    """Pairs within ``radius`` as (first, second) index arrays, first < second, sorted by
+    the key ``first * N + second`` (uniform grid with cells at least ``radius`` wide;
+    each robot's partners sorted in place, so no global sort is needed)."""
     count = positions.shape[0]
     radius_sq = radius * radius
     xmin = positions[0, 0]
@@ -242,9 +243,12 @@ def _grid_pairs(positions, rank, radius):
         members[fill[cell_of[i]]] = i
         fill[cell_of[i]] += 1
     capacity = 16 * count + 64
-    keys = np.empty(capacity, dtype=np.int64)
+    first = np.empty(capacity, dtype=np.int64)
+    second = np.empty(capacity, dtype=np.int64)
     found = 0
+    buffer = np.empty(count, dtype=np.int64)
     for i in range(count):
+        m = 0
         for gx in range(max(cx[i] - 1, 0), min(cx[i] + 2, nx)):
             for gy in range(max(cy[i] - 1, 0), min(cy[i] + 2, ny)):
                 c = gx * ny + gy
@@ -254,22 +258,30 @@ def _grid_pairs(positions, rank, radius):
                         continue
                     dx = positions[i, 0] - positions[j, 0]
                     dy = positions[i, 1] - positions[j, 1]
-                    if dx * dx + dy * dy > radius_sq:
-                        continue
-                    if found == capacity:
-                        capacity *= 2
-                        grown = np.empty(capacity, dtype=np.int64)
-                        grown[:found] = keys[:found]
-                        keys = grown
-                    if rank[i] < rank[j]:
-                        keys[found] = i * count + j
-                    else:
-                        keys[found] = j * count + i
-                    found += 1
-    keys = np.sort(keys[:found])
-    lo = keys // count
-    hi = keys - lo * count
-    return keys, lo, hi
+                    if dx * dx + dy * dy <= radius_sq:
+                        buffer[m] = j
+                        m += 1
+        for a in range(1, m):
+            value = buffer[a]
+            t = a - 1
+            while t >= 0 and buffer[t] > value:
+                buffer[t + 1] = buffer[t]
+                t -= 1
+            buffer[t + 1] = value
+        if found + m > capacity:
+            capacity = 2 * (found + m)
+            grown_first = np.empty(capacity, dtype=np.int64)
+            grown_second = np.empty(capacity, dtype=np.int64)
+            grown_first[:found] = first[:found]
+            grown_second[:found] = second[:found]
+            first = grown_first
+            second = grown_second
+        for a in range(m):
+            first[found] = i
+            second[found] = buffer[a]
+            found += 1
+    keys = first[:found] * count + second[:found]
+    return keys, first[:found], second[:found]
 
 
 @_jit
@@ -325,8 +337,11 @@ def _adaptive_step(
         lo = keys.copy()
         hi = keys.copy()
     else:
-        keys, lo, hi = _grid_pairs(positions, rank, radius)
+        keys, lo, hi = _grid_pairs(positions, radius)
     pairs = keys.shape[0]
+    for p in range(pairs):  # canonical order: lo is the robot whose id sorts first
+        if rank[hi[p]] < rank[lo[p]]:
+            lo[p], hi[p] = hi[p], lo[p]
     normal = np.empty((pairs, 2))
     y_lo = np.empty(pairs)
     y_hi = np.empty(pairs)
