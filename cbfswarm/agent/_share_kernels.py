@@ -110,12 +110,16 @@ def round_share(y):
 
 
 @_jit
-def split_share(bound, s_own, s_other, lo_own, lo_other):
-    """Executed share of a robot that holds both messages: half the bound plus half the
-    difference of the projected messages, clipped to its range ``[lo_own, b - lo_other]``.
-    The two robots' values add up to b (their clips mirror each other)."""
-    y = 0.5 * (bound + s_own - s_other)
-    return min(max(y, lo_own), bound - lo_other)
+def split_share_lo(bound, s_lo, s_hi, lo_lo, lo_hi):
+    """Robot lo's share when it holds both messages: half the bound plus half the
+    difference of the projected messages, clipped to its range ``[lo_lo, b - lo_hi]``.
+    Robot hi takes ``b - split_share_lo(...)`` (both compute this same value), so the two
+    shares add up to b up to one rounding of that subtraction, relative to robot hi's
+    share, which the share rounding covers. (Computing each robot's share from its own
+    side's formula instead loses up to 1e-16 of the messages' magnitude, which can be far
+    larger than the shares: the property test found a 9e-19 m^2/s excess that way.)"""
+    y = 0.5 * (bound + s_lo - s_hi)
+    return min(max(y, lo_lo), bound - lo_hi)
 
 
 @_jit
@@ -381,8 +385,9 @@ def _adaptive_step(
         k = _lookup(old_keys, keys[p])
         if k >= 0:
             sp_lo, sp_hi = project_pair(old_q_lo[k], old_q_hi[k], bound)
+            split = split_share_lo(bound, sp_lo, sp_hi, lo_lo, lo_hi)
             if got_lo[k]:  # robot lo holds hi's message
-                yl = split_share(bound, sp_lo, sp_hi, lo_lo, lo_hi)
+                yl = split
                 w_lo[p] = old_q_lo[k] - sp_lo
                 s_lo[p] = sp_lo
             else:
@@ -391,7 +396,7 @@ def _adaptive_step(
                 s_lo[p] = old_s_lo[k]
                 fallbacks += 1
             if got_hi[k]:
-                yh = split_share(bound, sp_hi, sp_lo, lo_hi, lo_lo)
+                yh = bound - split
                 w_hi[p] = old_q_hi[k] - sp_hi
                 s_hi[p] = sp_hi
             else:

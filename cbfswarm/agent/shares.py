@@ -22,8 +22,9 @@ can bind at share 1/2, so the pair exchanges nothing and keeps the half split):
    retreating may keep retreating, so its neighbour may take more than b.
 2. **Pair update**, if i holds both messages tagged t-1 (its own q_i and j's q_j):
    ``(s_lo, s_hi)`` = projection of ``(q_lo, q_hi)`` onto ``{s_lo + s_hi <= b}``; own
-   scaled dual ``w_i <- q_i - s_i``; executed share ``y_i = clip((b + s_i - s_j) / 2,
-   lo_i, b - lo_j)``. The two robots' shares add up to exactly b.
+   scaled dual ``w_i <- q_i - s_i``; executed shares ``y_lo = clip((b + s_lo - s_hi) /
+   2, lo_lo, b - lo_hi)`` and ``y_hi = b - y_lo`` (both robots compute ``y_lo``): they
+   add up to exactly b.
 3. **Fallback**: without j's message for t-1 (lost, late, invalid, wrong sender):
    ``y_i = lo_i``, the smallest share any rule gives i, so whatever j decided the sum
    stays within b. w is not updated.
@@ -396,8 +397,9 @@ class AgentShares:
                 assert state is not None
                 q_lo, q_hi = (state.q, q_other) if i_is_lo else (q_other, state.q)
                 s_lo, s_hi = sk.project_pair(q_lo, q_hi, bound)
-                s_own, s_other = (s_lo, s_hi) if i_is_lo else (s_hi, s_lo)
-                y = sk.split_share(bound, s_own, s_other, own_lo, other_lo)
+                s_own = s_lo if i_is_lo else s_hi
+                y_lo = sk.split_share_lo(bound, s_lo, s_hi, lo_lo, lo_hi)
+                y = y_lo if i_is_lo else bound - y_lo
                 w, s_keep = state.q - s_own, s_own
                 rule = "split"
                 self.counters.splits += 1
