@@ -16,6 +16,10 @@ from typing import TYPE_CHECKING
 __version__ = "0.2.0"
 
 _EXPORTS = {
+    "AdaptiveBatchResult": "cbfswarm.agent.adaptive_batch",
+    "AdaptiveLocalFilter": "cbfswarm.agent.adaptive_batch",
+    "AgentShares": "cbfswarm.agent.shares",
+    "ShareConfig": "cbfswarm.agent.shares",
     "PController": "cbfswarm.agent.controller",
     "PDController": "cbfswarm.agent.controller",
     "DeadlockConfig": "cbfswarm.agent.deadlock",
@@ -32,6 +36,7 @@ _EXPORTS = {
     "ClassK": "cbfswarm.cbf",
     "FilterParams": "cbfswarm.cbf",
     "FilterStatus": "cbfswarm.cbf",
+    "SpeedLimit": "cbfswarm.cbf",
     "no_bind_radius_m": "cbfswarm.cbf",
     "safe_sensing_radius_m": "cbfswarm.cbf",
     "MapperConfig": "cbfswarm.config",
@@ -58,6 +63,9 @@ _EXPORTS = {
 }
 
 __all__ = [
+    "AdaptiveBatchResult",
+    "AdaptiveLocalFilter",
+    "AgentShares",
     "BatchLocalResult",
     "CbfSwarmError",
     "CentralFilter",
@@ -81,9 +89,11 @@ __all__ = [
     "RunMetrics",
     "Scenario",
     "SessionError",
+    "ShareConfig",
     "SimConfig",
     "SimResult",
     "SolverError",
+    "SpeedLimit",
     "SwarmConfig",
     "Trajectory",
     "UnicycleCommand",
@@ -115,6 +125,7 @@ def __dir__() -> list[str]:
 
 
 if TYPE_CHECKING:  # what type checkers and IDEs see
+    from cbfswarm.agent.adaptive_batch import AdaptiveBatchResult, AdaptiveLocalFilter
     from cbfswarm.agent.controller import PController, PDController
     from cbfswarm.agent.deadlock import DeadlockConfig, DeadlockResolver
     from cbfswarm.agent.local_cbf import BatchLocalResult, LocalFilter, LocalFilterResult
@@ -126,10 +137,12 @@ if TYPE_CHECKING:  # what type checkers and IDEs see
         near_identity,
         unicycle_to_wheels,
     )
+    from cbfswarm.agent.shares import AgentShares, ShareConfig
     from cbfswarm.cbf import (
         ClassK,
         FilterParams,
         FilterStatus,
+        SpeedLimit,
         no_bind_radius_m,
         safe_sensing_radius_m,
     )

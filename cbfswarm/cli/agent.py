@@ -12,7 +12,8 @@ from cbfswarm.cli import options
 HELP = "run one robot's agent: poses -> commander -> CBF filter -> mapper -> wheels"
 DESCRIPTION = (
     "One robot's agent process. Subscribes to the swarm's poses and its own goal, runs P "
-    "commander -> deadlock rule -> local CBF (half-shared rows; or asks the coordinator's "
+    "commander -> deadlock rule -> local CBF (adaptive responsibility: one scalar per "
+    "neighbour per tick on its shares key, or half-shared rows; or asks the coordinator's "
     "centralized filter) -> motion mapper -> wheel driver, publishes status. "
     "SIGINT/SIGTERM brake and exit."
 )
