@@ -240,6 +240,30 @@ class RobotController:
         like the half-shared filter's.
         """
         assert self.shares is not None, "step_shared needs responsibility adaptive"
+        if not lockstep and self.shares.last_tick is not None and tick <= self.shares.last_tick:
+            # A realtime step on a tick already stepped on: its messages are out, so the
+            # split stays the one already taken (held fractions, no new messages).
+            held = {robot: f for robot, (_, f) in self._held.items()}
+            far = np.linalg.norm(neighbor_positions - position_in_world, axis=1) > (
+                self.shares.radius_m
+            )  # beyond the exchange radius: the half split, no row can bind
+            shares = np.array(
+                [0.5 if far[k] else held.get(robot, 0.0) for k, robot in enumerate(neighbor_ids)]
+            )
+            if trust is not None:
+                shares = np.where(trust.uncooperative, trust.responsibility, shares)
+            command = self.step(
+                position_in_world,
+                heading_rad,
+                goal_in_world,
+                neighbor_positions,
+                shares,
+                None if trust is None else trust.safety_distance_m,
+                None if trust is None else trust.neighbor_speed_mps,
+            )
+            return command, ShareStep(
+                command.safe, command.safe, command.status, 0, command.active_rows, (), {}
+            )
         started = time.perf_counter()
         desired, perturbed = self.desired(position_in_world, goal_in_world)
         cooperative = (

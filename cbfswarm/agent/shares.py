@@ -113,6 +113,7 @@ __all__ = [
     "anchor_kappa",
     "exchange_radius_m",
     "resolve_share_range",
+    "sorted_ids",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -312,6 +313,11 @@ class AgentShares:
         self._pairs.clear()
         self._previous.clear()
         self._previous_tick = None
+
+    @property
+    def last_tick(self) -> int | None:
+        """The tick of the last :meth:`step` (None before the first)."""
+        return self._previous_tick
 
     def expected(self, tick: int) -> tuple[str, ...]:
         """Neighbours whose message tagged ``tick - 1`` this robot needs at ``tick``

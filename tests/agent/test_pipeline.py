@@ -91,3 +91,14 @@ def test_realtime_shares_are_responsibilities_that_hold_the_smaller_of_two_ticks
     distances = np.linalg.norm(trajectory[:, first] - trajectory[:, second], axis=2)
     assert distances.min() >= 0.17 - 1e-9
     assert np.all(np.linalg.norm(trajectory[-1] - scenario.goals, axis=1) <= 0.05)
+
+
+def test_a_realtime_step_on_a_tick_already_stepped_on_sends_nothing_new() -> None:
+    config = SimConfig(share_range="zero", gamma_per_s=1.0)
+    controller = RobotController(config, "r0")
+    args = (np.zeros(2), 0.0, np.array([1.0, 0.0]), ("r1",), np.array([[0.3, 0.0]]), {})
+    _, first = controller.step_shared(5, *args, lockstep=False)
+    again, second = controller.step_shared(5, *args, lockstep=False)
+    assert first.claims and not second.claims  # no second message for tick 5
+    # It keeps the share it took (a new pair: b/2, i.e. responsibility 1/2).
+    assert -0.6 * again.safe[0] <= 0.5 * (0.3**2 - 0.17**2) + 1e-12
