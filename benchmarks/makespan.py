@@ -152,6 +152,15 @@ def main() -> None:
         "[default: all seeds]",
     )
     parser.add_argument(
+        "--counts", default="16,32,64", help="circle sizes to run, e.g. 64 [default: all]"
+    )
+    parser.add_argument(
+        "--first-seed", type=int, default=0, help="start seeds FIRST..SEEDS-1 [default: 0]"
+    )
+    parser.add_argument(
+        "--baseline-only", action="store_true", help="only the Robotarium runs (for a split run)"
+    )
+    parser.add_argument(
         "--robotarium",
         type=Path,
         default=Path(os.environ.get("ROBOTARIUM_RPS", "/tmp/rps_v1")),
@@ -160,9 +169,12 @@ def main() -> None:
     args = parser.parse_args()
     factory = load_robotarium(args.robotarium)  # first: fails loudly when missing
     runs: list[dict[str, Any]] = []
+    counts = {int(c) for c in args.counts.split(",")}
     for count, radius in CASES:
-        for seed in range(args.seeds):
-            for limit in LIMITS:
+        if count not in counts:
+            continue
+        for seed in range(args.first_seed, args.seeds):
+            for limit in () if args.baseline_only else LIMITS:
                 for filter_name, responsibility in FILTERS:
                     runs.append(
                         ours(
@@ -204,7 +216,8 @@ def main() -> None:
     print("N / filter / limit: seed 0, median over seeds")
     for key, value in summary.items():
         print(f"  {key}: {value['seed0']}, {value['median']:g} ({value['seeds']} seeds)")
-    path = write("makespan", {"runs": runs, "summary": summary})
+    name = "makespan" if not args.baseline_only else f"makespan_baseline_{args.counts}"
+    path = write(name, {"runs": runs, "summary": summary})
     print(f"wrote {path}")
 
 
