@@ -10,11 +10,14 @@ simulator builds its batched parts with the same ones.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.agent.adaptive_batch import AdaptiveLocalFilter
 from cbfswarm.agent.certificate import (
     CertificateRows,
     CertifiedMotion,
@@ -28,6 +31,8 @@ from cbfswarm.agent.controller import Commander, PController, PDController
 from cbfswarm.agent.deadlock import DeadlockResolver
 from cbfswarm.agent.local_cbf import DEFAULT_RESPONSIBILITY, LocalFilter, LocalFilterResult
 from cbfswarm.agent.mapper import algorithm1_batch, executed_by_wheels_batch, near_identity_batch
+from cbfswarm.agent.shares import AgentShares, ShareConfig, ShareStep, resolve_share_range
+from cbfswarm.agent.staleness import NeighborTrust
 from cbfswarm.cbf import FilterParams, FilterStatus, look_ahead_points, no_bind_radius_m
 from cbfswarm.config import SwarmConfig
 
@@ -37,10 +42,13 @@ __all__ = [
     "certify_unicycles",
     "default_execute",
     "filter_points",
+    "make_adaptive_filter",
+    "make_agent_shares",
     "make_commander",
     "make_deadlock_resolver",
     "make_local_filter",
     "make_point_filter",
+    "make_share_config",
     "map_to_unicycle",
 ]
 
@@ -63,6 +71,40 @@ def make_local_filter(config: SwarmConfig, compiled: bool | None = None) -> Loca
         config.effective_sensing_radius_m(),
         config.class_k,
         compiled=compiled,
+        speed_limit=config.speed_limit,
+    )
+
+
+def make_share_config(config: SwarmConfig, exact: bool) -> ShareConfig:
+    """Adaptive responsibility's settings (``exact``: see
+    :func:`cbfswarm.agent.shares.resolve_share_range`)."""
+    return ShareConfig(resolve_share_range(config, exact))
+
+
+def make_adaptive_filter(
+    config: SwarmConfig,
+    robot_ids: tuple[str, ...] | list[str] | None = None,
+    compiled: bool | None = None,
+) -> AdaptiveLocalFilter:
+    """The in-process (batched) filter with adaptive responsibility (exact shared data)."""
+    return AdaptiveLocalFilter(
+        config.filter_params(),
+        config.dt_s,
+        make_share_config(config, exact=True),
+        config.effective_sensing_radius_m(),
+        robot_ids,
+        compiled,
+    )
+
+
+def make_agent_shares(config: SwarmConfig, robot: str, exact: bool) -> AgentShares:
+    """One robot's adaptive responsibility (the agent's twin of the batched filter)."""
+    return AgentShares(
+        robot,
+        config.filter_params(),
+        make_share_config(config, exact),
+        config.dt_s,
+        config.effective_sensing_radius_m(),
     )
 
 
@@ -206,8 +248,10 @@ class RobotController:
         robot: str = "r0",
         compiled: bool | None = None,
         execute: Execute = default_execute,
+        exact_shares: bool = True,
     ) -> None:
         self.config = config
+        self.robot = robot
         self.commander = make_commander(config)
         self.resolver = make_deadlock_resolver(config, [robot])
         self.filter = make_local_filter(config, compiled)
@@ -216,6 +260,10 @@ class RobotController:
             make_point_filter(config, compiled) if config.filters_points else self.filter
         )
         self.execute = execute
+        self.shares: AgentShares | None = None
+        if config.shares_adaptively:
+            self.shares = make_agent_shares(config, robot, exact_shares)
+        self._held: dict[str, tuple[int, float]] = {}  # realtime: last tick's fractions
 
     def warm_up(self) -> None:
         """Run the stateless parts of a step once on a made-up state (filters,
@@ -343,6 +391,133 @@ class RobotController:
             turned,
             clipped,
         )
+
+    def step_shared(
+        self,
+        tick: int,
+        position_in_world: FloatArray,
+        heading_rad: float,
+        goal_in_world: FloatArray,
+        neighbor_ids: tuple[str, ...],
+        neighbor_positions: FloatArray,
+        claims: Mapping[str, tuple[int, float]],
+        trust: NeighborTrust | None = None,
+        lockstep: bool = True,
+    ) -> tuple[StepCommand, ShareStep]:
+        """A whole step with adaptive responsibility (:mod:`cbfswarm.agent.shares`).
+
+        Neighbours ``trust`` calls uncooperative get the existing full-responsibility
+        rows; the others share their rows. In lockstep the shares are the executed
+        bounds (the batched filter's twin). In realtime the shares become
+        responsibilities ``y / b`` in [0, 1] (zero range), each the smaller of this
+        tick's and the previous tick's (so two commands one tick apart still add up to
+        at most the pair's row), and go through the stale-data rule's inflated rows
+        like the half-shared filter's.
+        """
+        assert self.shares is not None, "step_shared needs responsibility adaptive"
+        if not lockstep and self.shares.last_tick is not None and tick <= self.shares.last_tick:
+            # A realtime step on a tick already stepped on: its messages are out, so the
+            # split stays the one already taken (held fractions, no new messages).
+            held = {robot: f for robot, (_, f) in self._held.items()}
+            far = np.linalg.norm(neighbor_positions - position_in_world, axis=1) > (
+                self.shares.radius_m
+            )  # beyond the exchange radius: the half split, no row can bind
+            shares = np.array(
+                [0.5 if far[k] else held.get(robot, 0.0) for k, robot in enumerate(neighbor_ids)]
+            )
+            if trust is not None:
+                shares = np.where(trust.uncooperative, trust.responsibility, shares)
+            command = self.step(
+                position_in_world,
+                heading_rad,
+                goal_in_world,
+                neighbor_positions,
+                shares,
+                None if trust is None else trust.safety_distance_m,
+                None if trust is None else trust.neighbor_speed_mps,
+            )
+            return command, ShareStep(
+                command.safe, command.safe, command.status, 0, command.active_rows, (), {}
+            )
+        started = time.perf_counter()
+        desired, perturbed = self.desired(position_in_world, goal_in_world)
+        cooperative = (
+            np.ones(len(neighbor_ids), dtype=bool)
+            if trust is None
+            else ~np.asarray(trust.uncooperative, dtype=bool)
+        )
+        sharing = {
+            robot: neighbor_positions[k] for k, robot in enumerate(neighbor_ids) if cooperative[k]
+        }
+        alone = np.flatnonzero(~cooperative)
+        extra = None
+        if len(alone) and trust is not None:
+            A, b, _ = self.filter.rows(
+                position_in_world,
+                neighbor_positions[alone],
+                trust.responsibility[alone],
+                trust.safety_distance_m[alone],
+                trust.neighbor_speed_mps[alone],
+            )
+            extra = (A, b)
+        shared = self.shares.step(tick, position_in_world, desired, sharing, claims, extra)
+        if lockstep:
+            safe, status, blocked = shared.velocity, shared.status, shared.blocked
+        else:
+            safe, status, blocked = self._realtime_shares(
+                tick, position_in_world, desired, shared, neighbor_ids, neighbor_positions, trust
+            )
+        command = self.finish(
+            desired,
+            safe,
+            heading_rad,
+            status,
+            blocked,
+            time.perf_counter() - started,
+            perturbed,
+        )
+        return command, shared
+
+    def _realtime_shares(
+        self,
+        tick: int,
+        position: FloatArray,
+        desired: FloatArray,
+        shared: ShareStep,
+        neighbor_ids: tuple[str, ...],
+        neighbor_positions: FloatArray,
+        trust: NeighborTrust | None,
+    ) -> tuple[FloatArray, FilterStatus, int]:
+        count = len(neighbor_ids)
+        responsibility = (
+            np.full(count, 0.5) if trust is None else np.array(trust.responsibility, dtype=float)
+        )
+        held: dict[str, tuple[int, float]] = {}
+        for k, robot in enumerate(neighbor_ids):
+            pair = shared.pairs.get(robot)
+            if pair is None or (trust is not None and trust.uncooperative[k]):
+                continue
+            fraction = 0.5 if pair.bound <= 0.0 else min(max(pair.share / pair.bound, 0.0), 1.0)
+            held[robot] = (tick, fraction)
+            before = self._held.get(robot)
+            if before is not None and before[0] == tick - 1:
+                fraction = min(fraction, before[1])
+            responsibility[k] = fraction
+        self._held = held
+        distances = None if trust is None else trust.safety_distance_m
+        speeds = None if trust is None else trust.neighbor_speed_mps
+        result = self.filter.filter(
+            position, shared.plan, neighbor_positions, responsibility, distances, speeds
+        )
+        A, b, _ = self.filter.rows(
+            position,
+            neighbor_positions,
+            responsibility,
+            distances,
+            speeds,
+        )
+        held_back = int(np.count_nonzero(A @ desired > b))
+        return result.velocity, result.status, max(len(result.active_neighbors), held_back)
 
     def step(
         self,

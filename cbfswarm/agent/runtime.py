@@ -40,6 +40,7 @@ from cbfswarm.agent.options import MAX_EVENTS, AgentOptions, AgentReport
 from cbfswarm.agent.pipeline import RobotController, StepCommand
 from cbfswarm.agent.pose_sources import PoseSource, SourceLink, make_pose_source
 from cbfswarm.agent.prediction import MotionLog, PredictedPose, SentCommand
+from cbfswarm.agent.share_link import ShareLink
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
 from cbfswarm.agent.status import StatusInputs, agent_status
 from cbfswarm.cbf import FilterStatus
@@ -113,9 +114,15 @@ class Agent:
             options.static_after_s,
             options.motion_horizon_s,
         )
+        # The anchored share range needs every command executed: lockstep, no faults.
+        exact = options.clock == "lockstep" and not (options.faults and options.faults.active)
         # Certified against what this robot's own wheels execute (its driver's calibration).
         self.controller = RobotController(
-            config, self.robot, compiled=options.compiled_kernels, execute=self.driver.executed
+            config,
+            self.robot,
+            compiled=options.compiled_kernels,
+            execute=self.driver.executed,
+            exact_shares=exact,
         )
         self.motion = MotionLog()
         """The commands sent: the realtime step predicts its own pose with them."""
@@ -158,6 +165,11 @@ class Agent:
                 options.central_timeout_s,
             )
             if config.filter == "central"
+            else None
+        )
+        self.shares = (
+            ShareLink(session, self.swarm, self.robot, self.receiver, options.share_faults)
+            if self.controller.shares is not None
             else None
         )
         self._trust: NeighborTrust | None = None
@@ -332,6 +344,8 @@ class Agent:
         )
         if self.central is not None:
             self.central.declare(self._loop)
+        if self.shares is not None:
+            self.shares.declare(self._loop)
         # Lockstep: a dropped status or command stalls a tick; block instead of dropping.
         self._status_publisher = self.session.declare_publisher(
             wire.status_key(swarm, self.robot),
@@ -404,7 +418,9 @@ class Agent:
         neighbor_positions = np.array(others, dtype=np.float64).reshape(-1, 2)
         # A tick's poses are all of that tick: age zero.
         trust = self._trust_in(tuple(ids), np.zeros(len(ids)), 0.0, now)
-        await self._step(own, neighbor_positions, tick.tick, trust, np.array(headings))
+        await self._step(
+            own, neighbor_positions, tick.tick, trust, np.array(headings), neighbor_ids=tuple(ids)
+        )
 
     def _trust_in(
         self,
@@ -486,7 +502,15 @@ class Agent:
             return
         own_error = max(self.options.own_error_m, self.motion.recent_residual_m(now_wall))
         trust = self._trust_in(view.robots, view.ages_s, own_age, now, own_error)
-        await self._step(own, view.positions, own.tick, trust, view.headings_rad, predicted)
+        await self._step(
+            own,
+            view.positions,
+            own.tick,
+            trust,
+            view.headings_rad,
+            predicted,
+            neighbor_ids=view.robots,
+        )
 
     def _stop(self) -> None:
         """Zero wheels, noted in the command log."""
@@ -538,6 +562,7 @@ class Agent:
         trust: NeighborTrust | None = None,
         neighbor_headings: FloatArray | None = None,
         predicted: PredictedPose | None = None,
+        neighbor_ids: tuple[str, ...] = (),
     ) -> None:
         """One step from ``own`` (or its ``predicted`` pose) and the neighbours."""
         position = own.position_in_world if predicted is None else predicted.position_in_world
@@ -557,7 +582,15 @@ class Agent:
             self.report.stale_neighbor_steps += bool(trust.stale.any())
             self.report.uncooperative_steps += bool(trust.uncooperative.any())
         shares, distances, speeds = (None, None, None) if trust is None else trust.row_terms()
-        if self.config.filter == "local":
+        if self.shares is not None and tick is not None:
+            command = await self.shares.step(
+                self.controller,
+                tick,
+                (position, heading, goal),
+                (neighbor_ids, neighbor_positions, trust),
+                self.options.share_wait_s if self.options.clock == "lockstep" else None,
+            )
+        elif self.config.filter == "local":
             command = self.controller.step(
                 position,
                 heading,
@@ -654,6 +687,7 @@ class Agent:
             last_error=last_error,
             uptime_s=time.monotonic() - self._started,
             deadlock_events=self.controller.deadlock_events,
+            shares=None if self.controller.shares is None else self.controller.shares.counters,
         )
         self._status_publisher.put(status.encode())
 
@@ -674,6 +708,8 @@ class Agent:
                 self.source.close()
             if self.central is not None:
                 self.central.close()
+            if self.shares is not None:
+                self.shares.close()
             if self._status_publisher is not None:
                 with contextlib.suppress(Exception):
                     self._status_publisher.undeclare()

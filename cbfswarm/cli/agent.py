@@ -12,7 +12,8 @@ from cbfswarm.cli import options
 HELP = "run one robot's agent: poses -> commander -> CBF filter -> mapper -> wheels"
 DESCRIPTION = (
     "One robot's agent process. Subscribes to the swarm's poses and its own goal, runs P "
-    "commander -> deadlock rule -> local CBF (half-shared rows; or asks the coordinator's "
+    "commander -> deadlock rule -> local CBF (adaptive responsibility: one scalar per "
+    "neighbour per tick on its shares key, or half-shared rows; or asks the coordinator's "
     "centralized filter) -> motion mapper -> wheel driver, publishes status. "
     "SIGINT/SIGTERM brake and exit."
 )
@@ -142,6 +143,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     options.add_config_options(parser, SwarmConfig)
     options.add_zenoh_options(parser)
     options.add_fault_options(parser)
+    options.add_share_fault_options(parser)
     _add_driver_options(parser)
 
 
@@ -276,6 +278,8 @@ def run(args: argparse.Namespace) -> int:
         trigger=args.trigger,
         status_period_s=None if not args.status_rate else 1.0 / args.status_rate,
         compiled_kernels=args.compiled_kernels,
+        share_faults=options.share_faults_from_args(args),
+        share_wait_s=args.share_wait,
         known_robots=(
             None
             if args.known_robots is None

@@ -56,6 +56,7 @@ import zenoh
 
 from cbfswarm import wire
 from cbfswarm.errors import CbfSwarmError
+from cbfswarm.experiments.observe import status_totals
 from cbfswarm.experiments.reporting import print_summary, progress_bar, write_run_outputs
 from cbfswarm.experiments.signals import sigterm_interrupts
 from cbfswarm.sim.runner import SimConfig, metrics_from_trajectory
@@ -639,8 +640,9 @@ def _write_results(
     trajectory = Trajectory.load(out / "trajectory.npz")
     sim_report = json.loads((out / "sim_report.json").read_text())
     with telemetry.lock:
-        infeasible = sum(s.infeasible_count for s in telemetry.latest.values())
-        deadlock_events = sum(s.deadlock_events for s in telemetry.latest.values())
+        totals = status_totals(telemetry.latest.values())
+    infeasible, deadlock_events = totals["infeasible_count"], totals["deadlock_events"]
+    share_totals = {k: totals[k] for k in ("share_messages", "share_fallbacks", "share_stale")}
     metrics = replace(
         metrics_from_trajectory(
             trajectory,
@@ -668,6 +670,8 @@ def _write_results(
         "agent_mean_rss_mib": float(np.mean(agents_rss)) if agents_rss else None,
         "telemetry": telemetry.summary(),
         "telemetry_decode_errors": telemetry.decode_errors,
+        "agent_decode_errors": sum(s.decode_errors for s in telemetry.latest.values()),
+        **share_totals,
         "agent_restarts": {c.name: c.restarts for c in children if c.restarts},
         # Each agent keeps its deadlock rule's state to itself; only detections are
         # reported (in its status), so episode figures are unknown here.

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, cast
 
@@ -41,6 +41,7 @@ __all__ = [
     "binding_pairs",
     "deadlock_rule_active",
     "status_class",
+    "status_totals",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -213,3 +214,21 @@ class MessageReader:
         if key.endswith(f"/{ALIVE_TOPIC}"):
             return None
         return self.sample(_Sample(key, _Payload(payload)))
+
+
+STATUS_TOTALS = (
+    "infeasible_count",
+    "deadlock_events",
+    "share_messages",
+    "share_fallbacks",
+    "share_stale",
+)
+"""Counters every agent's status carries since its start: a run's figure is their sum
+over each robot's latest status."""
+
+
+def status_totals(statuses: Iterable[AgentStatus | None]) -> dict[str, int]:
+    """The run's totals of :data:`STATUS_TOTALS` from each robot's latest status (the
+    launcher's live telemetry and a recording's report sum them the same way)."""
+    latest = [s for s in statuses if s is not None]
+    return {name: sum(getattr(s, name) for s in latest) for name in STATUS_TOTALS}

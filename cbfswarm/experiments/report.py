@@ -41,7 +41,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfswarm.errors import ConfigError
-from cbfswarm.experiments.observe import MessageReader, status_class
+from cbfswarm.experiments.observe import MessageReader, status_class, status_totals
 from cbfswarm.experiments.recording import RECORDER_METADATA, Recording
 from cbfswarm.experiments.reporting import print_summary, write_run_outputs
 from cbfswarm.sim.inbox import NAN_VELOCITIES, VelocityRow, status_velocities
@@ -358,19 +358,20 @@ def load_run(
     trajectory = record.trajectory(
         clock=mode, swarm=info.get("swarm"), recording=str(recording.path)
     )
-    statuses = [state.latest_status.get(r) for r in ids]
+    totals = status_totals(state.latest_status.get(r) for r in ids)
     metrics = metrics_from_trajectory(
         trajectory,
         config,
         state.solve_times_s,
-        infeasible_count=sum(s.infeasible_count for s in statuses if s is not None),
+        infeasible_count=totals["infeasible_count"],
         scenario=scenario if lone_baseline else None,
     )
-    metrics = replace(
-        metrics, deadlock_events=sum(s.deadlock_events for s in statuses if s is not None)
-    )
+    metrics = replace(metrics, deadlock_events=totals["deadlock_events"])
     result = {
         **metrics.to_dict(),
+        "share_messages": totals["share_messages"],
+        "share_fallbacks": totals["share_fallbacks"],
+        "share_stale": totals["share_stale"],
         "clock": mode,
         # Each agent keeps its deadlock rule's state to itself (as with cbfswarm launch).
         "deadlock_episodes": None,

@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 from cbfswarm.agent.pipeline import (
     certify_unicycles,
     filter_points,
+    make_adaptive_filter,
     make_commander,
     make_deadlock_resolver,
     make_local_filter,
@@ -89,6 +90,13 @@ class RunMetrics:
             row-aware turn replaced the mapper's command.
         clipped_fraction: Unicycles: share of robot-steps where the certificate cut the
             speed (the clip bound).
+        share_messages: Adaptive responsibility: scalars sent (one per exchange
+            neighbour per tick).
+        share_pair_ticks: Adaptive responsibility: pair-ticks in the exchange set
+            (``share_messages / (2 share_pair_ticks)`` is messages per neighbour per tick).
+        share_fallbacks: Adaptive responsibility: pair sides that took their lower end.
+        max_pair_excess: Adaptive responsibility: largest ``(y_ij + y_ji - b) / (1 +
+            |b|)`` over the run (<= 0: the shares never exceeded a pair's bound).
     """
 
     agents: int
@@ -119,6 +127,10 @@ class RunMetrics:
     deadlock_robots: int = 0
     turned_fraction: float = 0.0
     clipped_fraction: float = 0.0
+    share_messages: int = 0
+    share_pair_ticks: int = 0
+    share_fallbacks: int = 0
+    max_pair_excess: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dictionary (infinities become None)."""
@@ -143,6 +155,7 @@ def simulate(
     progress: Callable[[int], None] | None = None,
     lone_baseline: bool = True,
     observer: Callable[[int, FloatArray, FloatArray, FloatArray], None] | None = None,
+    stop: Callable[[int, FloatArray], bool] | None = None,
 ) -> SimResult:
     """Run a scenario in-process and return its trajectory and metrics.
 
@@ -155,6 +168,8 @@ def simulate(
             local solution with the central optimum in the same state).
         lone_baseline: Also run every robot alone (filter ``none``) to get the lone
             reach time that ``reach_time_ratio`` compares against.
+        stop: Called after each step as ``stop(steps, positions)``; the run ends early
+            when it returns true (e.g. a suite's stuck detection).
     """
     count = scenario.count
     params = config.filter_params()
@@ -163,7 +178,7 @@ def simulate(
     goals = scenario.goals.astype(np.float64)
     dt = config.dt_s
     controller = make_commander(config)
-    step_filter = make_step_filter(config)
+    step_filter = make_step_filter(config, scenario.robot_ids)
     resolver = make_deadlock_resolver(config, scenario.robot_ids)
 
     positions_log = [positions.copy()]
@@ -212,6 +227,8 @@ def simulate(
             reach_step = step + 1
         if progress is not None:
             progress(step + 1)
+        if stop is not None and reach_step is None and stop(step + 1, positions):
+            break
 
     steps = len(desired_log)
     trajectory = Trajectory(
@@ -246,6 +263,15 @@ def simulate(
     metrics = replace(
         metrics, turned_fraction=turned / robot_steps, clipped_fraction=clipped / robot_steps
     )
+    shares = getattr(step_filter, "shares", None)
+    if shares is not None:
+        metrics = replace(
+            metrics,
+            share_messages=shares.messages,
+            share_pair_ticks=shares.messages // 2,
+            share_fallbacks=shares.fallbacks,
+            max_pair_excess=shares.max_pair_excess if shares.messages else None,
+        )
     if resolver is not None:
         metrics = replace(
             metrics,
@@ -276,10 +302,11 @@ class _StepOutcome:
 StepFilter = Callable[[FloatArray, FloatArray, FloatArray | None], _StepOutcome]
 
 
-def make_step_filter(config: SwarmConfig) -> StepFilter:
+def make_step_filter(config: SwarmConfig, robot_ids: tuple[str, ...] | None = None) -> StepFilter:
     """One filter step over the whole swarm, as the configuration asks:
     ``step(positions, desired, headings)`` (headings: near-identity unicycles filter
-    their look-ahead points)."""
+    their look-ahead points; ``robot_ids``: the canonical pair order of adaptive
+    responsibility, default the index order)."""
     if config.filter == "none":
 
         def unfiltered(
@@ -310,6 +337,8 @@ def make_step_filter(config: SwarmConfig) -> StepFilter:
             )
 
         return central_step
+    if config.shares_adaptively:
+        return _adaptive_step_filter(config, robot_ids)
     local = make_local_filter(config)
     planar = make_point_filter(config) if config.filters_points else local
 
@@ -333,6 +362,27 @@ def make_step_filter(config: SwarmConfig) -> StepFilter:
         )
 
     return local_step
+
+
+def _adaptive_step_filter(config: SwarmConfig, robot_ids: tuple[str, ...] | None) -> StepFilter:
+    # Single integrators only (SwarmConfig says so): no headings, no certificate rows.
+    adaptive = make_adaptive_filter(config, robot_ids or None)
+
+    def adaptive_step(
+        positions: FloatArray, desired: FloatArray, headings: FloatArray | None = None
+    ) -> _StepOutcome:
+        result = adaptive.filter_batch(positions, desired)
+        return _StepOutcome(
+            result.velocities,
+            result.solve_time_s,
+            int(np.count_nonzero(result.modified)),
+            result.infeasible_count,
+            0,
+            result.active_rows,
+        )
+
+    adaptive_step.shares = adaptive  # type: ignore[attr-defined]
+    return adaptive_step
 
 
 def all_reached(positions: FloatArray, goals: FloatArray, config: SimConfig) -> bool:

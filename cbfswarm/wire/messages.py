@@ -22,11 +22,13 @@ from cbfswarm.wire.keys import (
     KEY_PREFIX,
     POSE_TOPIC,
     SAFE_VELOCITY_TOPIC,
+    SHARES_TOPIC,
     SIM_CELL_TOPIC,
     SIM_NAMESPACE,
     SIM_TICK_TOPIC,
     STATUS_TOPIC,
     WHEELS_TOPIC,
+    invalid_parameter,
     is_valid_id,
 )
 from cbfswarm.wire.schema import (
@@ -51,6 +53,7 @@ from cbfswarm.wire.schema import (
     bool_check,
     check_version,
     choice,
+    float_check,
     int_check,
     json_schema,
     message,
@@ -65,6 +68,8 @@ from cbfswarm.wire.schema import (
 
 __all__ = [
     "GOAL_SUPERSEDED",
+    "MAX_SHARE_CLAIMS",
+    "MAX_SHARE_CLAIM_M2PS",
     "MAX_SHARE_ROWS",
     "MAX_SIM_TICK_PAYLOAD_BYTES",
     "MAX_SIM_TICK_POSES",
@@ -79,6 +84,7 @@ __all__ = [
     "Message",
     "Pose",
     "SafeVelocity",
+    "ShareClaims",
     "SimTick",
     "WheelCommand",
     "decode_any",
@@ -95,6 +101,12 @@ MAX_SIM_TICK_POSES = 10_000
 
 MAX_SHARE_ROWS = 10_000
 """Most rows one :class:`SafeVelocity` may carry (one per other robot at most)."""
+MAX_SHARE_CLAIMS = 1024
+"""Most neighbours one :class:`ShareClaims` message may address."""
+
+MAX_SHARE_CLAIM_M2PS = 1e3
+"""Largest accepted ``|q|`` of a share claim (m^2/s). Physical values are below
+``2 * 2 * alpha * exchange radius`` (about 1 m^2/s); anything beyond is corrupt."""
 
 POSE_SOURCES = frozenset({"sim", "mocap", "odometry"})
 """Allowed values of :attr:`Pose.source`."""
@@ -301,6 +313,11 @@ class AgentStatus(MessageBase):
         uncooperative_neighbors: Neighbours in range this robot takes full
             responsibility for (agent dead or frozen, no liveliness token, or pose
             older than the static threshold) (>= 0).
+        share_messages: Adaptive responsibility: scalars this agent has published
+            (one per exchange neighbour per tick) (>= 0).
+        share_fallbacks: Pair-ticks it took its share's lower end for lack of the
+            neighbour's message of the previous tick (>= 0).
+        share_stale: Of those, messages that came but carried another tick (>= 0).
     """
 
     robot: str = wire_field("r", ROBOT)
@@ -332,6 +349,9 @@ class AgentStatus(MessageBase):
     deadlock_events: int = wire_field("dl", int_check, default=0)
     stale_neighbors: int = wire_field("stn", int_check, default=0)
     uncooperative_neighbors: int = wire_field("unc", int_check, default=0)
+    share_messages: int = wire_field("shm", int_check, default=0)
+    share_fallbacks: int = wire_field("shf", int_check, default=0)
+    share_stale: int = wire_field("shx", int_check, default=0)
 
 
 @message("desired")
@@ -501,8 +521,97 @@ class SimTick(MessageBase):
     )
 
 
+def _check_neighbours(value: object) -> tuple[str, ...]:
+    if not isinstance(value, tuple | list):
+        raise FieldError(f"must be an array of robot ids, got {type_name(value)}")
+    if len(value) > MAX_SHARE_CLAIMS:
+        raise FieldError(f"at most {MAX_SHARE_CLAIMS} neighbours, got {len(value)}")
+    ids = tuple(ROBOT(v) for v in value)
+    if len(set(ids)) != len(ids):
+        raise FieldError("duplicate neighbour id")
+    return ids
+
+
+def _check_claims(value: object) -> tuple[float, ...]:
+    if not isinstance(value, tuple | list):
+        raise FieldError(f"must be an array of numbers, got {type_name(value)}")
+    if len(value) > MAX_SHARE_CLAIMS:
+        raise FieldError(f"at most {MAX_SHARE_CLAIMS} claims, got {len(value)}")
+    claims = tuple(SHARE_CLAIM(v) for v in value)
+    return claims
+
+
+SHARE_CLAIM = float_check(-MAX_SHARE_CLAIM_M2PS, MAX_SHARE_CLAIM_M2PS)
+_register(_check_neighbours, CheckInfo("array of str", f"at most {MAX_SHARE_CLAIMS} distinct ids"))
+_register(
+    _check_claims,
+    CheckInfo("array of float", f"[-{MAX_SHARE_CLAIM_M2PS:g}, {MAX_SHARE_CLAIM_M2PS:g}] each"),
+)
+
+
+@message("shares")
+class ShareClaims(MessageBase):
+    """One robot's adaptive-responsibility messages of one tick (topic ``shares``, type
+    tag ``"shares"``; see :mod:`cbfswarm.agent.shares`).
+
+    One scalar per neighbour in the exchange set: ``claims[k]`` is robot ``robot``'s
+    message ``q`` (m^2/s) to ``neighbors[k]`` for the pair's split at ``tick + 1``. A
+    receiver reads only its own entry and drops the message (counted) if the key's
+    robot is not ``robot``, the sender is not on the roster, or a value is out of range.
+
+    Attributes:
+        robot: Sender's id (must be the key's robot).
+        tick: Tick the messages were computed at (the simulator's tick), >= 0.
+        stamp_s: Time of publication, seconds (>= 0).
+        neighbors: Ids of the neighbours addressed (distinct, not ``robot``).
+        claims: One ``q`` per neighbour, finite, ``|q| <=`` :data:`MAX_SHARE_CLAIM_M2PS`.
+    """
+
+    robot: str = wire_field("r", ROBOT)
+    tick: int = wire_field("k", int_check)
+    stamp_s: float = wire_field("s", STAMP)
+    neighbors: tuple[str, ...] = wire_field("n", _check_neighbours, default=())
+    claims: tuple[float, ...] = wire_field("q", _check_claims, default=())
+
+    def __post_init__(self) -> None:
+        MessageBase.__post_init__(self)
+        try:
+            _check_share_entries(self.robot, self.neighbors, self.claims)
+        except FieldError as error:
+            raise invalid_parameter("claims", self.claims, error.reason) from None
+
+    @classmethod
+    def from_wire(cls, data: dict[Any, Any], n_header: int) -> ShareClaims:
+        # (the slotted dataclass is a new class: zero-argument super() would not find it)
+        message = super(ShareClaims, cls).from_wire(data, n_header)  # noqa: UP008
+        _check_share_entries(message.robot, message.neighbors, message.claims)
+        return message
+
+    def claim_for(self, robot: str) -> float | None:
+        """The message for ``robot``, or None if it is not addressed."""
+        try:
+            return self.claims[self.neighbors.index(robot)]
+        except ValueError:
+            return None
+
+
+def _check_share_entries(robot: str, neighbors: tuple[str, ...], claims: tuple[float, ...]) -> None:
+    if len(neighbors) != len(claims):
+        raise FieldError(f"{len(neighbors)} neighbours but {len(claims)} claims")
+    if robot in neighbors:
+        raise FieldError(f"robot {robot!r} addresses itself")
+
+
 Message: TypeAlias = (
-    Pose | WheelCommand | Goal | GoalAck | AgentStatus | DesiredVelocity | SafeVelocity | SimTick
+    Pose
+    | WheelCommand
+    | Goal
+    | GoalAck
+    | AgentStatus
+    | DesiredVelocity
+    | SafeVelocity
+    | SimTick
+    | ShareClaims
 )
 """Any message of the protocol."""
 
@@ -518,6 +627,7 @@ MESSAGE_TYPES: Mapping[str, type[Message]] = MappingProxyType(
             DesiredVelocity,
             SafeVelocity,
             SimTick,
+            ShareClaims,
         )
     }
 )
@@ -559,6 +669,7 @@ TOPIC_TYPES: Mapping[str, type[Message]] = MappingProxyType(
         STATUS_TOPIC: AgentStatus,
         DESIRED_TOPIC: DesiredVelocity,
         SAFE_VELOCITY_TOPIC: SafeVelocity,
+        SHARES_TOPIC: ShareClaims,
     }
 )
 """Message class of each per-robot topic (the ``alive`` topic carries no message)."""

@@ -620,8 +620,9 @@ def _json_type(annotation: str, nested: dict[str, type[MessageBase]]) -> dict[st
             types.append("null")
         elif part in _JSON_TYPES:
             types.append(_JSON_TYPES[part])
-        elif part == "tuple[float, ...]":
-            return {"type": "array", "items": {"type": "number"}}
+        elif part in ("tuple[float, ...]", "tuple[str, ...]"):
+            element = "number" if part == "tuple[float, ...]" else "string"
+            return {"type": "array", "items": {"type": element}}
         elif part.startswith("tuple[") and part[6:-1].split(",")[0] in nested:
             item = nested[part[6:-1].split(",")[0]]
             return {"type": "array", "items": json_schema(item, header=False)}

@@ -33,7 +33,9 @@ from tests.support.waiting import until
 from tests.support.zenoh import Inbox, put_until_acked, session_pair
 
 SWARM = "hx"
-CONFIG = SimConfig(filter="local", gamma_per_s=1.0, deadlock="none")
+# Half shares: r1 is a bare pose with a token, no agent, so it never sends the share
+# messages adaptive responsibility would wait for (its fallback: r0 may not approach).
+CONFIG = SimConfig(filter="local", gamma_per_s=1.0, deadlock="none", responsibility="half")
 DS = CONFIG.safety_distance_m
 ALPHA = CONFIG.max_speed_mps
 NEIGHBOUR = np.array([0.45, 0.1])  # parked near r0's way: it slides round it, close

@@ -75,6 +75,9 @@ def test_unusable_endpoints_are_one_line_errors(
         (["--max-steps", "0"], "invalid --max-steps 0"),
         (["--theta-max", "4"], "invalid --theta-max 4.0"),
         (["--point-distance", "-0.1"], "invalid --point-distance -0.1: must be > 0"),
+        (["--share-range", "anchor", "--dynamics", "unicycle"], "invalid --share-range 'anchor'"),
+        (["--share-range", "anchor", "--class-k", "cubic"], "needs the linear class-K"),
+        (["--share-range", "anchor", "--sensing-radius", "0.4"], "no-bind radius"),
     ],
 )
 def test_errors_name_the_flag_the_user_typed(

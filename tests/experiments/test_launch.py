@@ -26,26 +26,34 @@ from tests.support.launching import (
 
 
 @pytest.mark.parametrize(
-    ("filter_name", "topology", "dynamics", "mapper"),
+    ("filter_name", "topology", "dynamics", "mapper", "responsibility", "agents"),
     [
-        ("local", "mesh", "single", "algorithm1"),
-        ("central", "mesh", "single", "algorithm1"),
-        ("central", "secure", "single", "algorithm1"),
-        ("local", "router", "single", "algorithm1"),
-        ("local", "mesh", "unicycle", "algorithm1"),
-        ("local", "mesh", "unicycle", "near_identity"),
-        ("central", "mesh", "unicycle", "algorithm1"),
-        ("central", "mesh", "unicycle", "near_identity"),
+        ("local", "mesh", "single", "algorithm1", "adaptive", 4),
+        ("local", "mesh", "single", "algorithm1", "half", 4),
+        ("central", "secure", "single", "algorithm1", "adaptive", 4),
+        ("local", "router", "single", "algorithm1", "adaptive", 8),
+        # Unicycles split half whatever is asked (SwarmConfig.shares_adaptively).
+        ("local", "mesh", "unicycle", "algorithm1", "adaptive", 4),
+        ("local", "mesh", "unicycle", "near_identity", "adaptive", 4),
+        ("central", "mesh", "unicycle", "algorithm1", "adaptive", 4),
+        ("central", "mesh", "unicycle", "near_identity", "adaptive", 4),
     ],
 )
 def test_lockstep_swarm_equals_the_in_process_run(
-    tmp_path: Path, filter_name: str, topology: str, dynamics: str, mapper: str
+    tmp_path: Path,
+    filter_name: str,
+    topology: str,
+    dynamics: str,
+    mapper: str,
+    responsibility: str,
+    agents: int,
 ) -> None:
     """Lockstep reproduces the in-process run, with every process a peer of a mesh, a
     client of the launcher's router, or (``--secure``) a client of a secured profile's
-    router with its own role's TLS certificate, password and access rules; unicycles too
-    (each agent certifies its own wheels' motion: local half rows, or its shares of the
-    coordinator's solve)."""
+    router with its own role's TLS certificate, password and access rules; adaptive
+    responsibility's messages go over Zenoh (anchored range: lockstep without faults);
+    unicycles too (each agent certifies its own wheels' motion: local half rows, or its
+    shares of the coordinator's solve)."""
     out = tmp_path / "lockstep"
     network = ["--secure"] if topology == "secure" else ["--topology", topology]
     done = launch(
@@ -57,8 +65,10 @@ def test_lockstep_swarm_equals_the_in_process_run(
         dynamics,
         "--mapper",
         mapper,
+        "--responsibility",
+        responsibility,
         "--agents",
-        "4",
+        str(agents),
         "--scenario",
         "circle",
         "--clock",
@@ -75,10 +85,19 @@ def test_lockstep_swarm_equals_the_in_process_run(
     assert metrics["collision_steps"] == 0 and metrics["reached_all"]
     assert metrics["min_pair_distance_m"] >= DS - 1e-9
     assert metrics["simulator"]["timeouts"] == 0
+    sharing = filter_name == "local" and responsibility == "adaptive" and dynamics == "single"
+    assert (metrics["share_messages"] > 0) is sharing
+    assert metrics["share_fallbacks"] == 0 and metrics["agent_decode_errors"] == 0
     multi = Trajectory.load(out / "trajectory.npz")
     single = simulate(
-        circle_swap(4, noise_m=0.001, seed=0),
-        SimConfig(filter=filter_name, gamma_per_s=1.0, dynamics=dynamics, mapper=mapper),  # type: ignore[arg-type]
+        circle_swap(agents, noise_m=0.001, seed=0),
+        SimConfig(
+            filter=filter_name,  # type: ignore[arg-type]
+            gamma_per_s=1.0,
+            dynamics=dynamics,  # type: ignore[arg-type]
+            mapper=mapper,  # type: ignore[arg-type]
+            responsibility=responsibility,  # type: ignore[arg-type]
+        ),
         lone_baseline=False,
     ).trajectory
     assert multi.positions.shape == single.positions.shape
@@ -142,6 +161,42 @@ def test_launch_network_flags_that_contradict_are_one_line_errors(
     lines = [line for line in done.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and lines[0].startswith("cbfswarm launch: error: "), done.stderr
     assert needle in lines[0]
+
+
+def test_lockstep_adaptive_swarm_with_lost_and_late_share_messages(tmp_path: Path) -> None:
+    """Share messages dropped (20 %) and delayed past the agents' wait (jitter up to
+    300 ms, wait 50 ms) over real Zenoh: the lost and late ones are counted, the robots
+    fall back to their lower ends, and no pair gets closer than Ds."""
+    out = tmp_path / "share-faults"
+    done = launch(
+        out,
+        "--agents",
+        "8",
+        "--scenario",
+        "circle",
+        "--clock",
+        "lockstep",
+        "--seed",
+        "1",
+        "--no-plots",
+        "--max-steps",
+        "700",
+        "--share-drop",
+        "0.2",
+        "--share-jitter-ms",
+        "300",
+        "--share-wait",
+        "0.05",
+        "--fault-seed",
+        "3",
+    )
+    assert done.returncode == 0, done.stderr
+    assert_all_stopped(out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["collision_steps"] == 0
+    assert metrics["min_pair_distance_m"] >= DS - 1e-9
+    assert metrics["share_fallbacks"] > 0 and metrics["share_stale"] > 0
+    assert metrics["simulator"]["timeouts"] == 0
 
 
 def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:

@@ -151,7 +151,15 @@ def test_dead_and_frozen_agents_are_detected_avoided_and_rejoin(tmp_path: Path) 
             )
             kill_detection_s = seen_at - killed_at
 
-            watch.first(lambda at, s: at > seen_at and s.robot == "r1")  # restarted
+            restarted_at, _ = watch.first(lambda at, s: at > seen_at and s.robot == "r1")
+            # Every other agent has taken r1 back (no lost neighbour any more) before r3
+            # freezes: else a late status about r1 reads as r3's detection.
+            for robot in ("r0", "r2", "r4", "r5"):
+                watch.first(
+                    lambda at, s, robot=robot: (
+                        at > restarted_at and s.robot == robot and not s.uncooperative_neighbors
+                    )
+                )
             frozen_at = time.time()
             os.kill(pids["agent-r3"], signal.SIGSTOP)
             seen_at, _ = watch.first(

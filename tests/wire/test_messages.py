@@ -28,6 +28,7 @@ from cbfswarm.wire import (
     Pose,
     RobotKey,
     SafeVelocity,
+    ShareClaims,
     SimTick,
     WheelCommand,
     decode_any,
@@ -58,6 +59,7 @@ def _valid_examples() -> list[Message]:
         AgentStatus(robot="db01", stamp_s=5.0, tick=9, filter_status="ok", pose_age_s=0.01),
         DesiredVelocity("db01", 6.0, 10, 0.1, 0.2),
         SafeVelocity("db01", 6.5, 10, 0.05, 0.1, "ok"),
+        ShareClaims("db01", 7, 100.0, ("db02", "db03"), (0.012, -0.5)),
         SimTick(7, 0.7, 100.0, (pose, Pose("db02", 12.5, "world", 0.0, 0.0, 0.0, "sim", 7))),
     ]
 
@@ -116,6 +118,7 @@ def test_message_types_cover_every_class() -> None:
         "desired",
         "safe_velocity",
         "sim_tick",
+        "shares",
     }
     for tag, cls in MESSAGE_TYPES.items():
         assert tag == cls.TYPE_TAG
@@ -801,3 +804,60 @@ def test_decode_for_reply_fuzz(data: st.DataObject, goal: Goal, value: object) -
 def test_decode_for_reply_of_random_bytes_raises_only_decode_error(payload: bytes) -> None:
     with contextlib.suppress(DecodeError):
         Goal.decode_for_reply(payload)
+
+
+# --------------------------------------------------------------------------------------
+# ShareClaims (adaptive responsibility)
+# --------------------------------------------------------------------------------------
+
+_SHARES = {"v": 1, "t": "shares", "r": "db01", "k": 7, "s": 1.0, "n": ["db02"], "q": [0.25]}
+
+
+@pytest.mark.parametrize(
+    ("changes", "reason"),
+    [
+        ({"q": [float("nan")]}, "finite"),
+        ({"q": [float("inf")]}, "finite"),
+        ({"q": [1e9]}, "must be in"),
+        ({"q": [True]}, "number"),
+        ({"q": ["0.1"]}, "number"),
+        ({"q": [0.1, 0.2]}, "1 neighbours but 2 claims"),
+        ({"n": ["db02", "db02"], "q": [0.1, 0.2]}, "duplicate"),
+        ({"n": ["db01"]}, "addresses itself"),
+        ({"n": ["sim"]}, "reserved"),
+        ({"n": ["a/b"]}, "does not match"),
+        ({"k": -1}, "tick"),
+        ({"n": "db02"}, "array"),
+    ],
+)
+def test_bad_share_claims_are_rejected(changes: dict[str, Any], reason: str) -> None:
+    error = _decode_error(ShareClaims.decode, _pack({**_SHARES, **changes}))
+    assert error.kind == "shares"
+    assert reason in str(error)
+
+
+def test_share_claims_are_read_per_receiver() -> None:
+    message = ShareClaims.decode(_pack(_SHARES))
+    assert message.claim_for("db02") == 0.25
+    assert message.claim_for("db03") is None
+    with pytest.raises(InvalidParameterError):
+        ShareClaims("db01", 0, 0.0, ("db02",), ())
+    with pytest.raises(InvalidParameterError):
+        ShareClaims("db01", 0, 0.0, ("db02",), (2e3,))
+    assert proto.shares_key("s", "db01") == "cbfswarm/s/db01/shares"
+    assert proto.parse_robot_key("cbfswarm/s/db01/shares").topic == "shares"
+
+
+def test_protocol_doc_lists_every_field_of_every_message() -> None:
+    """docs/protocol.md is the contract for non-Python clients: every message's tag and
+    every wire key appear in its section."""
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "protocol.md").read_text()
+    for tag, cls in MESSAGE_TYPES.items():
+        heading = f"### {cls.__name__}"
+        assert heading in doc, heading
+        section = doc.split(heading, 1)[1].split("\n### ", 1)[0].split("\n## ", 1)[0]
+        assert f'`"{tag}"`' in section, (cls.__name__, tag)
+        for field in cls.FIELDS:
+            assert f"| `{field.wire}` | `{field.attr}` |" in section, (cls.__name__, field.wire)
