@@ -55,7 +55,7 @@ MapperName = Literal["algorithm1", "near_identity"]
 ControllerName = Literal["p", "pd"]
 DeadlockRule = Literal["none", "right_hand"]
 CertificateMode = Literal["turn", "clip", "none"]
-Responsibility = Literal["half", "adaptive"]
+Responsibility = Literal["auto", "half", "adaptive"]
 ShareRange = Literal["auto", "zero", "anchor"]
 
 FILTERS: tuple[FilterName, ...] = ("none", "central", "local")
@@ -64,7 +64,7 @@ MAPPERS: tuple[MapperName, ...] = ("algorithm1", "near_identity")
 CONTROLLERS: tuple[ControllerName, ...] = ("p", "pd")
 DEADLOCK_RULES: tuple[DeadlockRule, ...] = ("none", "right_hand")
 CERTIFICATES: tuple[CertificateMode, ...] = ("turn", "clip", "none")
-RESPONSIBILITIES: tuple[Responsibility, ...] = ("half", "adaptive")
+RESPONSIBILITIES: tuple[Responsibility, ...] = ("auto", "half", "adaptive")
 SHARE_RANGES: tuple[ShareRange, ...] = ("auto", "zero", "anchor")
 
 
@@ -299,12 +299,14 @@ class SwarmConfig:
         choices=DEADLOCK_RULES,
     )
     responsibility: Responsibility = setting(
-        "adaptive",
+        "auto",
         "--responsibility",
         "local filter: how a pair splits its row: adaptive (one ADMM iteration per tick, one "
-        "scalar per neighbour per tick; near the centralized optimum) or half (1/2 each, no "
-        "messages); unicycles always split half (their executed-motion certificate is "
-        "proven on half rows)",
+        "scalar per neighbour per tick; near the centralized optimum; needs each message "
+        "within a tick), half (1/2 each, no messages) or auto (adaptive in-process and in "
+        "lockstep, half for realtime agents: a link that delays messages beyond a tick makes "
+        "every pair fall back to the share's lower end); unicycles always split half (their "
+        "executed-motion certificate is proven on half rows)",
         choices=RESPONSIBILITIES,
     )
     share_range: ShareRange = setting(
@@ -364,14 +366,24 @@ class SwarmConfig:
         """Algorithm 1's parameters."""
         return MapperConfig(self.theta_max_rad, self.gain_v, self.gain_theta_per_s)
 
+    def for_clock(self, clock: str) -> SwarmConfig:
+        """This configuration as an agent on ``clock`` runs it: ``responsibility`` auto
+        is half in realtime. Measured (issue 13 merge): 16 realtime agents over a link
+        delaying every message 100 ms (3 ticks) fell back on 92 % of pair-ticks and did
+        not finish; lockstep waits for each tick's messages."""
+        if self.responsibility == "auto" and clock == "realtime":
+            return replace(self, responsibility="half")
+        return self
+
     @property
     def shares_adaptively(self) -> bool:
         """Whether pairs split their rows adaptively: the local filter, ``responsibility``
-        adaptive, single integrators. Unicycles split half: the executed-motion
+        adaptive or auto (realtime agents resolve auto to half first, see
+        :meth:`for_clock`), single integrators. Unicycles split half: the executed-motion
         certificate (:mod:`cbfswarm.agent.certificate`) is proven on half rows."""
         return (
             self.filter == "local"
-            and self.responsibility == "adaptive"
+            and self.responsibility in ("adaptive", "auto")
             and self.dynamics == "single"
         )
 

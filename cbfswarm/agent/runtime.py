@@ -86,6 +86,7 @@ class Agent:
         driver: WheelDriver | None = None,
     ) -> None:
         self.options = options
+        config = config.for_clock(options.clock)
         self.config = config
         self.session = session
         self.robot = wire.validate_id("robot", options.robot)

@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="M",
         help="half size of the agents' arena in m: goals with |x| or |y| beyond it are "
-        "rejected [default: the scenario's extent + 1]",
+        "rejected [default: twice the scenario's extent, at least the extent + 1]",
     )
     group.add_argument(
         "--lease-ms",

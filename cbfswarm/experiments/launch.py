@@ -6,9 +6,10 @@ every process it started: at the end, on Ctrl-C, and when any child fails.
 
 The run ends when every robot is at its *current* goal (the simulator follows live goal
 changes), or, with ``--hold``, only when stopped (Ctrl-C / SIGTERM); a ``--timeout``
-also stops it with its outputs written. The agents' arena is the scenario's extent plus
-:data:`ARENA_MARGIN_M` unless ``--arena`` says otherwise. Once the simulator's
-``cbfswarm/<swarm>/sim/ready`` token appears, a line says the swarm is ready.
+also stops it with its outputs written. The agents' arena is twice the scenario's
+extent (at least its extent plus :data:`ARENA_MARGIN_M`) unless ``--arena`` says
+otherwise. Once the simulator's ``cbfswarm/<swarm>/sim/ready`` token appears, a line says
+the swarm is ready.
 
 How the processes reach each other (:class:`Network`):
 
@@ -82,16 +83,19 @@ ROUTER_START_S = 60.0  # --secure: how long the router may take to listen
 AGENT_COMMANDS = "agent_commands.json"
 
 ARENA_MARGIN_M = 1.0
-"""The default arena reaches this far beyond every start and goal of the scenario (m)."""
+"""The default arena reaches at least this far beyond every start and goal of the
+scenario (m), and at least as far again as the scenario's extent: poses outside the arena
+are dropped as corrupt, and robots detouring around a crowd (a 16-robot circle swap over a
+lossy link) were measured 1.04 m beyond the starts, where a 1 m margin froze them."""
 
 
 def arena_of(scenario: Scenario) -> float:
     """Half size of the arena a launched swarm's agents accept goals in (m): the
-    scenario's extent plus :data:`ARENA_MARGIN_M`."""
+    scenario's extent plus the larger of :data:`ARENA_MARGIN_M` and that extent."""
     extent = float(
         np.max(np.abs(np.concatenate([scenario.start_positions, scenario.goals])), initial=0.0)
     )
-    return extent + ARENA_MARGIN_M
+    return extent + max(ARENA_MARGIN_M, extent)
 
 
 class _TimedOutError(Exception):

@@ -25,9 +25,25 @@ def launch_argv(out: Path, *flags: str) -> list[str]:
 
 
 def launch(out: Path, *flags: str, timeout_s: float = 300) -> subprocess.CompletedProcess[str]:
-    """Run a launch to its end (no GIF)."""
+    """Run a launch to its end (no GIF). On ``timeout_s`` the launcher is stopped as
+    Ctrl-C would (it stops its children), then whatever is left is killed, and
+    ``subprocess.TimeoutExpired`` is raised: no process outlives the test."""
     argv = launch_argv(out, "--no-gif", *flags)
-    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s)
+    with subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    ) as launcher:
+        try:
+            stdout, stderr = launcher.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            launcher.send_signal(signal.SIGINT)
+            try:
+                launcher.communicate(timeout=60)
+            except subprocess.TimeoutExpired:
+                launcher.kill()
+                launcher.communicate()
+            kill_everything(out)
+            raise
+    return subprocess.CompletedProcess(argv, launcher.returncode, stdout, stderr)
 
 
 def alive(pid: int) -> bool:

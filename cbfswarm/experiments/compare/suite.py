@@ -87,7 +87,7 @@ class RunSpec:
             raise InvalidParameterError(
                 "sensing_radius_m", self.sensing_radius_m, "only local filters sense"
             )
-        if self.responsibility != "adaptive" and not self.is_local:
+        if self.responsibility == "half" and not self.is_local:
             raise InvalidParameterError(
                 "responsibility", self.responsibility, "only local filters share rows"
             )
