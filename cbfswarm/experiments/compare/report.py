@@ -202,11 +202,11 @@ def _feasibility_text(records: list[dict[str, Any]]) -> list[str]:
         f"pair row that can bind ({rows} row evaluations) and the box. Violations: "
         f"**{violations}** (tolerance {ROW_TOLERANCE:g} relative; the code raises "
         "`LocalFeasibilityError` otherwise). This is what the construction predicts: a pair "
-        "within the radius is seen by both robots, each keeps half the bound, and the halves "
-        "add up to the full row; a pair beyond the no-bind radius has a row the box already "
-        "implies. Every step of the decentralized filter therefore carries the centralized "
-        "filter's guarantee (its velocities satisfy the same rows); what it gives up is "
-        "optimality, measured next."
+        "within the radius is seen by both robots, each keeps its share of the bound (half, "
+        "or its adaptive share), and the two shares add up to at most the full row; a pair "
+        "beyond the no-bind radius has a row the box already implies. Every step of the "
+        "decentralized filter therefore carries the centralized filter's guarantee (its "
+        "velocities satisfy the same rows); what it gives up is optimality, measured next."
     )
     if exempt:
         text += (
