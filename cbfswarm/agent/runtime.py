@@ -501,8 +501,14 @@ class Agent:
             self._stop()
             self._publish_status(None, filter_status="awaiting_cell")
             return
+        # The command computed now reaches the wheels only after the uplink's delay; on a
+        # symmetric link that is how long the own pose took to arrive. Meanwhile both
+        # robots keep moving: neighbours count that much older, the own pose that much
+        # less certain (measured: 100 ms each way put one pair 1.7 mm inside Ds).
+        transit = max(0.0, own_age - max(0.0, now - own.received_s))
         own_error = max(self.options.own_error_m, self.motion.recent_residual_m(now_wall))
-        trust = self._trust_in(view.robots, view.ages_s, own_age, now, own_error)
+        own_error += self.staleness.top_speed_mps * transit
+        trust = self._trust_in(view.robots, view.ages_s + transit, own_age, now, own_error)
         await self._step(
             own,
             view.positions,
