@@ -24,7 +24,8 @@ DESCRIPTION = (
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from cbfswarm.config import CERTIFICATES
+    from cbfswarm.cbf import SPEED_LIMITS
+    from cbfswarm.config import CERTIFICATES, RESPONSIBILITIES
     from cbfswarm.experiments.suite import DEFAULT_COUNT, GOAL_SPACING_FACTOR
 
     parser.add_argument(
@@ -63,13 +64,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--responsibility",
-        choices=("adaptive", "half"),
+        choices=RESPONSIBILITIES,
         default="adaptive",
-        help="local filter: adaptive or half-shared responsibility [default: adaptive]",
+        help="local filter: adaptive or half-shared responsibility (auto is adaptive "
+        "in-process; unicycles always split half) [default: adaptive]",
     )
     parser.add_argument(
         "--speed-limit",
-        choices=("box", "disc"),
+        choices=SPEED_LIMITS,
         default="box",
         help="speed limit of every run: box (|u|_inf <= 0.2) or disc (||u|| <= 0.2) [default: box]",
     )
