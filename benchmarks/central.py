@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from benchmarks._common import machine, median_ms, timed, write
-from cbfswarm.cbf import FilterStatus
+from cbfswarm.cbf import FilterParams, FilterStatus
 from cbfswarm.coordinator.central_cbf import CentralFilter, central_rows
 from cbfswarm.sim.runner import SimConfig, simulate
 from cbfswarm.sim.scenarios import circle_swap
@@ -96,10 +96,14 @@ def run(count: int, class_k: str, gamma: float, every: int, steps: int) -> dict[
     states = record(count, class_k, gamma, steps)
     filters = {
         "proxsuite_seed": CentralFilter(
-            DS, gamma, SPEED, class_k, solver="proxsuite", working_set=False
+            FilterParams(DS, gamma, SPEED, class_k=class_k), solver="proxsuite", working_set=False
         ),
-        "proxsuite": CentralFilter(DS, gamma, SPEED, class_k, solver="proxsuite", working_set=True),
-        "daqp": CentralFilter(DS, gamma, SPEED, class_k, solver="daqp", working_set=True),
+        "proxsuite": CentralFilter(
+            FilterParams(DS, gamma, SPEED, class_k=class_k), solver="proxsuite", working_set=True
+        ),
+        "daqp": CentralFilter(
+            FilterParams(DS, gamma, SPEED, class_k=class_k), solver="daqp", working_set=True
+        ),
     }
     times: dict[str, list[float]] = {name: [] for name in filters}
     times.update(cvxopt_default=[], cvxopt_tight=[])

@@ -22,7 +22,8 @@ from benchmarks._common import machine, write
 from benchmarks.local import DS, DT, SPEED, grid_swap
 from cbfswarm.agent.controller import PController
 from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.local_cbf import LocalFilter, _candidate_pairs
+from cbfswarm.agent.local_cbf import LocalFilter, candidate_pairs
+from cbfswarm.cbf import FilterParams
 from cbfswarm.sim.world import integrate_single_integrator
 
 TARGET_STEPS_PER_S = 10.0
@@ -30,7 +31,7 @@ TARGET_STEPS_PER_S = 10.0
 
 def run(count: int, steps: int, gamma: float) -> dict[str, float | int]:
     starts, goals = grid_swap(count)
-    local = LocalFilter(DS, gamma, SPEED)
+    local = LocalFilter(FilterParams(DS, gamma, SPEED))
     controller = PController(1.0, SPEED)
     resolver = DeadlockResolver(count, DT)
     positions = starts.copy()
@@ -48,7 +49,7 @@ def run(count: int, steps: int, gamma: float) -> dict[str, float | int]:
         step_times.append(time.perf_counter() - started)
         filter_times.append(result.solve_time_s)
         rows.append(float(np.mean(result.rows)))
-        first, second = _candidate_pairs(positions, 2.0 * DS)
+        first, second = candidate_pairs(positions, 2.0 * DS)
         gaps = np.linalg.norm(positions[first] - positions[second], axis=1)
         collisions += int(np.count_nonzero(gaps < DS - 1e-9))
         if len(gaps):

@@ -34,11 +34,14 @@ import numpy as np
 
 from benchmarks._common import machine, write
 from cbfswarm.agent import _kernels
+from cbfswarm.agent._kernels import BOX_NORMALS
 from cbfswarm.agent.controller import PController
 from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.local_cbf import _BOX_NORMALS, LocalFilter, _candidate_pairs, _search_radius
+from cbfswarm.agent.local_cbf import LocalFilter, candidate_pairs
 from cbfswarm.agent.pipeline import make_adaptive_filter
 from cbfswarm.agent.qp2d import project_onto_polygons
+from cbfswarm.agent.rows import search_radius_m
+from cbfswarm.cbf import FilterParams
 from cbfswarm.sim.runner import SimConfig
 
 DS, SPEED, DT = 0.17, 0.2, 0.033
@@ -65,12 +68,13 @@ def one_robot_problem(k: int, rng: np.random.Generator, local: LocalFilter) -> t
         neighbours = np.column_stack([radii * np.cos(angles), radii * np.sin(angles)])
         gaps = neighbours[:, None] - neighbours[None]
         spaced = k < 2 or np.min(np.linalg.norm(gaps, axis=2) + 9 * np.eye(k)) > DS
-        A, b, _ = local.rows(np.zeros(2), neighbours, np.full(k, 0.5))
+        rows = local.build(np.zeros(2), neighbours)
+        A, b = rows.normals, rows.bounds
         if spaced and len(b) == k:
             break
     heading = rng.uniform(0.0, 2.0 * np.pi)
     desired = SPEED * np.array([np.cos(heading), np.sin(heading)])
-    A_all = np.ascontiguousarray(np.concatenate([A, _BOX_NORMALS]))
+    A_all = np.ascontiguousarray(np.concatenate([A, BOX_NORMALS]))
     b_all = np.concatenate([b, np.full(4, SPEED)])
     return neighbours, desired, A_all, b_all
 
@@ -97,7 +101,7 @@ def daqp_solve(desired: np.ndarray, A: np.ndarray, b: np.ndarray) -> Any:
 
 
 def solve_times(problems: int, repeat: int) -> list[dict[str, Any]]:
-    local = LocalFilter(DS, GAMMA, SPEED)
+    local = LocalFilter(FilterParams(DS, GAMMA, SPEED))
     rng = np.random.default_rng(0)
     table = []
     for k in range(11):
@@ -150,7 +154,7 @@ def task(name: str, count: int) -> tuple[np.ndarray, ...]:
 
 def _pair_check(positions: np.ndarray) -> tuple[int, float]:
     """(pairs closer than Ds, smallest distance) of one state (pairs within 2 Ds)."""
-    first, second = _candidate_pairs(positions, 2 * DS)
+    first, second = candidate_pairs(positions, 2 * DS)
     gaps = np.linalg.norm(positions[first] - positions[second], axis=1)
     if not len(gaps):
         return 0, float("inf")
@@ -166,7 +170,7 @@ def ours(
     config = SimConfig(gamma_per_s=gamma, speed_limit=limit, dt_s=DT)  # type: ignore[arg-type]
     ids = tuple(f"r{i}" for i in range(count))
     if method == "half":
-        local = LocalFilter(DS, gamma, SPEED, speed_limit=limit)
+        local = LocalFilter(FilterParams(DS, gamma, SPEED, speed_limit=limit))
 
         def step(x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
             r = local.filter_batch(x, u)
@@ -215,7 +219,7 @@ def ours(
         "mean_progress_m": float(progress.mean()),
         "pair_steps_below_ds": below,
         "min_distance_m": smallest,
-        "search_radius_m": _search_radius(config.filter_params(), float("inf")),
+        "search_radius_m": search_radius_m(config.filter_params(), float("inf")),
     }
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from cbfswarm.agent.local_cbf import LocalFilter
-from cbfswarm.cbf import FilterStatus
+from cbfswarm.cbf import FilterParams, FilterStatus
 from cbfswarm.errors import SolverError
 from cbfswarm.sim.runner import SimConfig, simulate
 from cbfswarm.sim.scenarios import circle_swap
@@ -41,7 +41,7 @@ def states(count: int, steps: int) -> list[Sample]:
 
 def per_robot_times(solver: str, samples: list[Sample]) -> tuple[np.ndarray, np.ndarray, int]:
     """Per-solve times (s), velocities (NaN where the solver failed), failure count."""
-    local = LocalFilter(0.17, 1.0, 0.2, solver=solver)  # type: ignore[arg-type]
+    local = LocalFilter(FilterParams(0.17, 1.0, 0.2), solver=solver)  # type: ignore[arg-type]
     times, velocities, failures = [], [], 0
     for positions, desired in samples:
         for i in range(len(positions)):
@@ -74,7 +74,7 @@ def main() -> None:
     samples = states(args.agents, args.steps)
     exact_t, exact_v, exact_failures = per_robot_times("exact", samples)
     prox_t, prox_v, prox_failures = per_robot_times("proxsuite", samples)
-    batch = LocalFilter(0.17, 1.0, 0.2)
+    batch = LocalFilter(FilterParams(0.17, 1.0, 0.2))
     batch_t = []
     for positions, desired in samples:
         started = time.perf_counter()

@@ -24,6 +24,7 @@ diagonally at up to sqrt(2) alpha, the disc never above alpha.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 from dataclasses import dataclass
@@ -46,9 +47,11 @@ __all__ = [
     "SpeedLimit",
     "SpeedLimitKind",
     "class_k_value",
+    "limit_reach",
     "look_ahead_points",
     "no_bind_radius_m",
     "pad_robot_rows",
+    "pair_bound",
     "safe_sensing_radius_m",
 ]
 
@@ -106,12 +109,11 @@ class SpeedLimit:
         return np.column_stack([a * np.cos(angle), a * np.sin(angle)])
 
     def reach(self, normal: FloatArray) -> FloatArray:
-        """The largest ``normalᵀu`` over the limit, for normals (..., 2): exact for the
-        box (``alpha ||n||_1``), the circumscribed disc's ``alpha ||n||`` for the disc (an
-        upper bound, so pruning with it stays exact)."""
-        if self.kind == "box":
-            return self.alpha_mps * (np.abs(normal[..., 0]) + np.abs(normal[..., 1]))
-        return self.alpha_mps * np.sqrt(normal[..., 0] ** 2 + normal[..., 1] ** 2)
+        """The largest ``normalᵀu`` over the limit, for normals (..., 2)
+        (:func:`limit_reach`)."""
+        return np.asarray(
+            limit_reach(normal[..., 0], normal[..., 1], self.alpha_mps, self.kind == "disc")
+        )
 
     def corner_factor(self) -> float:
         """``||u|| <= corner_factor * alpha`` over the limit (sqrt 2 for the box, 1 for
@@ -144,6 +146,32 @@ class FilterStatus(StrEnum):
     """The solver did not converge; the robot brakes (zero velocity)."""
     NO_ANSWER = "no_answer"
     """The centralized filter did not answer in time; the robot brakes (zero velocity)."""
+
+
+def pair_bound(dx, dy, safety_distance_m, gamma_per_s, cubic, rounding=BARRIER_ROUNDING_M2):
+    """``gamma kappa(h)``, ``h = dx^2 + dy^2 - D^2``: the right side of a pair row.
+
+    The one place the formula is written: plain Python on floats or numpy arrays (the
+    numpy rows of :mod:`cbfswarm.agent.rows`), and compiled by numba for the kernels of
+    :mod:`cbfswarm.agent._kernels` and :mod:`cbfswarm.agent._share_kernels`, so every
+    path rounds alike. A barrier in ``(-rounding, 0)`` reads as 0: a pair held at
+    exactly D drifts to ``h = -1e-17`` by rounding, and reading that as a violation would
+    make the QP spuriously infeasible. ``cubic``: ``kappa(h) = h^3``, else ``h``.
+    """
+    h = dx * dx + dy * dy - safety_distance_m * safety_distance_m
+    # Branch-free, so the same code runs on arrays and compiled scalars (h - h = +0).
+    h = h - h * ((h < 0.0) & (h > -rounding))
+    return gamma_per_s * (h * h * h if cubic else h)
+
+
+def limit_reach(n0, n1, alpha_mps, disc):
+    """The largest ``nᵀu`` over the speed limit for normals ``(n0, n1)``: exact for the
+    box (``alpha ||n||_1``), the circumscribed disc's ``alpha ||n||`` for the disc (an
+    upper bound, so pruning with it stays exact). Floats or arrays; numba compiles it
+    for the kernels (the one place the formula is written)."""
+    if disc:
+        return alpha_mps * np.sqrt(n0 * n0 + n1 * n1)
+    return alpha_mps * (np.abs(n0) + np.abs(n1))
 
 
 def class_k_value(h: FloatArray | float, kind: ClassK) -> FloatArray:
@@ -195,6 +223,15 @@ class FilterParams:
         """The speed limit as a polygon (:class:`SpeedLimit`)."""
         return _limit(self.speed_limit, self.max_speed_mps)
 
+    @property
+    def cubic(self) -> bool:
+        """Whether kappa is the cubic class-K function."""
+        return self.class_k is ClassK.CUBIC
+
+    def with_safety_distance(self, safety_distance_m: float) -> FilterParams:
+        """These parameters at another distance to keep (m)."""
+        return dataclasses.replace(self, safety_distance_m=safety_distance_m)
+
     def pair_terms(
         self, offsets: FloatArray, safety_distance_m: FloatArray | None = None
     ) -> tuple[FloatArray, FloatArray]:
@@ -211,11 +248,8 @@ class FilterParams:
             ``-normalᵀ u_i <= share * rhs``) and ``rhs = gamma * kappa(h)``.
         """
         distance = self.safety_distance_m if safety_distance_m is None else safety_distance_m
-        h = offsets[..., 0] ** 2 + offsets[..., 1] ** 2 - np.square(distance)
-        # A pair held at exactly Ds drifts to h = -1e-17 by rounding; reading that as a
-        # violation would make the QP spuriously infeasible.
-        h = np.where((h < 0.0) & (h > -BARRIER_ROUNDING_M2), 0.0, h)
-        return 2.0 * offsets, self.gamma_per_s * class_k_value(h, self.class_k)
+        rhs = pair_bound(offsets[..., 0], offsets[..., 1], distance, self.gamma_per_s, self.cubic)
+        return 2.0 * offsets, np.asarray(rhs, dtype=np.float64)
 
 
 def look_ahead_points(
@@ -306,6 +340,22 @@ class CertificateRows:
         """Robot ``index``'s real rows: ``A (k, 2)``, ``b (k,)``."""
         keep = self.used[index]
         return self.A[index, keep], self.b[index, keep]
+
+    def within(self, limit: SpeedLimit) -> CertificateRows:
+        """These rows, also keeping every robot inside ``limit``: the box is always
+        there (``box_mps``); the disc's polygon joins the rows, so that every certified
+        motion keeps the limit the neighbours' stale-data bounds assume (its corner
+        speed, :meth:`SpeedLimit.top_speed_mps`)."""
+        if limit.kind == "box":
+            return self
+        normals, bounds = limit.rows()
+        count, sides = self.count, len(bounds)
+        return CertificateRows(
+            np.concatenate([self.A, np.broadcast_to(normals, (count, sides, 2))], axis=1),
+            np.concatenate([self.b, np.broadcast_to(bounds, (count, sides))], axis=1),
+            np.concatenate([self.used, np.ones((count, sides), dtype=bool)], axis=1),
+            self.box_mps,
+        )
 
 
 def pad_robot_rows(

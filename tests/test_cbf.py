@@ -37,14 +37,14 @@ def test_class_k_values() -> None:
 def test_rows_beyond_the_no_bind_radius_are_pruned(gamma, speed, ds, class_k, angle) -> None:
     params = FilterParams(ds, gamma, speed, ClassK(class_k))
     radius = no_bind_radius_m(params)
-    local = LocalFilter(ds, gamma, speed, class_k=class_k)
+    local = LocalFilter(FilterParams(ds, gamma, speed, class_k=class_k))
     direction = np.array([math.cos(angle), math.sin(angle)])
-    beyond = local.rows(np.zeros(2), (radius * 1.0001 + 1e-9) * direction[None, :], np.array([0.5]))
-    assert len(beyond[1]) == 0
+    beyond = local.build(np.zeros(2), (radius * 1.0001 + 1e-9) * direction[None, :])
+    assert beyond.count == 0
     if class_k == "linear":
         # Along a diagonal the bound is tight: just inside the radius the row can bind.
         diagonal = np.array([[1.0, 1.0]]) / math.sqrt(2) * radius * 0.999
-        assert len(local.rows(np.zeros(2), diagonal, np.array([0.5]))[1]) == 1
+        assert local.build(np.zeros(2), diagonal).count == 1
 
 
 def test_safe_sensing_radius() -> None:

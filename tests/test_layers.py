@@ -17,6 +17,7 @@ The layers, bottom up:
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
@@ -68,6 +69,14 @@ NEVER = {
 """Layer -> layers its modules must not import."""
 
 
+FILTER_MATH = "cbfswarm.agent"
+"""The filter math: every module of ``cbfswarm.agent`` outside :data:`AGENT_PROCESS`."""
+AGENT_PROCESS = "cbfswarm.agent.runtime"
+"""The agent process side (Zenoh, messages, drivers)."""
+TRANSPORT = ("zenoh",)
+"""Third-party transports the filter math must not load."""
+
+
 def import_graph(package_dir: Path = PACKAGE_DIR) -> list[Edge]:
     """The package's imports; the root (lazy re-exports) is exempt."""
     return _import_graph(package_dir, exempt=(ROOT,))
@@ -84,6 +93,35 @@ def layer_violations(edges: list[Edge]) -> list[str]:
                 for banned in forbidden:
                     if in_layer(edge.target, banned):
                         problems.append(f"{edge} ({layer} must not import {banned})")
+    return problems
+
+
+def filter_math_violations(package_dir: Path, edges: list[Edge]) -> list[str]:
+    """Filter-math modules that import the process side, the wire or a transport."""
+    problems = [
+        f"{edge} (the filter math must not import {layer})"
+        for edge in edges
+        for layer in (AGENT_PROCESS, "cbfswarm.wire")
+        if in_layer(edge.source, FILTER_MATH)
+        and not in_layer(edge.source, AGENT_PROCESS)
+        and in_layer(edge.target, layer)
+    ]
+    for name, path in modules(package_dir).items():
+        if not in_layer(name, FILTER_MATH) or in_layer(name, AGENT_PROCESS):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = (
+                [alias.name for alias in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom) and node.level == 0
+                else []
+            )
+            problems += [
+                f"{name} imports {imported} (the filter math imports no transport)"
+                for imported in names
+                if any(in_layer(imported, transport) for transport in TRANSPORT)
+            ]
     return problems
 
 
@@ -112,6 +150,33 @@ def test_every_directory_of_the_package_is_a_regular_package() -> None:
 def test_every_module_imports_only_what_its_layer_may() -> None:
     problems = layer_violations(import_graph())
     assert not problems, "layering broken:\n" + "\n".join(problems)
+
+
+def test_the_filter_math_imports_no_transport_and_no_process_code() -> None:
+    """``cbfswarm.agent`` (rows, 2-D QP, shares, certificate, staleness, deadlock rule,
+    mapper, the control step) imports neither Zenoh, the wire nor the process side
+    (``cbfswarm.agent.runtime``)."""
+    assert any(in_layer(m, AGENT_PROCESS) for m in modules(PACKAGE_DIR))
+    problems = filter_math_violations(PACKAGE_DIR, import_graph())
+    assert not problems, "\n".join(problems)
+
+
+@pytest.mark.parametrize(
+    "text",
+    [
+        "import zenoh\n",
+        "def f():\n    from zenoh import Session\n",
+        "from cbfswarm.wire import Pose\n",
+        "from cbfswarm.agent.runtime import agent\n",
+    ],
+)
+def test_a_transport_in_the_filter_math_is_reported(tmp_path: Path, text: str) -> None:
+    package = _fake_package(
+        tmp_path,
+        {"agent/a.py": text, "agent/runtime/agent.py": "import zenoh\n", "wire/keys.py": ""},
+    )
+    problems = filter_math_violations(package, import_graph(package))
+    assert len(problems) == 1 and "cbfswarm.agent.a" in problems[0], problems
 
 
 def test_there_are_no_import_cycles() -> None:

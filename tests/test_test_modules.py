@@ -45,7 +45,7 @@ def test_no_test_module_imports_another() -> None:
 @pytest.mark.parametrize(
     "source",
     [
-        "from tests.agent.test_runtime import SWARM\n",
+        "from tests.agent.runtime.test_runtime import SWARM\n",
         "def f():\n    import tests.wire.test_faults\n",
         "from tests import conftest\n",
         "from ..wire import test_faults\n",

@@ -25,13 +25,14 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
-from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.agent._jit import Kernels
 from cbfswarm.cbf import BARRIER_ROUNDING_M2
+from cbfswarm.cbf import limit_reach as cbf_limit_reach
+from cbfswarm.cbf import pair_bound as cbf_pair_bound
 from cbfswarm.errors import ConfigError
 
 # numba is imported (and the kernels compiled, or loaded from the on-disk cache) on the
@@ -45,8 +46,12 @@ __all__ = [
     "ENV_VAR",
     "FEASIBILITY_TOLERANCE",
     "PARALLEL_TOLERANCE",
+    "limit_reach",
     "local_step",
+    "pair_bound",
     "project_batch",
+    "project_rows",
+    "project_rows_into",
     "project_single",
     "use_by_default",
 ]
@@ -96,26 +101,16 @@ BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 """The box's rows in the order every solver appends them (+x, -x, +y, -y)."""
 
 
-_KERNELS: list[str] = []  # compiled on first use, callees before callers
-_compiled = False
+_jit = Kernels(globals())
+"""This module's kernels (compiled together on first use)."""
 
-
-def _jit(function: Callable[..., Any]) -> Callable[..., Any]:
-    """Register ``function`` for compilation; it stays plain Python until then."""
-    _KERNELS.append(function.__name__)
-    return function
+# The pair-row formulas, written once in cbfswarm.cbf (numpy rows) and compiled here.
+pair_bound = _jit.adopt(cbf_pair_bound)
+limit_reach = _jit.adopt(cbf_limit_reach)
 
 
 def _compile() -> None:
-    global _compiled
-    if _compiled:
-        return
-    import numba
-
-    namespace = globals()
-    for name in _KERNELS:  # a caller is compiled after the kernels it calls
-        namespace[name] = numba.njit(cache=True, nogil=True)(namespace[name])
-    _compiled = True
+    _jit.compile()
 
 
 @_jit
@@ -129,7 +124,7 @@ def _satisfies(px, py, A, b, tol, order, m):
 
 
 @_jit
-def _project_rows(tx, ty, A, b, m, nsq, tol, res0, active, order):
+def project_rows_into(tx, ty, A, b, m, nsq, tol, res0, active, order):
     """Project (tx, ty) onto {u : A[r] u <= b[r], r < m}; writes ``active[:m]``.
 
     Mirrors ``qp2d._solve_chunk``: edge candidates (projection onto each violated row's
@@ -281,7 +276,7 @@ def _project_batch(target, A, b, used):
                 rows_b[m] = b[k, r]
                 index[m] = r
                 m += 1
-        ux, uy, ok = _project_rows(
+        ux, uy, ok = project_rows_into(
             target[k, 0], target[k, 1], rows_A, rows_b, m, nsq, tol, res0, act, order
         )
         solution[k, 0] = ux
@@ -301,7 +296,7 @@ def _project_single(target, A, b):
     res0 = np.empty(m)
     active = np.zeros(m, dtype=np.bool_)
     order = np.empty(m, dtype=np.int64)
-    ux, uy, ok = _project_rows(target[0], target[1], A, b, m, nsq, tol, res0, active, order)
+    ux, uy, ok = project_rows_into(target[0], target[1], A, b, m, nsq, tol, res0, active, order)
     solution = np.empty(2)
     solution[0] = ux
     solution[1] = uy
@@ -352,7 +347,6 @@ def _local_step(
     if count == 0:
         return velocities, feasible, rows_out, active_out
     radius_sq = radius * radius
-    ds_sq = safety_distance * safety_distance
 
     # Uniform grid with cells at least `radius` wide: neighbours lie in the 3 x 3 block.
     xmin = positions[0, 0]
@@ -459,17 +453,10 @@ def _local_step(
             j = cand[s]
             dx = xi - positions[j, 0]
             dy = yi - positions[j, 1]
-            h = dx * dx + dy * dy - ds_sq
-            if h < 0.0 and h > -rounding:
-                h = 0.0
-            kappa = h * h * h if cubic else h
-            bound = share_of[j] * (gamma * kappa)
+            bound = share_of[j] * pair_bound(dx, dy, safety_distance, gamma, cubic, rounding)
             nx2 = 2.0 * dx
             ny2 = 2.0 * dy
-            if disc:
-                reach = max_speed * math.sqrt(nx2 * nx2 + ny2 * ny2)
-            else:
-                reach = max_speed * (abs(nx2) + abs(ny2))
+            reach = limit_reach(nx2, ny2, max_speed, disc)
             if not bound < reach:
                 continue
             A[m, 0] = -nx2  # row normal -2 (x_i - x_j)
@@ -481,7 +468,7 @@ def _local_step(
             A[m + r, 0] = limit_normals[r, 0]
             A[m + r, 1] = limit_normals[r, 1]
             b[m + r] = limit_bounds[r]
-        ux, uy, ok = _project_rows(
+        ux, uy, ok = project_rows_into(
             desired[i, 0], desired[i, 1], A, b, m + n_limit, nsq, tol, res0, act, order
         )
         velocities[i, 0] = ux
@@ -493,6 +480,30 @@ def _local_step(
                 n_active += 1
         active_out[i] = n_active
     return velocities, feasible, rows_out, active_out
+
+
+def project_rows(
+    target_x: float, target_y: float, A: FloatArray, b: FloatArray
+) -> tuple[float, float, bool, NDArray[np.bool_]]:
+    """The exact projection of one target onto ``A u <= b`` (the rows in order, e.g. a
+    robot's rows then its speed limit): ``(u_x, u_y, feasible, active)``. Compiled when
+    this module's kernels are (in-process runs), plain Python otherwise (an agent
+    process, which does not load numba): the same arithmetic either way."""
+    m = len(b)
+    active = np.empty(m, dtype=np.bool_)
+    ux, uy, ok = project_rows_into(
+        target_x,
+        target_y,
+        np.ascontiguousarray(A, dtype=np.float64),
+        np.ascontiguousarray(b, dtype=np.float64),
+        m,
+        np.empty(m),
+        np.empty(m),
+        np.empty(m),
+        active,
+        np.empty(m, dtype=np.int64),
+    )
+    return ux, uy, ok, active
 
 
 def project_batch(

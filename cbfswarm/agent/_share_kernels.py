@@ -19,63 +19,49 @@ hi's ``nᵀu_hi <= y_hi``; the pair bound is ``b = gamma kappa(h)``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
 from cbfswarm.agent import _kernels
+from cbfswarm.agent._jit import Kernels
+from cbfswarm.cbf import limit_reach as cbf_limit_reach
+from cbfswarm.cbf import pair_bound as cbf_pair_bound
 
-__all__ = ["SHARE_ROUNDING", "adaptive_step", "compile_kernels"]
+__all__ = [
+    "FALLBACK",
+    "NEW",
+    "SHARE_ROUNDING",
+    "SPLIT",
+    "adaptive_step",
+    "compile_kernels",
+    "limit_reach",
+    "pair_bound",
+    "side_share",
+]
 
 SHARE_ROUNDING = 1.0 - 2.0**-50
 """Every share is scaled by this (rounded toward -inf when negative) so that the float
 sum of a pair's two shares never exceeds its bound (the exact sum is b)."""
-BARRIER_ROUNDING_M2 = _kernels.BARRIER_ROUNDING_M2
 POLYGON_TOLERANCE = 1e-15  # inside test of the polygon minimizer (m/s scale)
 
-_KERNELS: list[str] = []
-_compiled = False
+_jit = Kernels(globals(), after=(_kernels._jit,))
+"""This module's kernels (compiled on first use, after :mod:`._kernels`')."""
 
+# The pair-row formulas, written once in cbfswarm.cbf and compiled here too.
+pair_bound = _jit.adopt(cbf_pair_bound)
+limit_reach = _jit.adopt(cbf_limit_reach)
 
-def _jit(function: Callable[..., Any]) -> Callable[..., Any]:
-    _KERNELS.append(function.__name__)
-    return function
+SPLIT, FALLBACK, NEW = 0, 1, 2
+"""The rule a pair's share follows at a tick (:func:`side_share`)."""
 
 
 def compile_kernels() -> None:
     """Compile every kernel of this module (and :mod:`._kernels`, which they call)."""
-    global _compiled
-    if _compiled:
-        return
-    import numba
-
-    _kernels._compile()
-    namespace = globals()
-    for name in _KERNELS:
-        namespace[name] = numba.njit(cache=True, nogil=True)(namespace[name])
-    _compiled = True
+    _jit.compile()
 
 
 # ------------------------------------------------------------------------ pair terms
-
-
-@_jit
-def pair_bound(dx, dy, safety_distance, gamma, cubic):
-    """b = gamma kappa(h) of a pair with offset (dx, dy) (as ``FilterParams.pair_terms``)."""
-    h = dx * dx + dy * dy - safety_distance * safety_distance
-    if h < 0.0 and h > -BARRIER_ROUNDING_M2:
-        h = 0.0
-    kappa = h * h * h if cubic else h
-    return gamma * kappa
-
-
-@_jit
-def pair_reach(n0, n1, alpha, disc):
-    """Largest ``nᵀu`` over the speed limit (box exact, disc its circumscribed circle)."""
-    if disc:
-        return alpha * math.sqrt(n0 * n0 + n1 * n1)
-    return alpha * (abs(n0) + abs(n1))
 
 
 @_jit
@@ -135,6 +121,41 @@ def message(usage, target, dual, relaxation):
     if relaxation == 1.0:
         return usage + dual
     return relaxation * usage + (1.0 - relaxation) * target + dual
+
+
+@_jit
+def side_share(rule, is_lo, bound, lo_lo, lo_hi, q_lo, q_hi, w_old, s_old):
+    """One robot's share of a pair at a tick: the share rules, written once (the agent's
+    :class:`~cbfswarm.agent.shares.AgentShares` calls it for its side of each pair, the
+    batched :func:`adaptive_step` for both sides).
+
+    Args:
+        rule: :data:`SPLIT` (this robot holds both messages of the last tick),
+            :data:`FALLBACK` (it lacks one: its lower end) or :data:`NEW` (the pair
+            entered the exchange set).
+        is_lo: Whether this robot is the pair's ``lo``.
+        bound: The pair bound b.
+        lo_lo, lo_hi: The range's lower ends of lo and hi.
+        q_lo, q_hi: The two messages of the last tick (used by ``SPLIT``).
+        w_old, s_old: This robot's scaled dual and target kept from the last tick
+            (used by ``FALLBACK``).
+
+    Returns:
+        ``(y, w, s)``: the share (rounded toward -inf), the scaled dual and the target
+        to keep. With ``SPLIT`` robot hi takes exactly ``b - y_lo`` of the very ``y_lo``
+        robot lo computes, so the two add up to b before rounding.
+    """
+    if rule == SPLIT:
+        s_lo, s_hi = project_pair(q_lo, q_hi, bound)
+        y_lo = split_share_lo(bound, s_lo, s_hi, lo_lo, lo_hi)
+        if is_lo:
+            return round_share(y_lo), q_lo - s_lo, s_lo
+        return round_share(bound - y_lo), q_hi - s_hi, s_hi
+    if rule == FALLBACK:
+        return round_share(lo_lo if is_lo else lo_hi), w_old, s_old
+    y_lo = fresh_share_lo(bound, lo_lo, lo_hi)
+    y = round_share(y_lo if is_lo else bound - y_lo)
+    return y, 0.0, y
 
 
 # ------------------------------------------------------------------------ robot update
@@ -367,7 +388,7 @@ def _adaptive_step(
         n1 = 2.0 * dy
         normal[p, 0] = n0
         normal[p, 1] = n1
-        reach[p] = pair_reach(n0, n1, alpha, disc)
+        reach[p] = limit_reach(n0, n1, alpha, disc)
         lo_lo = 0.0
         lo_hi = 0.0
         if anchored:
@@ -384,36 +405,24 @@ def _adaptive_step(
             min_slack = min(min_slack, bound - lo_lo - lo_hi)
         k = _lookup(old_keys, keys[p])
         if k >= 0:
-            sp_lo, sp_hi = project_pair(old_q_lo[k], old_q_hi[k], bound)
-            split = split_share_lo(bound, sp_lo, sp_hi, lo_lo, lo_hi)
-            if got_lo[k]:  # robot lo holds hi's message
-                yl = split
-                w_lo[p] = old_q_lo[k] - sp_lo
-                s_lo[p] = sp_lo
-            else:
-                yl = lo_lo
-                w_lo[p] = old_w_lo[k]
-                s_lo[p] = old_s_lo[k]
-                fallbacks += 1
-            if got_hi[k]:
-                yh = bound - split
-                w_hi[p] = old_q_hi[k] - sp_hi
-                s_hi[p] = sp_hi
-            else:
-                yh = lo_hi
-                w_hi[p] = old_w_hi[k]
-                s_hi[p] = old_s_hi[k]
-                fallbacks += 1
-            yl = round_share(yl)
-            yh = round_share(yh)
+            q_lo_old = old_q_lo[k]
+            q_hi_old = old_q_hi[k]
+            rule_lo = SPLIT if got_lo[k] else FALLBACK  # robot lo holds hi's message
+            rule_hi = SPLIT if got_hi[k] else FALLBACK
+            fallbacks += (rule_lo == FALLBACK) + (rule_hi == FALLBACK)
+            yl, wl, sl = side_share(
+                rule_lo, True, bound, lo_lo, lo_hi, q_lo_old, q_hi_old, old_w_lo[k], old_s_lo[k]
+            )
+            yh, wh, sh = side_share(
+                rule_hi, False, bound, lo_lo, lo_hi, q_lo_old, q_hi_old, old_w_hi[k], old_s_hi[k]
+            )
         else:
-            yl = fresh_share_lo(bound, lo_lo, lo_hi)
-            yh = round_share(bound - yl)
-            yl = round_share(yl)
-            w_lo[p] = 0.0
-            w_hi[p] = 0.0
-            s_lo[p] = yl
-            s_hi[p] = yh
+            yl, wl, sl = side_share(NEW, True, bound, lo_lo, lo_hi, 0.0, 0.0, 0.0, 0.0)
+            yh, wh, sh = side_share(NEW, False, bound, lo_lo, lo_hi, 0.0, 0.0, 0.0, 0.0)
+        w_lo[p] = wl
+        s_lo[p] = sl
+        w_hi[p] = wh
+        s_hi[p] = sh
         y_lo[p] = yl
         y_hi[p] = yh
         max_excess = max(max_excess, (yl + yh - bound) / (1.0 + abs(bound)))
@@ -523,7 +532,7 @@ def _adaptive_step(
             m += 1
         tx = ax if plan else desired[i, 0]
         ty = ay if plan else desired[i, 1]
-        ux, uy, ok = _kernels._project_rows(tx, ty, A, b, m, nsq, tol, res0, act, order)
+        ux, uy, ok = _kernels.project_rows_into(tx, ty, A, b, m, nsq, tol, res0, act, order)
         feasible[i] = ok
         if ok:
             velocities[i, 0] = ux

@@ -20,7 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 from cbfswarm import _validation
 from cbfswarm.agent import _kernels
 from cbfswarm.agent import _share_kernels as sk
-from cbfswarm.agent.local_cbf import CHANGED_TOLERANCE_MPS
+from cbfswarm.agent.rows import CHANGED_TOLERANCE_MPS
 from cbfswarm.agent.shares import (
     ShareConfig,
     anchor_kappa,

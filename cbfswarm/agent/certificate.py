@@ -115,6 +115,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.agent._kernels import BOX_NORMALS as _BOX_NORMALS
 from cbfswarm.agent.qp2d import project_onto_polygons
 from cbfswarm.cbf import CertificateRows
 
@@ -153,7 +154,6 @@ executed command outside the exact interval."""
 CHANGED_SPEED_MPS = 1e-9
 """A certificate that cuts ``|v|`` by more than this (m/s) counts as binding."""
 
-_BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 _MAX_CONE_HALF_ANGLE_RAD = 0.49 * math.pi  # the cone must stay a cone (< pi)
 _MOVING_MPS = 1e-12  # a projected chord shorter than this is a stop
 

@@ -1,4 +1,18 @@
-"""Decentralized CBF filter: each robot solves its own 2-variable QP.
+"""The local (decentralized) filter: each robot solves its own 2-variable QP.
+
+This is the door to the local filter, for both responsibilities:
+
+* **Adaptive responsibility** (the default, ``--responsibility auto``/``adaptive``): each
+  pair splits its row by one ADMM iteration per tick, one scalar per neighbour per tick
+  (:class:`AgentShares` for one robot, :class:`AdaptiveLocalFilter` for an in-process
+  swarm; the algorithm and its proofs in :mod:`cbfswarm.agent.shares`). Re-exported here.
+* **Half-shared rows** (``--responsibility half``, the seed's filter): :class:`LocalFilter`
+  below; also what adaptive responsibility falls back to for neighbours it cannot share
+  with, and the rows every robot keeps toward a neighbour it takes alone.
+
+Either way a step builds the robot's rows once (:mod:`cbfswarm.agent.rows`) and solves
+them exactly (:mod:`cbfswarm.agent.qp2d`); :class:`cbfswarm.agent.pipeline.RobotController`
+runs the whole step (commander, deadlock rule, filter, mapper, certificate).
 
 Robot i keeps, for every neighbour j within its sensing radius, the half-shared row
 
@@ -6,11 +20,12 @@ Robot i keeps, for every neighbour j within its sensing radius, the half-shared 
 
 with responsibility rho_ij = 1/2 by default (1 for a neighbour that does not cooperate,
 e.g. stopped or failed). If both robots of a pair obey their halves (1/2 + 1/2 = 1), the
-centralized pair row of the seed's eq. 5 holds. With the box |u_i|_inf <= alpha, the QP is
+centralized pair row of the seed's eq. 5 holds. With the speed limit U (the box
+|u_i|_inf <= alpha, or the disc), the QP is
 
-    minimize ||u_i - û_i||^2  subject to those rows and the box.
+    minimize ||u_i - û_i||^2  subject to those rows and u_i in U.
 
-Rows that cannot bind under the box are pruned (exact, see :mod:`cbfswarm.cbf`), and the
+Rows that cannot bind under the limit are pruned (exact, see :mod:`cbfswarm.cbf`), and the
 rest are solved exactly by :mod:`cbfswarm.agent.qp2d` (default) or by proxsuite.
 
 Infeasibility: with every h_ij >= 0, u_i = 0 satisfies every row, so the QP is feasible.
@@ -22,7 +37,7 @@ data that has just been shown to be inconsistent with the safety assumptions.
 
 from __future__ import annotations
 
-import functools
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Literal
@@ -32,26 +47,32 @@ from numpy.typing import ArrayLike, NDArray
 
 from cbfswarm import _validation
 from cbfswarm.agent import _kernels
+from cbfswarm.agent.adaptive_batch import AdaptiveLocalFilter
 from cbfswarm.agent.qp2d import project_onto_polygons
-from cbfswarm.cbf import (
-    CertificateRows,
-    ClassK,
-    FilterParams,
-    FilterStatus,
-    no_bind_radius_m,
+from cbfswarm.agent.rows import (
+    CHANGED_TOLERANCE_MPS,
+    DEFAULT_RESPONSIBILITY,
+    RobotRows,
+    RowTerms,
+    build_pair_rows,
+    search_radius_m,
 )
+from cbfswarm.agent.shares import AgentShares
+from cbfswarm.cbf import CertificateRows, ClassK, FilterParams, FilterStatus
 from cbfswarm.errors import InvalidParameterError, InvalidStateError, SolverError
 
-__all__ = ["BatchLocalResult", "LocalFilter", "LocalFilterResult"]
+__all__ = [
+    "AdaptiveLocalFilter",
+    "AgentShares",
+    "BatchLocalResult",
+    "LocalFilter",
+    "LocalFilterResult",
+    "all_pairs_within",
+    "candidate_pairs",
+]
 
 FloatArray = NDArray[np.float64]
 Solver = Literal["exact", "proxsuite"]
-
-DEFAULT_RESPONSIBILITY = 0.5
-ESCAPE_FRACTION = 0.5
-"""Inside an inflated (stale) disc, the row asks for at least this fraction of the
-largest retreat rate the box allows."""
-CHANGED_TOLERANCE_MPS = 1e-9  # below this ||u - û|| the command counts as unchanged
 
 
 @dataclass(frozen=True)
@@ -64,8 +85,8 @@ class LocalFilterResult:
         solve_time_s: Wall time of the call, row building included (s).
         active_neighbors: Indices (into the ``neighbor_positions`` given) of the
             neighbours whose rows bind at the solution.
-        rows: Neighbour rows that entered the QP after sensing-radius selection and
-            pruning of rows that cannot bind.
+        rows: The rows the QP kept (after sensing-radius selection and pruning of rows
+            that cannot bind): what the certificate and the status read.
         modified: Whether the velocity differs from the desired one.
     """
 
@@ -73,7 +94,7 @@ class LocalFilterResult:
     status: FilterStatus
     solve_time_s: float
     active_neighbors: tuple[int, ...]
-    rows: int
+    rows: RobotRows
     modified: bool
 
 
@@ -106,15 +127,16 @@ class BatchLocalResult:
 class LocalFilter:
     """Decentralized half-shared CBF filter for one robot (or a batch of robots).
 
+    A step is :meth:`build` (the robot's rows, :class:`~cbfswarm.agent.rows.RobotRows`,
+    from its neighbours and the terms it holds for each) then :meth:`solve`; the same
+    rows then go to the certificate and the status. :meth:`filter` does both.
+
     Args:
-        safety_distance: Ds, centre-to-centre distance to keep (m).
-        gamma: CBF gain (1/s for the linear class-K function).
-        max_speed: alpha, bound on each velocity component (m/s).
-        sensing_radius: Neighbours farther than this are ignored (m); ``inf`` means all.
+        params: Ds, gamma, alpha, class-K and speed limit (:class:`~cbfswarm.cbf.FilterParams`).
+        sensing_radius_m: Neighbours farther than this are ignored (m); ``inf`` means all.
             See :func:`cbfswarm.cbf.safe_sensing_radius_m` for the smallest safe value and
             :func:`cbfswarm.cbf.no_bind_radius_m` for the radius beyond which it no
             longer changes the solution.
-        class_k: ``"linear"`` (kappa(h) = h) or ``"cubic"`` (kappa(h) = h^3).
         solver: ``"exact"`` (closed-form 2-D projection) or ``"proxsuite"``.
         compiled: Use the numba kernels of :mod:`cbfswarm.agent._kernels` for the exact
             solver (same results, ~20x faster per solve); ``None``: when numba is
@@ -125,31 +147,22 @@ class LocalFilter:
             numba adds ~140 MB to a process, so agent processes, which solve one small
             QP per step, run with ``False`` (see
             :class:`cbfswarm.agent.runtime.AgentOptions`).
-        speed_limit: ``box`` (``|u|_inf <= alpha``) or ``disc`` (``||u|| <= alpha`` as a
-            32-gon, see :class:`cbfswarm.cbf.SpeedLimit`).
     """
 
     def __init__(
         self,
-        safety_distance: float,
-        gamma: float,
-        max_speed: float,
-        sensing_radius: float = float("inf"),
-        class_k: ClassK | str = ClassK.LINEAR,
+        params: FilterParams,
+        sensing_radius_m: float = float("inf"),
+        *,
         solver: Solver = "exact",
         compiled: bool | None = None,
-        speed_limit: str = "box",
     ) -> None:
-        self.params = FilterParams(
-            safety_distance,
-            gamma,
-            max_speed,
-            class_k,  # type: ignore[arg-type]
-            speed_limit,  # type: ignore[arg-type]
-        )
+        if not isinstance(params, FilterParams):
+            raise InvalidParameterError("params", params, "must be a FilterParams")
+        self.params = params
         self.limit = self.params.limit()
         self._limit_normals, self._limit_bounds = self.limit.rows()
-        self.sensing_radius_m = _validation.positive_or_inf("sensing_radius", sensing_radius)
+        self.sensing_radius_m = _validation.positive_or_inf("sensing_radius_m", sensing_radius_m)
         if solver not in ("exact", "proxsuite"):
             raise InvalidParameterError("solver", solver, "must be 'exact' or 'proxsuite'")
         self.solver: Solver = solver
@@ -157,84 +170,34 @@ class LocalFilter:
         if self.compiled and not _kernels.AVAILABLE:
             raise InvalidParameterError("compiled", compiled, "numba is not installed")
 
-    def rows(
-        self,
-        position: FloatArray,
-        neighbor_positions: FloatArray,
-        responsibility: FloatArray,
-        safety_distance_m: FloatArray | None = None,
-        neighbor_speed_mps: FloatArray | None = None,
-    ) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
-        """Half rows ``A u <= b`` of one robot that can bind, with their neighbour indices.
-
-        Args:
-            position: (2,) the robot's position (m).
-            neighbor_positions: (k, 2) neighbour positions (m).
-            responsibility: (k,) share of each pair's row this robot takes.
-            safety_distance_m: (k,) distance to keep from each neighbour (m), each >= Ds;
-                default Ds for all. A row whose distance is inflated above Ds (a stale
-                neighbour) gets an escape floor: its bound is never below
-                ``-ESCAPE_FRACTION * alpha * ||normal||_1``, so a robot found inside an
-                inflated disc is asked to move away at a fraction of its top speed
-                rather than facing an infeasible QP and freezing next to the neighbour.
-            neighbor_speed_mps: (k,) bound on the speed of a neighbour that does not
-                cooperate but may be moving (m/s), default 0. Its row is the robust one,
-                ``-2 dᵀu_i <= rho gamma kappa(h) - 2 ||d|| s_j`` (the worst the neighbour
-                can do is drive straight at this robot), with the same escape floor.
-
-        Returns:
-            (A, b, index): A (k, 2), b (k,), and for each row the index of its neighbour.
-        """
-        offsets = position[None, :] - neighbor_positions
-        normal, rhs = self.params.pair_terms(offsets, safety_distance_m)
-        bound = responsibility * rhs
-        distance = np.sqrt(np.einsum("jk,jk->j", offsets, offsets))
-        # The largest value -normalᵀu takes over the box is alpha * ||normal||_1.
-        reach = self.limit.reach(normal)
-        robust = np.zeros(len(bound), dtype=bool)
-        if neighbor_speed_mps is not None:
-            bound = bound - neighbor_speed_mps * 2.0 * distance
-            robust = neighbor_speed_mps > 0.0
-        if safety_distance_m is not None:
-            robust |= safety_distance_m > self.params.safety_distance_m
-        if robust.any():
-            bound = np.where(robust, np.maximum(bound, -ESCAPE_FRACTION * reach), bound)
-        can_bind = bound < reach
-        keep = np.flatnonzero((distance <= self.sensing_radius_m) & can_bind)
-        return -normal[keep], bound[keep], keep
-
-    def filter(
+    def build(
         self,
         position: ArrayLike,
-        desired: ArrayLike,
         neighbor_positions: ArrayLike,
-        responsibility: ArrayLike | float | None = None,
-        safety_distance_m: ArrayLike | None = None,
-        neighbor_speed_mps: ArrayLike | None = None,
-    ) -> LocalFilterResult:
-        """Closest safe velocity to ``desired`` for the robot at ``position``.
+        terms: RowTerms | None = None,
+    ) -> RobotRows:
+        """The robot's rows that can bind (see :mod:`cbfswarm.agent.rows`).
 
         Args:
             position: (2,) the robot's position in the world frame (m).
-            desired: (2,) desired velocity û in the world frame (m/s).
             neighbor_positions: (k, 2) positions of the other robots it knows (m); those
-                beyond the sensing radius are ignored.
-            responsibility: Share of each pair's constraint this robot takes, scalar or
-                (k,), each in [0, 1] (0: it does not approach that neighbour at all,
-                as adaptive responsibility may decide); default 1/2.
-            safety_distance_m: (k,) distance to keep from each neighbour (m), each at
-                least Ds; default Ds. See :meth:`rows` for inflated distances.
-            neighbor_speed_mps: (k,) speed bound (m/s, >= 0) of each neighbour that may
-                move without cooperating; default 0. See :meth:`rows`.
+                beyond the sensing radius give no row.
+            terms: Each neighbour's responsibility (in [0, 1]; 0: it does not approach
+                that neighbour at all, as adaptive responsibility may decide), distance
+                to keep (>= Ds; a row whose distance is inflated above Ds, a stale
+                neighbour, gets an escape floor: its bound is never below
+                ``-ESCAPE_FRACTION`` times the limit's reach, so a robot found inside an
+                inflated disc is asked to move away rather than face an infeasible QP)
+                and speed bound of a neighbour that may move without cooperating (its
+                row is the robust one, ``-2 dᵀu_i <= rho gamma kappa(h) - 2 ||d|| s_j``);
+                default: 1/2 each, Ds, none moving.
 
         Raises:
             InvalidStateError: shapes are wrong or values non-finite.
-            InvalidParameterError: a responsibility is outside [0, 1], or a safety
-                distance is below Ds.
+            InvalidParameterError: a responsibility is outside [0, 1], a safety distance
+                below Ds or a speed bound negative.
         """
-        started = time.perf_counter()
         position_a = _validation.finite_array("position", position, (2,))
-        desired_a = _validation.finite_array("desired", desired, (2,))
         neighbors = _validation.finite_array(
             "neighbor_positions",
             np.reshape(neighbor_positions, (-1, 2))
@@ -242,45 +205,56 @@ class LocalFilter:
             else neighbor_positions,
             (None, 2),
         )
-        share = _responsibility(responsibility, len(neighbors))
-        distances = self._safety_distances(safety_distance_m, len(neighbors))
-        speeds = (
-            None
-            if neighbor_speed_mps is None
-            else _validation.finite_array(
-                "neighbor_speed_mps", neighbor_speed_mps, (len(neighbors),)
-            )
+        count = len(neighbors)
+        checked = (RowTerms.uniform(count) if terms is None else terms).checked(
+            count, self.params.safety_distance_m
         )
-        if speeds is not None and np.any(speeds < 0.0):
-            raise InvalidParameterError("neighbor_speed_mps", neighbor_speed_mps, "must be >= 0")
-        A_rows, b_rows, index = self.rows(position_a, neighbors, share, distances, speeds)
+        return build_pair_rows(self.params, position_a, neighbors, checked, self.sensing_radius_m)
+
+    def solve(self, rows: RobotRows, desired: ArrayLike) -> LocalFilterResult:
+        """Closest velocity to ``desired`` (m/s, world frame) that keeps ``rows`` and the
+        speed limit; zero (and ``infeasible``) when none does."""
+        started = time.perf_counter()
+        desired_a = _validation.finite_array("desired", desired, (2,))
+        count = rows.count
         if self.solver == "exact":
-            A = np.concatenate([A_rows, self._limit_normals])
-            b = np.concatenate([b_rows, self._limit_bounds])
+            A, b = rows.constraints()
             if self.compiled:
                 velocity, feasible, active_all = _kernels.project_single(desired_a, A, b)
-                active_mask = active_all[: len(b_rows)]
+                active_mask = active_all[:count]
             else:
                 projection = project_onto_polygons(
                     desired_a[None], A[None], b[None], compiled=False
                 )
                 feasible = bool(projection.feasible[0])
                 velocity = projection.solution[0]
-                active_mask = projection.active[0, : len(b_rows)]
+                active_mask = projection.active[0, :count]
         else:
-            feasible, velocity, active_mask = self._proxsuite(desired_a, A_rows, b_rows)
+            feasible, velocity, active_mask = self._proxsuite(desired_a, rows.normals, rows.bounds)
         if not feasible:
             velocity = np.zeros(2)
-            active_mask = np.zeros(len(b_rows), dtype=bool)
+            active_mask = np.zeros(count, dtype=bool)
         modified = bool(np.linalg.norm(velocity - desired_a) > CHANGED_TOLERANCE_MPS)
         return LocalFilterResult(
             velocity=velocity,
             status=FilterStatus.OPTIMAL if feasible else FilterStatus.INFEASIBLE,
             solve_time_s=time.perf_counter() - started,
-            active_neighbors=tuple(int(i) for i in index[active_mask]),
-            rows=len(b_rows),
+            active_neighbors=tuple(int(i) for i in rows.neighbor[active_mask]),
+            rows=rows,
             modified=modified,
         )
+
+    def filter(
+        self,
+        position: ArrayLike,
+        desired: ArrayLike,
+        neighbor_positions: ArrayLike,
+        terms: RowTerms | None = None,
+    ) -> LocalFilterResult:
+        """:meth:`build`, then :meth:`solve` (the solve time counts the build too)."""
+        started = time.perf_counter()
+        result = self.solve(self.build(position, neighbor_positions, terms), desired)
+        return dataclasses.replace(result, solve_time_s=time.perf_counter() - started)
 
     def _proxsuite(
         self, desired: FloatArray, A: FloatArray, b: FloatArray
@@ -296,16 +270,6 @@ class LocalFilter:
             self.params.max_speed_mps,
         )
         return ok, velocity, active[:k]
-
-    def _safety_distances(self, value: ArrayLike | None, count: int) -> FloatArray | None:
-        if value is None:
-            return None
-        distances = _validation.finite_array("safety_distance_m", value, (count,))
-        if np.any(distances < self.params.safety_distance_m):
-            raise InvalidParameterError(
-                "safety_distance_m", value, f"each must be >= Ds = {self.params.safety_distance_m}"
-            )
-        return distances
 
     def filter_batch(
         self,
@@ -337,7 +301,7 @@ class LocalFilter:
             share_of = np.where(coop, DEFAULT_RESPONSIBILITY, 1.0)
 
         box = self.params.max_speed_mps
-        radius = _search_radius(self.params, self.sensing_radius_m)
+        radius = search_radius_m(self.params, self.sensing_radius_m)
         if self.solver == "exact" and self.compiled:
             # Neighbour search (grid), rows, pruning and projection in one compiled call.
             velocities, feasible, rows_per_robot, active_count = _kernels.local_step(
@@ -405,7 +369,7 @@ class LocalFilter:
         share_of = np.full(count, DEFAULT_RESPONSIBILITY)
         if cooperative is not None:
             share_of = np.where(np.asarray(cooperative, dtype=bool), share_of, 1.0)
-        radius = _search_radius(self.params, self.sensing_radius_m)
+        radius = search_radius_m(self.params, self.sensing_radius_m)
         A, b, used, _ = self._batch_rows(positions_a, share_of, radius)
         return CertificateRows(A, b, used, self.params.max_speed_mps)
 
@@ -418,8 +382,8 @@ class LocalFilter:
         """
         count = len(positions)
         if radius is None:
-            radius = _search_radius(self.params, self.sensing_radius_m)
-        first, second = _candidate_pairs(positions, radius)
+            radius = search_radius_m(self.params, self.sensing_radius_m)
+        first, second = candidate_pairs(positions, radius)
         offsets = positions[first] - positions[second]
         normal, rhs = self.params.pair_terms(offsets)
         limit = self.limit.reach(normal)
@@ -458,27 +422,11 @@ class LocalFilter:
         return A, b, used, neighbor
 
 
-_BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
-
-
 GRID_MIN_COUNT = 64
 """From this many robots on, candidate pairs come from a uniform grid, not all pairs."""
-NO_BIND_MARGIN = 1e-9
-"""Relative margin on the no-bind radius, so rounding at its boundary drops no row."""
 
 
-@functools.lru_cache(maxsize=64)
-def _search_radius(params: FilterParams, sensing_radius_m: float) -> float:
-    """Neighbour search radius: the sensing radius, capped by the no-bind radius.
-
-    Beyond :func:`cbfswarm.cbf.no_bind_radius_m` (share 1/2, the smallest share a row
-    takes) no half row can bind, so searching no farther leaves every robot's QP, and
-    its solution, unchanged, and keeps the search local when sensing is unlimited.
-    """
-    return min(sensing_radius_m, no_bind_radius_m(params) * (1.0 + NO_BIND_MARGIN))
-
-
-def _candidate_pairs(
+def candidate_pairs(
     positions: FloatArray, radius: float
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Index pairs (i < j) of robots within ``radius`` of each other, sorted by (i, j).
@@ -489,7 +437,7 @@ def _candidate_pairs(
     """
     count = len(positions)
     if not np.isfinite(radius) or count < GRID_MIN_COUNT:
-        return _all_pairs_within(positions, radius)
+        return all_pairs_within(positions, radius)
     low = positions.min(axis=0)
     extent = positions.max(axis=0) - low
     # At most about 4 cells per robot, so a sparse swarm does not allocate a huge grid.
@@ -529,7 +477,7 @@ def _candidate_pairs(
     return first[ranked].astype(np.int64), second[ranked].astype(np.int64)
 
 
-def _all_pairs_within(
+def all_pairs_within(
     positions: FloatArray, radius: float
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     """Brute force: every pair (i < j), kept if within ``radius`` (when finite)."""
@@ -540,15 +488,6 @@ def _all_pairs_within(
         close = np.einsum("pk,pk->p", offsets, offsets) <= radius * radius
         first, second = first[close], second[close]
     return first, second
-
-
-def _responsibility(value: ArrayLike | float | None, count: int) -> FloatArray:
-    if value is None:
-        return np.full(count, DEFAULT_RESPONSIBILITY)
-    share = np.broadcast_to(np.asarray(value, dtype=np.float64), (count,)).copy()
-    if not np.all((share >= 0.0) & (share <= 1.0)):
-        raise InvalidParameterError("responsibility", value, "each share must be in [0, 1]")
-    return share
 
 
 def _solve_proxsuite(

@@ -20,11 +20,10 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
-
-from cbfswarm.wire import Pose
 
 __all__ = [
     "JUMP_MARGIN_M",
@@ -33,6 +32,7 @@ __all__ = [
     "NeighborPose",
     "NeighborTable",
     "NeighborView",
+    "Pose",
 ]
 
 JUMP_MARGIN_M = 0.05
@@ -45,6 +45,24 @@ apart (s): network jitter and bursts of delayed poses."""
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+
+
+class Pose(Protocol):
+    """What the table reads of a pose (:class:`cbfswarm.wire.Pose` has it; the filter
+    math imports no wire type)."""
+
+    @property
+    def robot(self) -> str: ...
+    @property
+    def x_m(self) -> float: ...
+    @property
+    def y_m(self) -> float: ...
+    @property
+    def theta_rad(self) -> float: ...
+    @property
+    def stamp_s(self) -> float: ...
+    @property
+    def tick(self) -> int | None: ...
 
 
 @dataclass(frozen=True)

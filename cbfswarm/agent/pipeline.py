@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,15 +25,15 @@ from cbfswarm.agent.certificate import (
     certify_motion,
     certify_motion_batch,
     certify_planar,
-    robot_rows,
 )
 from cbfswarm.agent.controller import Commander, PController, PDController
 from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.local_cbf import DEFAULT_RESPONSIBILITY, LocalFilter, LocalFilterResult
+from cbfswarm.agent.local_cbf import LocalFilter, LocalFilterResult
 from cbfswarm.agent.mapper import algorithm1_batch, executed_by_wheels_batch, near_identity_batch
+from cbfswarm.agent.rows import RobotRows, RowTerms
 from cbfswarm.agent.shares import AgentShares, ShareConfig, ShareStep, resolve_share_range
 from cbfswarm.agent.staleness import NeighborTrust
-from cbfswarm.cbf import FilterParams, FilterStatus, look_ahead_points, no_bind_radius_m
+from cbfswarm.cbf import FilterStatus, look_ahead_points, no_bind_radius_m
 from cbfswarm.config import SwarmConfig
 
 __all__ = [
@@ -65,13 +65,7 @@ def make_commander(config: SwarmConfig) -> Commander:
 def make_local_filter(config: SwarmConfig, compiled: bool | None = None) -> LocalFilter:
     """The decentralized filter of the configuration (``compiled``: numba kernels)."""
     return LocalFilter(
-        config.safety_distance_m,
-        config.gamma_per_s,
-        config.max_speed_mps,
-        config.effective_sensing_radius_m(),
-        config.class_k,
-        compiled=compiled,
-        speed_limit=config.speed_limit,
+        config.filter_params(), config.effective_sensing_radius_m(), compiled=compiled
     )
 
 
@@ -112,24 +106,20 @@ def make_point_filter(config: SwarmConfig, compiled: bool | None = None) -> Loca
     """The decentralized filter the planar step runs: on the centres (the one of
     :func:`make_local_filter`), or on the near-identity look-ahead points at
     :meth:`~cbfswarm.config.SwarmConfig.filter_safety_distance_m` (its sensing radius,
-    unless set, the no-bind radius at that distance)."""
+    unless set, the no-bind radius at that distance).
+
+    The look-ahead filter keeps the configured speed limit (``--speed-limit disc`` too):
+    the points then move as the filter assumes the neighbours' points move, and the
+    certificate, which keeps the centres at Ds, holds the centres' chords to the same
+    limit (:meth:`cbfswarm.cbf.CertificateRows.within`).
+    """
     if not config.filters_points:
         return make_local_filter(config, compiled)
-    distance = config.filter_safety_distance_m()
-    params = config.filter_params()
+    params = config.filter_params().with_safety_distance(config.filter_safety_distance_m())
     sensing = config.sensing_radius_m
     if sensing is None:
-        sensing = no_bind_radius_m(
-            FilterParams(distance, params.gamma_per_s, params.max_speed_mps, params.class_k)
-        )
-    return LocalFilter(
-        distance,
-        config.gamma_per_s,
-        config.max_speed_mps,
-        sensing,
-        config.class_k,
-        compiled=compiled,
-    )
+        sensing = no_bind_radius_m(params)
+    return LocalFilter(params, sensing, compiled=compiled)
 
 
 def filter_points(
@@ -163,7 +153,7 @@ def certify_unicycles(
         unchanged = np.zeros(len(v), dtype=bool)
         return CertifiedMotion(v, omega, unchanged, unchanged.copy())
     return certify_motion_batch(
-        rows,
+        rows.within(config.filter_params().limit()),
         headings_rad,
         v_mps,
         omega_radps,
@@ -196,7 +186,7 @@ def map_to_unicycle(
     return v, np.clip(omega, -limit, limit)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class StepCommand:
     """What one control step decided.
 
@@ -210,36 +200,43 @@ class StepCommand:
         perturbed: Whether the deadlock rule rotated the desired velocity.
         turned: The certificate's row-aware turn replaced the mapper's command.
         clipped: The certificate cut the speed (or scaled a planar velocity).
+        rows: The rows the command keeps (at the robot's centre): the very object the
+            filter solved and the certificate certified against; ``None`` without
+            rows (no filter, or braking without a solve).
     """
 
     desired: FloatArray
     safe: FloatArray
-    v_mps: float
-    omega_radps: float
+    v_mps: float = 0.0
+    omega_radps: float = 0.0
     status: FilterStatus
-    solve_time_s: float
-    active_rows: int
-    perturbed: bool
+    solve_time_s: float = 0.0
+    active_rows: int = 0
+    perturbed: bool = False
     turned: bool = False
     clipped: bool = False
+    rows: RobotRows | None = None
 
 
 class RobotController:
     """Stateful control step of one robot (the commander's and deadlock rule's state).
 
-    A step is :meth:`desired` (commander and deadlock rule), a filter (the local one in
-    :meth:`step`, or the coordinator's centralized QP), then :meth:`finish` (the deadlock
-    rule learns the binding rows; the mapper turns the safe velocity into wheels; a
-    unicycle's command is certified against the robot's own rows, on what its wheels
-    execute).
+    A step is :meth:`desired` (commander and deadlock rule), then the robot's rows are
+    built once (:meth:`LocalFilter.build`, or :meth:`centre_rows`) and solved (the local
+    filter in :meth:`step`, or the coordinator's centralized QP), then :meth:`finish`
+    (the deadlock rule learns the binding rows; the mapper turns the safe velocity into
+    wheels; a unicycle's command is certified against those same rows, on what its
+    wheels execute).
 
     Args:
         config: The swarm's configuration.
         robot: This robot's id.
         compiled: Numba kernels for the filter (``None``: when installed).
         execute: What this robot's wheels execute for ``(v, omega)`` (its driver's
-            :meth:`~cbfswarm.agent.drivers.base.WheelDriver.executed`); default:
+            :meth:`~cbfswarm.agent.runtime.drivers.base.WheelDriver.executed`); default:
             Duckietown's default calibration, as the simulator's robots.
+        exact_shares: Adaptive responsibility's data are exact (lockstep without
+            faults: :func:`~cbfswarm.agent.shares.resolve_share_range`).
     """
 
     def __init__(
@@ -274,7 +271,7 @@ class RobotController:
         self.point_filter.filter(np.zeros(2), np.full(2, 0.1), neighbor)
         if self.config.certified:
             certify_motion(
-                self.own_rows(np.zeros(2), neighbor),
+                self.centre_rows(np.zeros(2), neighbor).certificate(),
                 0.0,
                 0.1,
                 1.0,
@@ -308,34 +305,20 @@ class RobotController:
         adjusted, rotated = self.resolver.adjust(position, goal, desired)
         return adjusted[0], bool(rotated[0])
 
-    def own_rows(
+    def centre_rows(
         self,
         position_in_world: FloatArray,
         neighbor_positions: FloatArray,
-        responsibility: FloatArray | None = None,
-        safety_distance_m: FloatArray | None = None,
-        neighbor_speed_mps: FloatArray | None = None,
-    ) -> CertificateRows:
-        """This robot's own half rows at its centre (the local filter's, with the
-        stale-data rule's shares, distances and speed bounds): what its executed motion
-        is certified against whenever it cannot use shares of a common central solve."""
-        neighbors = np.asarray(neighbor_positions, dtype=np.float64).reshape(-1, 2)
-        share = (
-            np.full(len(neighbors), DEFAULT_RESPONSIBILITY)
-            if responsibility is None
-            else np.asarray(responsibility, dtype=np.float64)
-        )
-        A, b, _ = self.filter.rows(
-            np.asarray(position_in_world, dtype=np.float64),
-            neighbors,
-            share,
-            safety_distance_m,
-            neighbor_speed_mps,
-        )
-        return robot_rows(A, b, self.config.max_speed_mps)
+        terms: RowTerms | None = None,
+    ) -> RobotRows:
+        """This robot's own rows at its centre (the local filter's, with the stale-data
+        rule's ``terms``): what its executed motion is certified against whenever it
+        cannot use shares of a common central solve."""
+        return self.filter.build(position_in_world, neighbor_positions, terms)
 
     def finish(
         self,
+        *,
         desired: FloatArray,
         safe: FloatArray,
         heading_rad: float,
@@ -343,7 +326,7 @@ class RobotController:
         active_rows: int,
         solve_time_s: float,
         perturbed: bool,
-        rows: CertificateRows | None = None,
+        rows: RobotRows | None = None,
     ) -> StepCommand:
         """Close the step: record binding rows, map the safe velocity to (v, omega) and
         certify what the wheels execute against ``rows`` (this robot's own rows).
@@ -363,7 +346,7 @@ class RobotController:
                 if rows is None:
                     raise ValueError("a certified unicycle step needs the robot's rows")
                 command = certify_motion(
-                    rows,
+                    rows.certificate(),
                     heading_rad,
                     float(v_a[0]),
                     float(omega_a[0]),
@@ -378,18 +361,19 @@ class RobotController:
                 v_e, omega_e = self.execute(v_a, omega_a)
                 v, omega = float(v_e[0]), float(omega_e[0])
         elif rows is not None:
-            safe, clipped = certify_planar(rows, safe)
+            safe, clipped = certify_planar(rows.certificate(), safe)
         return StepCommand(
-            desired,
-            safe,
-            v,
-            omega,
-            status,
-            solve_time_s,
-            active_rows,
-            perturbed,
-            turned,
-            clipped,
+            desired=desired,
+            safe=safe,
+            v_mps=v,
+            omega_radps=omega,
+            status=status,
+            solve_time_s=solve_time_s,
+            active_rows=active_rows,
+            perturbed=perturbed,
+            turned=turned,
+            clipped=clipped,
+            rows=rows,
         )
 
     def step_shared(
@@ -415,6 +399,13 @@ class RobotController:
         like the half-shared filter's.
         """
         assert self.shares is not None, "step_shared needs responsibility adaptive"
+        count = len(neighbor_ids)
+        terms = RowTerms.uniform(count) if trust is None else trust.terms
+        uncooperative = (
+            np.zeros(count, dtype=bool)
+            if trust is None
+            else np.asarray(trust.uncooperative, dtype=bool)
+        )
         if not lockstep and self.shares.last_tick is not None and tick <= self.shares.last_tick:
             # A realtime step on a tick already stepped on: its messages are out, so the
             # split stays the one already taken (held fractions, no new messages).
@@ -425,58 +416,69 @@ class RobotController:
             shares = np.array(
                 [0.5 if far[k] else held.get(robot, 0.0) for k, robot in enumerate(neighbor_ids)]
             )
-            if trust is not None:
-                shares = np.where(trust.uncooperative, trust.responsibility, shares)
+            shares = np.where(uncooperative, terms.responsibility, shares)
             command = self.step(
                 position_in_world,
                 heading_rad,
                 goal_in_world,
                 neighbor_positions,
-                shares,
-                None if trust is None else trust.safety_distance_m,
-                None if trust is None else trust.neighbor_speed_mps,
+                terms.with_responsibility(shares),
             )
+            assert command.rows is not None
             return command, ShareStep(
-                command.safe, command.safe, command.status, 0, command.active_rows, (), {}
+                command.safe,
+                command.safe,
+                command.status,
+                command.rows,
+                command.active_rows,
+                (),
+                {},
             )
         started = time.perf_counter()
         desired, perturbed = self.desired(position_in_world, goal_in_world)
-        cooperative = (
-            np.ones(len(neighbor_ids), dtype=bool)
-            if trust is None
-            else ~np.asarray(trust.uncooperative, dtype=bool)
-        )
         sharing = {
-            robot: neighbor_positions[k] for k, robot in enumerate(neighbor_ids) if cooperative[k]
+            robot: neighbor_positions[k]
+            for k, robot in enumerate(neighbor_ids)
+            if not uncooperative[k]
         }
-        alone = np.flatnonzero(~cooperative)
-        extra = None
-        if len(alone) and trust is not None:
-            A, b, _ = self.filter.rows(
-                position_in_world,
-                neighbor_positions[alone],
-                trust.responsibility[alone],
-                trust.safety_distance_m[alone],
-                trust.neighbor_speed_mps[alone],
+        alone_index = np.flatnonzero(uncooperative)
+        alone = None
+        if len(alone_index):
+            alone = self.filter.build(
+                position_in_world, neighbor_positions[alone_index], terms.take(alone_index)
             )
-            extra = (A, b)
-        shared = self.shares.step(tick, position_in_world, desired, sharing, claims, extra)
+        shared = self.shares.step(tick, position_in_world, desired, sharing, claims, alone)
+        in_order = _in_caller_order(
+            shared.rows,
+            sorted(sharing),
+            neighbor_ids,
+            alone_index,
+            0 if alone is None else alone.count,
+        )
+        shared = replace(shared, rows=in_order)
         if lockstep:
-            safe, status, blocked = shared.velocity, shared.status, shared.blocked
+            safe, status, blocked, rows = shared.velocity, shared.status, shared.blocked, None
         else:
-            safe, status, blocked = self._realtime_shares(
-                tick, position_in_world, desired, shared, neighbor_ids, neighbor_positions, trust
+            safe, status, blocked, rows = self._realtime_shares(
+                tick,
+                position_in_world,
+                desired,
+                shared,
+                neighbor_ids,
+                neighbor_positions,
+                terms,
+                uncooperative,
             )
         command = self.finish(
-            desired,
-            safe,
-            heading_rad,
-            status,
-            blocked,
-            time.perf_counter() - started,
-            perturbed,
+            desired=desired,
+            safe=safe,
+            heading_rad=heading_rad,
+            status=status,
+            active_rows=blocked,
+            solve_time_s=time.perf_counter() - started,
+            perturbed=perturbed,
         )
-        return command, shared
+        return replace(command, rows=shared.rows if rows is None else rows), shared
 
     def _realtime_shares(
         self,
@@ -486,16 +488,14 @@ class RobotController:
         shared: ShareStep,
         neighbor_ids: tuple[str, ...],
         neighbor_positions: FloatArray,
-        trust: NeighborTrust | None,
-    ) -> tuple[FloatArray, FilterStatus, int]:
-        count = len(neighbor_ids)
-        responsibility = (
-            np.full(count, 0.5) if trust is None else np.array(trust.responsibility, dtype=float)
-        )
+        terms: RowTerms,
+        uncooperative: NDArray[np.bool_],
+    ) -> tuple[FloatArray, FilterStatus, int, RobotRows]:
+        responsibility = np.array(terms.responsibility, dtype=float)
         held: dict[str, tuple[int, float]] = {}
         for k, robot in enumerate(neighbor_ids):
             pair = shared.pairs.get(robot)
-            if pair is None or (trust is not None and trust.uncooperative[k]):
+            if pair is None or uncooperative[k]:
                 continue
             fraction = 0.5 if pair.bound <= 0.0 else min(max(pair.share / pair.bound, 0.0), 1.0)
             held[robot] = (tick, fraction)
@@ -504,20 +504,12 @@ class RobotController:
                 fraction = min(fraction, before[1])
             responsibility[k] = fraction
         self._held = held
-        distances = None if trust is None else trust.safety_distance_m
-        speeds = None if trust is None else trust.neighbor_speed_mps
-        result = self.filter.filter(
-            position, shared.plan, neighbor_positions, responsibility, distances, speeds
+        rows = self.filter.build(
+            position, neighbor_positions, terms.with_responsibility(responsibility)
         )
-        A, b, _ = self.filter.rows(
-            position,
-            neighbor_positions,
-            responsibility,
-            distances,
-            speeds,
-        )
-        held_back = int(np.count_nonzero(A @ desired > b))
-        return result.velocity, result.status, max(len(result.active_neighbors), held_back)
+        result = self.filter.solve(rows, shared.plan)
+        held_back = int(np.count_nonzero(rows.violated(desired)))
+        return result.velocity, result.status, max(len(result.active_neighbors), held_back), rows
 
     def step(
         self,
@@ -525,17 +517,21 @@ class RobotController:
         heading_rad: float,
         goal_in_world: FloatArray,
         neighbor_positions: FloatArray,
-        responsibility: FloatArray | None = None,
-        safety_distance_m: FloatArray | None = None,
-        neighbor_speed_mps: FloatArray | None = None,
+        terms: RowTerms | None = None,
         neighbor_headings_rad: FloatArray | None = None,
     ) -> StepCommand:
         """A whole step with the local filter, from the robot's pose, goal and neighbours
-        (optionally each neighbour's share and distance to keep, see
-        :class:`cbfswarm.agent.staleness.StalenessPolicy`; near-identity unicycles also
-        need the neighbours' headings, for their look-ahead points)."""
+        (optionally each neighbour's share, distance to keep and speed bound,
+        :class:`~cbfswarm.agent.rows.RowTerms`, e.g. the stale-data rule's
+        :attr:`~cbfswarm.agent.staleness.NeighborTrust.terms`; near-identity unicycles
+        also need the neighbours' headings, for their look-ahead points).
+
+        The rows at the centre are built once: the filter solves them (on the centres)
+        and the certificate certifies against that very object. Near-identity filters
+        the look-ahead points (rows of their own) and certifies the centres' rows.
+        """
         desired, perturbed = self.desired(position_in_world, goal_in_world)
-        rows = None
+        centre = self.filter.build(position_in_world, neighbor_positions, terms)
         if self.config.filters_points:
             result = self._filter_points(
                 position_in_world,
@@ -543,37 +539,22 @@ class RobotController:
                 desired,
                 neighbor_positions,
                 neighbor_headings_rad,
-                responsibility,
-                safety_distance_m,
-                neighbor_speed_mps,
+                terms,
             )
         else:
-            result = self.filter.filter(
-                position_in_world,
-                desired,
-                neighbor_positions,
-                responsibility,
-                safety_distance_m,
-                neighbor_speed_mps,
-            )
-        if self.config.certified:
-            rows = self.own_rows(
-                position_in_world,
-                neighbor_positions,
-                responsibility,
-                safety_distance_m,
-                neighbor_speed_mps,
-            )
-        return self.finish(
-            desired,
-            result.velocity,
-            heading_rad,
-            result.status,
-            len(result.active_neighbors),
-            result.solve_time_s,
-            perturbed,
-            rows,
+            result = self.filter.solve(centre, desired)
+        command = self.finish(
+            desired=desired,
+            safe=result.velocity,
+            heading_rad=heading_rad,
+            status=result.status,
+            active_rows=len(result.active_neighbors),
+            solve_time_s=result.solve_time_s,
+            perturbed=perturbed,
+            # Single integrators keep the filter's own solution as it is.
+            rows=centre if self.config.certified else None,
         )
+        return command if command.rows is centre else replace(command, rows=centre)
 
     def _filter_points(
         self,
@@ -582,9 +563,7 @@ class RobotController:
         desired: FloatArray,
         neighbor_positions: FloatArray,
         neighbor_headings_rad: FloatArray | None,
-        responsibility: FloatArray | None,
-        safety_distance_m: FloatArray | None,
-        neighbor_speed_mps: FloatArray | None,
+        terms: RowTerms | None,
     ) -> LocalFilterResult:
         """The local filter on the look-ahead points (near-identity): the same shares
         and stale-data inflation, on top of the points' distance."""
@@ -593,14 +572,36 @@ class RobotController:
             raise ValueError("near-identity needs the neighbours' headings")
         own_point = filter_points(self.config, position.reshape(1, 2), np.array([heading_rad]))
         points = filter_points(self.config, neighbors, np.asarray(neighbor_headings_rad))
-        distances = None
-        if safety_distance_m is not None:
+        point_terms = terms
+        if terms is not None and terms.safety_distance_m is not None:
             # The stale-data inflation, carried over onto the points' distance.
-            distances = (
-                np.asarray(safety_distance_m)
+            point_terms = replace(
+                terms,
+                safety_distance_m=np.asarray(terms.safety_distance_m)
                 - self.config.safety_distance_m
-                + self.point_filter.params.safety_distance_m
+                + self.point_filter.params.safety_distance_m,
             )
-        return self.point_filter.filter(
-            own_point[0], desired, points, responsibility, distances, neighbor_speed_mps
+        return self.point_filter.solve(
+            self.point_filter.build(own_point[0], points, point_terms), desired
         )
+
+
+def _in_caller_order(
+    rows: RobotRows,
+    sharing: list[str],
+    neighbor_ids: tuple[str, ...],
+    alone_index: NDArray[np.int64],
+    alone_rows: int,
+) -> RobotRows:
+    """The shares' rows with each row's neighbour as an index into ``neighbor_ids``: the
+    exchange rows (first) index the sharing neighbours in id order, the last
+    ``alone_rows`` rows (of neighbours taken alone) the subset ``alone_index``."""
+    position_of = {robot: k for k, robot in enumerate(neighbor_ids)}
+    exchange = rows.count - alone_rows
+    mapped = np.concatenate(
+        [
+            np.array([position_of[sharing[k]] for k in rows.neighbor[:exchange]], np.int64),
+            alone_index[rows.neighbor[exchange:]].astype(np.int64),
+        ]
+    )
+    return replace(rows, neighbor=mapped)

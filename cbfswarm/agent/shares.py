@@ -96,8 +96,8 @@ from numpy.typing import NDArray
 from cbfswarm import _validation
 from cbfswarm.agent import _kernels
 from cbfswarm.agent import _share_kernels as sk
-from cbfswarm.agent.local_cbf import NO_BIND_MARGIN
-from cbfswarm.cbf import ClassK, FilterParams, FilterStatus, no_bind_radius_m
+from cbfswarm.agent.rows import RobotRows, search_radius_m
+from cbfswarm.cbf import FilterParams, FilterStatus
 from cbfswarm.config import SwarmConfig, anchor_problem
 from cbfswarm.errors import InvalidParameterError
 
@@ -197,10 +197,9 @@ def anchor_kappa(params: FilterParams, dt_s: float) -> float:
 
 
 def exchange_radius_m(params: FilterParams, sensing_radius_m: float = math.inf) -> float:
-    """Pairs within this distance exchange messages (m): the no-bind radius at share
-    1/2 (beyond it neither a half row nor the central row can bind), capped by the
-    sensing radius."""
-    return min(sensing_radius_m, no_bind_radius_m(params) * (1.0 + NO_BIND_MARGIN))
+    """Pairs within this distance exchange messages (m): the neighbour search radius
+    (:func:`cbfswarm.agent.rows.search_radius_m`)."""
+    return search_radius_m(params, sensing_radius_m)
 
 
 @dataclass(frozen=True)
@@ -252,7 +251,8 @@ class ShareStep:
         velocity: (2,) executed velocity (m/s); zero if infeasible.
         plan: (2,) the ADMM iterate ``u^A`` (m/s).
         status: ``optimal`` or ``infeasible`` (brakes).
-        rows: Neighbour rows in the executed QP.
+        rows: The rows of the executed QP (this robot's shares that can bind, then
+            the rows of neighbours it takes alone): what it must keep.
         blocked: Rows binding at the velocity or violated by the desired one (the
             deadlock rule's input).
         claims: ``(neighbour, q)`` to publish, tagged with this tick (m^2/s).
@@ -262,7 +262,7 @@ class ShareStep:
     velocity: FloatArray
     plan: FloatArray
     status: FilterStatus
-    rows: int
+    rows: RobotRows
     blocked: int
     claims: tuple[tuple[str, float], ...]
     pairs: Mapping[str, PairShare]
@@ -331,7 +331,7 @@ class AgentShares:
         desired: FloatArray,
         neighbors: Mapping[str, FloatArray],
         claims: Mapping[str, tuple[int, float]],
-        extra_rows: tuple[FloatArray, FloatArray] | None = None,
+        alone: RobotRows | None = None,
     ) -> ShareStep:
         """One tick.
 
@@ -342,8 +342,8 @@ class AgentShares:
             neighbors: Cooperating neighbours' positions at t (m), by id.
             claims: Neighbour -> ``(tick, q)`` of the latest message it sent this robot
                 (checked at the wire already; the tick is checked here).
-            extra_rows: ``(A (k, 2), b (k,))`` rows of neighbours this robot takes alone
-                (not cooperating), added to the executed QP.
+            alone: Rows of neighbours this robot takes alone (not cooperating), added to
+                the executed QP.
         """
         x_i = np.asarray(position, dtype=np.float64)
         desired_a = np.asarray(desired, dtype=np.float64)
@@ -352,128 +352,46 @@ class AgentShares:
         if gap:
             self.counters.gaps += 1
         previous = self._previous if had_previous else {}
-        prev_i = previous.get(self.robot)
-        v_i = (x_i - prev_i) / self.dt_s if prev_i is not None else np.zeros(2)
-        anchored = self.config.share_range == "anchor"
-        radius_sq = self.radius_m * self.radius_m
-        params = self.params
-        cubic = params.class_k is ClassK.CUBIC
-
-        admm_normals: list[tuple[float, float]] = []
-        admm_targets: list[float] = []
-        admm_penalties: list[float] = []
-        exec_normals: list[tuple[float, float]] = []
-        exec_bounds: list[float] = []
-        pending: list[tuple[str, float, float, _PairState]] = []
+        v_i = self._velocity(x_i, previous.get(self.robot))
+        order = sorted(neighbors)
         pairs: dict[str, PairShare] = {}
-        for j in sorted(neighbors):
+        exchange = _Exchange(rho=self.config.rho)
+        for j in order:
             x_j = np.asarray(neighbors[j], dtype=np.float64)
-            i_is_lo = self.robot < j
-            x_lo, x_hi = (x_i, x_j) if i_is_lo else (x_j, x_i)
-            dx = x_lo[0] - x_hi[0]
-            dy = x_lo[1] - x_hi[1]
-            if dx * dx + dy * dy > radius_sq:
+            pair = self._pair(tick, j, x_i, x_j, v_i, previous.get(j), claims.get(j), gap)
+            if pair is None:
                 continue
-            bound = sk.pair_bound(dx, dy, params.safety_distance_m, params.gamma_per_s, cubic)
-            n0 = 2.0 * dx
-            n1 = 2.0 * dy
-            reach = sk.pair_reach(n0, n1, params.max_speed_mps, self._disc)
-            prev_j = previous.get(j)
-            v_j = (x_j - prev_j) / self.dt_s if prev_j is not None else np.zeros(2)
-            v_lo, v_hi = (v_i, v_j) if i_is_lo else (v_j, v_i)
-            lo_lo = lo_hi = 0.0
-            if anchored:
-                lo_lo, lo_hi = sk.anchor_bounds(
-                    n0, n1, v_lo[0], v_lo[1], v_hi[0], v_hi[1], bound, self._kappa
-                )
-            own_lo, other_lo = (lo_lo, lo_hi) if i_is_lo else (lo_hi, lo_lo)
-            state = self._pairs.get(j)
-            known = state is not None and state.tick == tick - 1
-            message = claims.get(j)
-            got = False
-            q_other = 0.0
-            if message is not None:
-                if message[0] == tick - 1:
-                    got = True
-                    q_other = float(message[1])
-                elif known:
-                    self.counters.stale += 1
-            rule: Literal["split", "fallback", "new"]
-            if known and got:
-                assert state is not None
-                q_lo, q_hi = (state.q, q_other) if i_is_lo else (q_other, state.q)
-                s_lo, s_hi = sk.project_pair(q_lo, q_hi, bound)
-                s_own = s_lo if i_is_lo else s_hi
-                y_lo = sk.split_share_lo(bound, s_lo, s_hi, lo_lo, lo_hi)
-                y = y_lo if i_is_lo else bound - y_lo
-                w, s_keep = state.q - s_own, s_own
-                rule = "split"
-                self.counters.splits += 1
-            elif known or gap:
-                # No message for t-1 from j (or this robot missed t-1): the lower end.
-                y = own_lo
-                w = state.w if state is not None and known else 0.0
-                s_keep = state.s if state is not None and known else own_lo
-                rule = "fallback"
-                self.counters.fallbacks += 1
-            else:
-                y_lo = sk.fresh_share_lo(bound, lo_lo, lo_hi)
-                y = y_lo if i_is_lo else bound - y_lo
-                w = 0.0
-                s_keep = math.nan  # set to the rounded share below
-                rule = "new"
-                self.counters.new_pairs += 1
-            y = sk.round_share(y)
-            if rule == "new":
-                s_keep = y
-            pairs[j] = PairShare(y, bound, own_lo, bound - other_lo, rule)
-            a0, a1 = (-n0, -n1) if i_is_lo else (n0, n1)
-            admm_normals.append((a0, a1))
-            admm_targets.append(s_keep - w)
-            admm_penalties.append(self.config.rho / (n0 * n0 + n1 * n1))
-            if y < reach:
-                exec_normals.append((a0, a1))
-                exec_bounds.append(y)
-            pending.append((j, a0, a1, _PairState(0.0, w, s_keep, tick)))
-
-        normals = np.array(admm_normals, dtype=np.float64).reshape(-1, 2)
+            share, row, state = pair
+            pairs[j] = share
+            exchange.add(j, row, state, share.share)
         plan_x, plan_y = sk.robot_update(
             desired_a[0],
             desired_a[1],
-            normals,
-            np.array(admm_targets, dtype=np.float64),
-            np.array(admm_penalties, dtype=np.float64),
+            exchange.normals(),
+            np.array(exchange.targets, dtype=np.float64),
+            np.array(exchange.penalties, dtype=np.float64),
             0,
-            len(admm_targets),
+            len(exchange.targets),
             self._vertices,
         )
         claims_out = []
         self._pairs = {}
-        relaxation = self.config.relaxation
-        for j, a0, a1, state in pending:
-            state.q = sk.message(a0 * plan_x + a1 * plan_y, state.s, state.w, relaxation)
+        for j, (a0, a1), state in zip(exchange.ids, exchange.rows, exchange.states, strict=True):
+            state.q = sk.message(
+                a0 * plan_x + a1 * plan_y, state.s, state.w, self.config.relaxation
+            )
             self._pairs[j] = state
             claims_out.append((j, float(state.q)))
         self.counters.messages_sent += len(claims_out)
 
-        rows_A = np.array(exec_normals, dtype=np.float64).reshape(-1, 2)
-        rows_b = np.array(exec_bounds, dtype=np.float64)
-        if extra_rows is not None and len(extra_rows[1]):
-            rows_A = np.concatenate([rows_A, np.asarray(extra_rows[0], dtype=np.float64)])
-            rows_b = np.concatenate([rows_b, np.asarray(extra_rows[1], dtype=np.float64)])
-        A = np.ascontiguousarray(np.concatenate([rows_A, self._limit_normals]))
-        b = np.concatenate([rows_b, self._limit_bounds])
-        m = len(b)
-        scratch = [np.empty(m) for _ in range(3)]
-        active = np.empty(m, dtype=np.bool_)
-        order = np.empty(m, dtype=np.int64)
+        rows = exchange.executed_rows(self.params, order)
+        if alone is not None and alone.count:
+            rows = rows.joined(alone)
         target = (plan_x, plan_y) if self.config.execute == "plan" else desired_a
-        ux, uy, ok = _kernels._project_rows(
-            target[0], target[1], A, b, m, scratch[0], scratch[1], scratch[2], active, order
-        )
-        rows = len(rows_b)
+        A, b = rows.constraints()
+        ux, uy, ok, active = _kernels.project_rows(target[0], target[1], A, b)
         blocked = 0
-        for r in range(rows):
+        for r in range(rows.count):
             if active[r] or A[r, 0] * desired_a[0] + A[r, 1] * desired_a[1] > b[r]:
                 blocked += 1
         velocity = np.array([ux, uy]) if ok else np.zeros(2)
@@ -489,6 +407,106 @@ class AgentShares:
             blocked=blocked,
             claims=tuple(claims_out),
             pairs=pairs,
+        )
+
+    def _velocity(self, now: FloatArray, before: FloatArray | None) -> FloatArray:
+        """A robot's velocity over the last tick, from its two poses (zero without one)."""
+        return (now - before) / self.dt_s if before is not None else np.zeros(2)
+
+    def _pair(
+        self,
+        tick: int,
+        j: str,
+        x_i: FloatArray,
+        x_j: FloatArray,
+        v_i: FloatArray,
+        before_j: FloatArray | None,
+        message: tuple[int, float] | None,
+        gap: bool,
+    ) -> tuple[PairShare, tuple[float, float], _PairState] | None:
+        """This robot's side of the pair with ``j`` at ``tick`` (None beyond the exchange
+        radius): its share, its row normal and the state it keeps."""
+        i_is_lo = self.robot < j
+        x_lo, x_hi = (x_i, x_j) if i_is_lo else (x_j, x_i)
+        dx = x_lo[0] - x_hi[0]
+        dy = x_lo[1] - x_hi[1]
+        if dx * dx + dy * dy > self.radius_m * self.radius_m:
+            return None
+        params = self.params
+        bound = sk.pair_bound(dx, dy, params.safety_distance_m, params.gamma_per_s, params.cubic)
+        n0 = 2.0 * dx
+        n1 = 2.0 * dy
+        v_j = self._velocity(x_j, before_j)
+        v_lo, v_hi = (v_i, v_j) if i_is_lo else (v_j, v_i)
+        lo_lo = lo_hi = 0.0
+        if self.config.share_range == "anchor":
+            lo_lo, lo_hi = sk.anchor_bounds(
+                n0, n1, v_lo[0], v_lo[1], v_hi[0], v_hi[1], bound, self._kappa
+            )
+        own_lo, other_lo = (lo_lo, lo_hi) if i_is_lo else (lo_hi, lo_lo)
+        state = self._pairs.get(j)
+        known = state is not None and state.tick == tick - 1
+        got = message is not None and message[0] == tick - 1
+        if message is not None and not got and known:
+            self.counters.stale += 1
+        q_own = state.q if state is not None else 0.0
+        q_other = float(message[1]) if got and message is not None else 0.0
+        q_lo, q_hi = (q_own, q_other) if i_is_lo else (q_other, q_own)
+        rule: Literal["split", "fallback", "new"]
+        if known and got:
+            code, rule = sk.SPLIT, "split"
+            self.counters.splits += 1
+        elif known or gap:
+            # No message for t-1 from j (or this robot missed t-1): the lower end.
+            code, rule = sk.FALLBACK, "fallback"
+            self.counters.fallbacks += 1
+        else:
+            code, rule = sk.NEW, "new"
+            self.counters.new_pairs += 1
+        w_old = state.w if state is not None and known else 0.0
+        s_old = state.s if state is not None and known else own_lo
+        y, w, s_keep = sk.side_share(code, i_is_lo, bound, lo_lo, lo_hi, q_lo, q_hi, w_old, s_old)
+        a0, a1 = (-n0, -n1) if i_is_lo else (n0, n1)
+        share = PairShare(y, bound, own_lo, bound - other_lo, rule)
+        return share, (a0, a1), _PairState(0.0, w, s_keep, tick)
+
+
+@dataclass
+class _Exchange:
+    """The exchange rows of one tick, gathered pair by pair (neighbour id order)."""
+
+    ids: list[str] = field(default_factory=list)
+    rows: list[tuple[float, float]] = field(default_factory=list)
+    states: list[_PairState] = field(default_factory=list)
+    shares: list[float] = field(default_factory=list)
+    targets: list[float] = field(default_factory=list)
+    penalties: list[float] = field(default_factory=list)
+    rho: float = DEFAULT_RHO
+
+    def add(self, j: str, row: tuple[float, float], state: _PairState, share: float) -> None:
+        self.ids.append(j)
+        self.rows.append(row)
+        self.states.append(state)
+        self.shares.append(share)
+        self.targets.append(state.s - state.w)
+        self.penalties.append(self.rho / (row[0] * row[0] + row[1] * row[1]))
+
+    def normals(self) -> FloatArray:
+        return np.array(self.rows, dtype=np.float64).reshape(-1, 2)
+
+    def executed_rows(self, params: FilterParams, order: list[str]) -> RobotRows:
+        """The rows the executed QP keeps: each share that can bind under the limit."""
+        limit = params.limit()
+        normals = self.normals()
+        shares = np.array(self.shares, dtype=np.float64)
+        reach = sk.limit_reach(
+            normals[:, 0], normals[:, 1], params.max_speed_mps, limit.kind == "disc"
+        )
+        keep = np.flatnonzero(shares < reach)
+        index = {j: k for k, j in enumerate(order)}
+        neighbor = np.array([index[self.ids[k]] for k in keep], dtype=np.int64)
+        return RobotRows.of_pairs(
+            normals[keep], shares[keep], limit, params.safety_distance_m, neighbor
         )
 
 

@@ -2,8 +2,10 @@
 
 Each neighbour j in robot i's QP gets a distance to keep ``D_ij`` (m), a share of the
 pair's row ``rho_ij`` and a speed bound ``s_j`` for a neighbour that may move without
-cooperating (:meth:`cbfswarm.agent.local_cbf.LocalFilter.filter`). With ``v_max =
-sqrt(2) * alpha`` (the fastest a robot moves under the box ``|u|_inf <= alpha``):
+cooperating (:class:`cbfswarm.agent.rows.RowTerms`). With ``v_max`` the fastest a robot
+moves under its speed limit (``sqrt(2) alpha`` at the corner of the box ``|u|_inf <=
+alpha``, ``alpha`` under the disc; every executed motion, unicycle chords included, keeps
+the limit):
 
 1. **Distance.** ``D_ij = Ds + v_max * w_j + e_i``, where ``w_j`` is how long j may have
    been moving since its pose was taken: its pose's age, except for a neighbour whose
@@ -53,21 +55,21 @@ for at most the driver watchdog's 1 s, which nothing here covers (use a lease <=
 where that matters: ``--lease-ms``).
 
 If robot i finds itself inside an inflated disc, or cannot out-run a neighbour that may
-move, the row's bound is floored (:data:`cbfswarm.agent.local_cbf.ESCAPE_FRACTION`):
+move, the row's bound is floored (:data:`cbfswarm.agent.rows.ESCAPE_FRACTION`):
 the robot backs away at part of its top speed instead of facing an infeasible QP and
 freezing next to a neighbour it cannot see.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cbfswarm import _validation
-from cbfswarm.agent.local_cbf import DEFAULT_RESPONSIBILITY
+from cbfswarm.agent.rows import DEFAULT_RESPONSIBILITY, RowTerms
+from cbfswarm.cbf import SPEED_LIMITS, SpeedLimit, SpeedLimitKind
 from cbfswarm.errors import InvalidParameterError
 
 __all__ = ["NeighborTrust", "StalenessPolicy"]
@@ -96,10 +98,10 @@ class NeighborTrust:
     stale: BoolArray
     uncooperative: BoolArray
 
-    def row_terms(self) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """``(responsibility, safety_distance_m, neighbor_speed_mps)``, in the order the
-        filter's rows take them."""
-        return self.responsibility, self.safety_distance_m, self.neighbor_speed_mps
+    @property
+    def terms(self) -> RowTerms:
+        """What the rows take from this decision (:class:`~cbfswarm.agent.rows.RowTerms`)."""
+        return RowTerms(self.responsibility, self.safety_distance_m, self.neighbor_speed_mps)
 
 
 @dataclass(frozen=True)
@@ -116,6 +118,8 @@ class StalenessPolicy:
             row (s).
         motion_horizon_s: How long a robot whose agent is gone may still be moving (its
             driver's watchdog; a Duckiebot stops about 1 s after its last command) (s).
+        speed_limit: ``box`` or ``disc``: the limit every executed motion keeps, whose
+            corner gives the fastest a robot moves (:attr:`top_speed_mps`).
     """
 
     safety_distance_m: float
@@ -123,8 +127,13 @@ class StalenessPolicy:
     stale_after_s: float = 0.1
     static_after_s: float = 1.0
     motion_horizon_s: float = 1.0
+    speed_limit: SpeedLimitKind = "box"
 
     def __post_init__(self) -> None:
+        if self.speed_limit not in SPEED_LIMITS:
+            raise InvalidParameterError(
+                "speed_limit", self.speed_limit, f"must be one of {SPEED_LIMITS}"
+            )
         _validation.positive("safety_distance_m", self.safety_distance_m)
         _validation.positive("max_speed_mps", self.max_speed_mps)
         _validation.positive("stale_after_s", self.stale_after_s)
@@ -139,8 +148,9 @@ class StalenessPolicy:
 
     @property
     def top_speed_mps(self) -> float:
-        """Fastest a robot moves under the box (m/s)."""
-        return math.sqrt(2.0) * self.max_speed_mps
+        """Fastest a robot moves under its speed limit (m/s): ``sqrt(2) alpha`` at the
+        box's corner, ``alpha`` under the disc (:meth:`SpeedLimit.top_speed_mps`)."""
+        return SpeedLimit(self.speed_limit, self.max_speed_mps).top_speed_mps
 
     def assess(
         self,

@@ -148,7 +148,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _add_driver_options(parser: argparse.ArgumentParser) -> None:
-    from cbfswarm.agent.drivers.duckiebot import DEFAULT_SWITCHBOARD_PORT
+    from cbfswarm.agent.runtime.drivers.duckiebot import DEFAULT_SWITCHBOARD_PORT
 
     group = parser.add_argument_group("wheels")
     group.add_argument(
@@ -205,7 +205,7 @@ def _driver(args: argparse.Namespace, config: Any, session: Any) -> Any:
         ]
         if given:
             raise ConfigError(f"{', '.join(given)} only apply with --driver duckiebot")
-        from cbfswarm.agent.drivers.sim import SimWheelDriver
+        from cbfswarm.agent.runtime.drivers.sim import SimWheelDriver
 
         return SimWheelDriver(
             session, args.swarm, args.robot, options.faults_from_args(args), _calibration(args)
@@ -215,7 +215,7 @@ def _driver(args: argparse.Namespace, config: Any, session: Any) -> Any:
             "--driver duckiebot needs --dynamics unicycle: a Duckiebot is a unicycle, and "
             "single-integrator commands carry no (v, omega) for its wheels"
         )
-    from cbfswarm.agent.drivers.duckiebot import DuckiebotConnection, DuckiebotWheelDriver
+    from cbfswarm.agent.runtime.drivers.duckiebot import DuckiebotConnection, DuckiebotWheelDriver
 
     calibration = _calibration(args)
     if calibration is None:
@@ -233,7 +233,7 @@ def _driver(args: argparse.Namespace, config: Any, session: Any) -> Any:
 def _calibration(args: argparse.Namespace) -> Any:
     if args.calibration is None:
         return None
-    from cbfswarm.agent.drivers.duckiebot import load_kinematics_calibration
+    from cbfswarm.agent.runtime.drivers.duckiebot import load_kinematics_calibration
 
     return load_kinematics_calibration(args.calibration)
 

@@ -41,7 +41,6 @@ from numpy.typing import ArrayLike, NDArray
 from cbfswarm import _validation
 from cbfswarm.cbf import (
     CertificateRows,
-    ClassK,
     FilterParams,
     FilterStatus,
     look_ahead_points,
@@ -183,37 +182,26 @@ class CentralFilter:
     """Centralized CBF filter over the whole swarm.
 
     Args:
-        safety_distance: Ds, centre-to-centre distance to keep (m).
-        gamma: CBF gain (1/s for the linear class-K function).
-        max_speed: alpha, bound on each velocity component (m/s).
-        class_k: ``"linear"`` (kappa(h) = h) or ``"cubic"`` (kappa(h) = h^3).
+        params: Ds, gamma, alpha, class-K and speed limit (:class:`~cbfswarm.cbf.FilterParams`).
         prune: Drop rows that provably cannot bind (exact; on by default).
         solver: ``"daqp"`` (dual active set: exact, 3-5x faster than proxsuite here and
             free of proxsuite's false infeasibility verdicts; see benchmarks/README.md),
             ``"proxsuite"``, or ``"auto"`` (daqp when installed, else proxsuite).
         working_set: Solve with a growing, warm-started working set of rows (exact;
             default on; ``False`` solves every row that survives pruning at once).
-        speed_limit: ``box`` or ``disc`` (see the module docstring).
     """
 
     def __init__(
         self,
-        safety_distance: float,
-        gamma: float,
-        max_speed: float,
-        class_k: ClassK | str = ClassK.LINEAR,
+        params: FilterParams,
+        *,
         prune: bool = True,
         solver: str = "auto",
         working_set: bool | None = None,
-        speed_limit: str = "box",
     ) -> None:
-        self.params = FilterParams(
-            safety_distance,
-            gamma,
-            max_speed,
-            class_k,  # type: ignore[arg-type]
-            speed_limit,  # type: ignore[arg-type]
-        )
+        if not isinstance(params, FilterParams):
+            raise InvalidParameterError("params", params, "must be a FilterParams")
+        self.params = params
         self.prune = bool(prune)
         if solver == "auto":
             solver = "daqp" if _daqp_available() else "proxsuite"
@@ -234,14 +222,8 @@ class CentralFilter:
         ``solver``, ``working_set``), at the distance its planar step keeps
         (:meth:`~cbfswarm.config.SwarmConfig.filter_safety_distance_m`: near-identity
         unicycles filter their look-ahead points; see :func:`filter_swarm`)."""
-        return cls(
-            config.filter_safety_distance_m(),
-            config.gamma_per_s,
-            config.max_speed_mps,
-            config.class_k,
-            speed_limit=config.speed_limit,
-            **options,
-        )
+        params = config.filter_params().with_safety_distance(config.filter_safety_distance_m())
+        return cls(params, **options)
 
     def filter(
         self, positions: ArrayLike, desired: ArrayLike, shares: bool = False

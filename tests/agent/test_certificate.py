@@ -33,6 +33,7 @@ from cbfswarm.agent.pipeline import (
     make_commander,
     map_to_unicycle,
 )
+from cbfswarm.agent.rows import RowTerms
 from cbfswarm.cbf import CertificateRows, FilterParams
 from cbfswarm.coordinator.central_cbf import central_shares
 from cbfswarm.sim.runner import SimConfig, make_step_filter
@@ -171,7 +172,7 @@ def test_any_command_is_made_safe(
     headings = rng.uniform(-np.pi, np.pi, count)
     params = FilterParams(DS, gamma, ALPHA)
     if filter_name == "local":
-        rows = LocalFilter(DS, gamma, ALPHA).certificate_rows_batch(positions)
+        rows = LocalFilter(FilterParams(DS, gamma, ALPHA)).certificate_rows_batch(positions)
     else:
         plan = rng.uniform(-ALPHA, ALPHA, (count, 2)) if any_plan else np.zeros((count, 2))
         rows = central_shares(params, positions, plan)
@@ -213,15 +214,15 @@ def test_stale_inflated_rows_keep_the_inflated_barrier(
     distance = DS + inflation
     positions = tight_swarm(rng, count) * (distance / DS)
     headings = rng.uniform(-np.pi, np.pi, count)
-    local = LocalFilter(DS, gamma, ALPHA)
+    local = LocalFilter(FilterParams(DS, gamma, ALPHA))
     v_out, omega_out = np.zeros(count), np.zeros(count)
     for i in range(count):
         others = np.delete(positions, i, axis=0)
-        A, b, _ = local.rows(
-            positions[i], others, np.full(count - 1, 0.5), np.full(count - 1, distance)
+        rows = local.build(
+            positions[i], others, RowTerms(np.full(count - 1, 0.5), np.full(count - 1, distance))
         )
         command = certify_motion(
-            robot_rows(A, b, ALPHA),
+            rows.certificate(),
             float(headings[i]),
             float(rng.uniform(-0.3, 0.3)),
             float(rng.uniform(-8.0, 8.0)),
@@ -249,8 +250,9 @@ def test_a_robust_row_holds_whatever_the_neighbour_does(
     angle = rng.uniform(0.0, 2.0 * np.pi)
     gap = DS + float(rng.choice([0.0, 1e-4, 0.01, 0.05, 0.2]))
     positions = np.array([[0.0, 0.0], gap * np.array([np.cos(angle), np.sin(angle)])])
-    local = LocalFilter(DS, gamma, ALPHA)
-    A, b, _ = local.rows(positions[0], positions[1:], np.ones(1), None, np.array([speed]))
+    local = LocalFilter(FilterParams(DS, gamma, ALPHA))
+    rows = local.build(positions[0], positions[1:], RowTerms(np.ones(1), None, np.array([speed])))
+    A, b = rows.normals, rows.bounds
     _, rhs = local.params.pair_terms(positions[:1] - positions[1:])
     unfloored = rhs - 2.0 * np.linalg.norm(positions[0] - positions[1]) * speed
     heading = float(rng.uniform(-np.pi, np.pi))
@@ -308,7 +310,7 @@ def test_planar_velocities_scaled_into_their_rows_keep_every_pair(
     positions = tight_swarm(rng, count)
     velocities = rng.uniform(-ALPHA, ALPHA, (count, 2))
     if filter_name == "local":
-        rows = LocalFilter(DS, gamma, ALPHA).certificate_rows_batch(positions)
+        rows = LocalFilter(FilterParams(DS, gamma, ALPHA)).certificate_rows_batch(positions)
     else:
         rows = central_shares(
             FilterParams(DS, gamma, ALPHA), positions, rng.uniform(-ALPHA, ALPHA, (count, 2))
@@ -347,7 +349,7 @@ def test_the_interval_is_exact_along_the_chord() -> None:
     """A robot 1 mm outside Ds, heading straight at its neighbour: its half row allows
     exactly the speed that closes half the barrier budget."""
     positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
-    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
     direction = chord_direction(np.array([0.0, np.pi]), np.zeros(2), 0.033)
     lo, hi = speed_interval_batch(rows, direction)
     h = (DS + 0.001) ** 2 - DS**2
@@ -360,7 +362,7 @@ def test_the_clip_keeps_the_largest_safe_speed() -> None:
     """Driving at a neighbour 1 mm outside Ds: the clip cuts v to its interval's bound,
     it does not stop the robot (stopping is the fallback, not the certificate)."""
     positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
-    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
     headings, omega = np.array([0.1, np.pi]), np.array([1.0, 0.0])
     _, hi = speed_interval_batch(rows, chord_direction(headings, omega, 0.033))
     motion = certify_motion_batch(
@@ -383,7 +385,7 @@ def test_a_saturated_turn_rate_is_certified_as_executed() -> None:
     speed is certified along the chord the wheels will drive (8 rad/s), so it passes
     as is rather than through the stop fallback."""
     positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
-    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
     headings = np.array([-0.1, np.pi])
     motion = certify_motion_batch(
         rows,
@@ -413,7 +415,7 @@ def test_the_turn_bends_the_arc_instead_of_braking() -> None:
     """Passing a neighbour 1 mm outside Ds, heading 2 degrees into it: the bare clip all
     but stops the robot; the turn keeps it at full speed, turning away."""
     positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
-    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
     heading, v, omega = np.array([0.49 * np.pi, 0.0]), np.array([0.2, 0.0]), np.zeros(2)
     clip = certify_motion_batch(
         rows,
@@ -443,7 +445,7 @@ def test_saturating_trim_falls_back_to_turning_in_place_or_stopping() -> None:
     """With trim, cutting v can saturate the other wheel; what is executed still passes."""
     wheels = WheelCalibration(gain=0.8, trim=0.3, limit=0.3)
     positions = np.array([[0.0, 0.0], [DS, 0.0]])  # exactly at Ds: no closing allowed
-    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
     motion = certify_motion_batch(
         rows,
         np.array([0.0, np.pi]),

@@ -18,9 +18,9 @@ from hypothesis import strategies as st
 
 from cbfswarm.agent import _kernels
 from cbfswarm.agent._kernels import AGREEMENT_MPS
-from cbfswarm.agent.local_cbf import LocalFilter, _all_pairs_within, _candidate_pairs
+from cbfswarm.agent.local_cbf import LocalFilter, all_pairs_within, candidate_pairs
 from cbfswarm.agent.qp2d import project_onto_polygons
-from cbfswarm.cbf import no_bind_radius_m
+from cbfswarm.cbf import FilterParams, no_bind_radius_m
 from cbfswarm.errors import ConfigError
 from tests.support.builders import (
     MAX_SPEED_MPS,
@@ -109,7 +109,7 @@ def _some_swarm(seed: int = 3, count: int = 12) -> tuple[np.ndarray, np.ndarray]
 
 def test_the_numpy_path_never_calls_the_kernels(kernels_forbidden: None) -> None:
     positions, desired = _some_swarm()
-    local = LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS, compiled=False)
+    local = LocalFilter(FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS), compiled=False)
     assert local.compiled is False
     batch = local.filter_batch(positions, desired)
     single = local.filter(positions[0], desired[0], positions[1:])
@@ -124,7 +124,7 @@ def test_the_environment_selects_the_numpy_path(
 ) -> None:
     monkeypatch.setenv(_kernels.ENV_VAR, value)
     assert _kernels.use_by_default() is False
-    local = LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS)
+    local = LocalFilter(FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS))
     assert local.compiled is False
     positions, desired = _some_swarm()
     local.filter_batch(positions, desired)  # would raise on a compiled call
@@ -132,7 +132,9 @@ def test_the_environment_selects_the_numpy_path(
     project_onto_polygons(target, A, b, used)
     # An explicit choice still wins over the environment.
     if _kernels.AVAILABLE:
-        assert LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS, compiled=True).compiled
+        assert LocalFilter(
+            FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS), compiled=True
+        ).compiled
 
 
 @pytest.mark.parametrize("value", ["", "auto", "compiled"])
@@ -140,16 +142,16 @@ def test_the_environment_default_and_compiled(monkeypatch: pytest.MonkeyPatch, v
     monkeypatch.setenv(_kernels.ENV_VAR, value)
     if value == "compiled" and not _kernels.AVAILABLE:
         with pytest.raises(ConfigError, match="numba is not installed"):
-            LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS)
+            LocalFilter(FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS))
         return
     expected = True if value == "compiled" else _kernels.AVAILABLE
-    assert LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS).compiled is expected
+    assert LocalFilter(FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS)).compiled is expected
 
 
 def test_an_unknown_kernel_choice_is_an_error(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv(_kernels.ENV_VAR, "fortran")
     with pytest.raises(ConfigError, match="CBFSWARM_KERNELS must be"):
-        LocalFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS)
+        LocalFilter(FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS))
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)
@@ -165,8 +167,8 @@ def test_grid_pairs_equal_brute_force(seed: int, count: int, spread: float, radi
     if count > 3:  # duplicates and robots on cell borders
         positions[1] = positions[0]
         positions[2] = positions[0] + [radius, 0.0]
-    first, second = _candidate_pairs(positions, radius)
-    expected_first, expected_second = _all_pairs_within(positions, radius)
+    first, second = candidate_pairs(positions, radius)
+    expected_first, expected_second = all_pairs_within(positions, radius)
     np.testing.assert_array_equal(first, expected_first)
     np.testing.assert_array_equal(second, expected_second)
 
@@ -189,10 +191,14 @@ def test_compiled_batch_equals_numpy_batch(
     desired = random_desired(rng, count)
     cooperative = rng.random(count) < 0.8
     fast = LocalFilter(
-        SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, radius, class_k, compiled=True, speed_limit=limit
+        FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k=class_k, speed_limit=limit),
+        radius,
+        compiled=True,
     )
     numpy = LocalFilter(
-        SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, radius, class_k, compiled=False, speed_limit=limit
+        FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k=class_k, speed_limit=limit),
+        radius,
+        compiled=False,
     )
     compiled = fast.filter_batch(positions, desired, cooperative)
     reference = numpy.filter_batch(positions, desired, cooperative)
@@ -214,7 +220,7 @@ def test_unlimited_sensing_searches_no_farther_than_rows_can_bind(
     rng = np.random.default_rng(seed)
     positions = random_swarm(rng, count, density=0.3)
     desired = random_desired(rng, count)
-    local = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS)
+    local = LocalFilter(FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS))
     assert np.isfinite(no_bind_radius_m(local.params))
     batch = local.filter_batch(positions, desired)
     for i in range(count):
@@ -233,8 +239,8 @@ def test_single_robot_filter_same_with_and_without_numba(
     rng = np.random.default_rng(seed)
     positions = random_swarm(rng, count)
     desired = random_desired(rng, count)
-    fast = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, compiled=True)
-    numpy = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, compiled=False)
+    fast = LocalFilter(FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS), compiled=True)
+    numpy = LocalFilter(FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS), compiled=False)
     for i in range(count):
         others = np.delete(positions, i, axis=0)
         compiled = fast.filter(positions[i], desired[i], others)

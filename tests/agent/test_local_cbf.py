@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 
 from cbfswarm import CbfSwarmError
 from cbfswarm.agent.local_cbf import LocalFilter
-from cbfswarm.cbf import FilterStatus, no_bind_radius_m
+from cbfswarm.agent.rows import RowTerms
+from cbfswarm.cbf import FilterParams, FilterStatus, no_bind_radius_m
 from tests.support.builders import (
     MAX_SPEED_MPS,
     QUADPROG_AGREEMENT_MPS,
@@ -30,7 +31,11 @@ class_ks = st.sampled_from(["linear", "cubic"])
 def _filter(
     gamma: float, class_k: str = "linear", radius: float = np.inf, solver: str = "exact"
 ) -> LocalFilter:
-    return LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, radius, class_k, solver=solver)  # type: ignore[arg-type]
+    return LocalFilter(
+        FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k=class_k),
+        radius,
+        solver=solver,
+    )  # type: ignore[arg-type]
 
 
 def _own_rows_violation(local: LocalFilter, position, velocity, neighbors) -> float:
@@ -83,7 +88,9 @@ def test_matches_exact_reference(
     rng = np.random.default_rng(seed)
     positions = random_swarm(rng, count)
     desired = random_desired(rng, count)
-    local = LocalFilter(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k=class_k, speed_limit=limit)
+    local = LocalFilter(
+        FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k=class_k, speed_limit=limit)
+    )
     batch = local.filter_batch(positions, desired)
     for i in range(count):
         others = np.delete(positions, i, axis=0)
@@ -166,7 +173,7 @@ def test_responsibility_one_takes_the_whole_row() -> None:
     position, neighbor = np.array([0.0, 0.0]), np.array([[0.3, 0.0]])
     desired = np.array([0.2, 0.0])
     half = local.filter(position, desired, neighbor)
-    full = local.filter(position, desired, neighbor, responsibility=1.0)
+    full = local.filter(position, desired, neighbor, RowTerms.uniform(1, 1.0))
     h = 0.3**2 - SAFETY_DISTANCE_M**2
     # Row: -2 d^T u <= share * gamma * h with d = (-0.3, 0): 0.6 u_x <= share * h.
     assert half.velocity[0] == pytest.approx(0.5 * h / 0.6, abs=1e-12)
@@ -194,28 +201,29 @@ def test_contradictory_rows_brake_and_say_infeasible() -> None:
 def test_no_neighbours_returns_desired() -> None:
     result = _filter(1.0).filter([0.0, 0.0], [0.1, -0.2], np.zeros((0, 2)))
     np.testing.assert_array_equal(result.velocity, [0.1, -0.2])
-    assert result.rows == 0 and not result.modified
+    assert result.rows.count == 0 and not result.modified
 
 
 @pytest.mark.parametrize(
     ("kwargs", "call"),
     [
-        ({"safety_distance": -0.1}, None),
-        ({"gamma": float("nan")}, None),
-        ({"max_speed": 0.0}, None),
-        ({"sensing_radius": -1.0}, None),
+        ({"safety_distance_m": -0.1}, None),
+        ({"gamma_per_s": float("nan")}, None),
+        ({"max_speed_mps": 0.0}, None),
+        ({"sensing_radius_m": -1.0}, None),
         ({"class_k": "quartic"}, None),
         ({}, {"position": [np.nan, 0.0]}),
         ({}, {"desired": [0.1, 0.2, 0.3]}),
         ({}, {"neighbor_positions": [[0.0, 1.0, 2.0]]}),
         ({}, {"neighbor_positions": [[np.inf, 1.0]]}),
-        ({}, {"responsibility": 1.5}),
+        ({}, {"terms": RowTerms(np.array([1.5]))}),
     ],
 )
 def test_bad_arguments_raise_project_errors(kwargs: dict, call: dict | None) -> None:
-    params = {"safety_distance": 0.17, "gamma": 1.0, "max_speed": 0.2, **kwargs}
+    params = {"safety_distance_m": 0.17, "gamma_per_s": 1.0, "max_speed_mps": 0.2, **kwargs}
+    sensing = params.pop("sensing_radius_m", float("inf"))
     with pytest.raises(CbfSwarmError) as info:
-        local = LocalFilter(**params)
+        local = LocalFilter(FilterParams(**params), sensing)
         args = {"position": [0.0, 0.0], "desired": [0.1, 0.0], "neighbor_positions": [[0.5, 0.0]]}
         args.update(call or {})
         local.filter(**args)

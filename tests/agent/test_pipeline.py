@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
-from cbfswarm.agent.pipeline import RobotController
+from cbfswarm.agent.certificate import chord_direction
+from cbfswarm.agent.local_cbf import LocalFilter
+from cbfswarm.agent.pipeline import RobotController, make_point_filter
+from cbfswarm.agent.rows import RowTerms
+from cbfswarm.agent.staleness import StalenessPolicy
 from cbfswarm.sim.runner import SimConfig, simulate
 from cbfswarm.sim.scenarios import circle_swap
 from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
@@ -102,3 +108,89 @@ def test_a_realtime_step_on_a_tick_already_stepped_on_sends_nothing_new() -> Non
     assert first.claims and not second.claims  # no second message for tick 5
     # It keeps the share it took (a new pair: b/2, i.e. responsibility 1/2).
     assert -0.6 * again.safe[0] <= 0.5 * (0.3**2 - 0.17**2) + 1e-12
+
+
+# --------------------------------------------------------------------------- one set of rows
+
+
+def _stale_scene(rng: np.random.Generator) -> tuple[np.ndarray, float, np.ndarray, RowTerms]:
+    """A robot at the origin and 1-3 neighbours whose poses are stale: each distance to
+    keep inflated well above Ds (but below the current distance)."""
+    count = int(rng.integers(1, 4))
+    angles = rng.uniform(-np.pi, np.pi, count)
+    gaps = rng.uniform(0.22, 0.5, count)
+    neighbors = np.column_stack([gaps * np.cos(angles), gaps * np.sin(angles)])
+    kept = 0.17 + rng.uniform(0.3, 0.95, count) * (gaps - 0.17)
+    terms = RowTerms(np.full(count, 0.5), kept, np.zeros(count))
+    return neighbors, float(rng.uniform(-np.pi, np.pi)), rng.uniform(-1.0, 1.0, 2), terms
+
+
+@pytest.mark.parametrize("mapper", ["algorithm1", "near_identity"])
+def test_a_unicycle_is_certified_against_the_stale_rows_the_filter_used(mapper: str) -> None:
+    """The certificate sees the very rows the step built from the trust: the command
+    carries them, and the executed chord keeps every inflated row (built here
+    independently). Certifying against plain-Ds rows instead lets chords through that
+    break the inflated ones."""
+    config = SimConfig(dynamics="unicycle", mapper=mapper, gamma_per_s=2.0)  # type: ignore[arg-type]
+    reference = LocalFilter(config.filter_params(), config.effective_sensing_radius_m())
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        neighbors, heading, goal, terms = _stale_scene(rng)
+        controller = RobotController(config)
+        headings = rng.uniform(-np.pi, np.pi, terms.count)
+        command = controller.step(np.zeros(2), heading, goal, neighbors, terms, headings)
+        expected = reference.build(np.zeros(2), neighbors, terms)
+        assert command.rows is not None
+        np.testing.assert_array_equal(command.rows.bounds, expected.bounds)
+        np.testing.assert_array_equal(command.rows.normals, expected.normals)
+        chord = (
+            command.v_mps
+            * chord_direction(np.array([heading]), np.array([command.omega_radps]), config.dt_s)[0]
+        )
+        assert np.all(expected.normals @ chord <= expected.bounds + 1e-12)
+
+
+def test_the_look_ahead_filter_keeps_the_configured_speed_limit() -> None:
+    """Near-identity unicycles filter their look-ahead points with the configured limit:
+    under ``--speed-limit disc`` the points' velocities stay in the disc (the box would
+    let them reach sqrt(2) alpha), and the certificate holds the centres' chords to the
+    disc's polygon too."""
+    config = SimConfig(dynamics="unicycle", mapper="near_identity", speed_limit="disc")
+    points = make_point_filter(config)
+    assert points.params.speed_limit == "disc"
+    assert points.params.safety_distance_m == config.filter_safety_distance_m()
+    alpha = config.max_speed_mps
+    result = points.filter(np.zeros(2), np.array([alpha, alpha]), np.array([[3.0, 3.0]]))
+    assert np.linalg.norm(result.velocity) <= alpha * (1.0 + 1e-12)
+    controller = RobotController(config)
+    command = controller.step(
+        np.zeros(2), math.pi / 4, np.array([5.0, 5.0]), np.array([[3.0, 3.0]]), None, np.zeros(1)
+    )
+    assert command.rows is not None
+    certified = command.rows.certificate()
+    assert certified.A.shape[1] == command.rows.count + 32  # the disc's polygon joined
+    chord = (
+        command.v_mps
+        * chord_direction(np.array([math.pi / 4]), np.array([command.omega_radps]), config.dt_s)[0]
+    )
+    assert np.linalg.norm(chord) <= alpha * (1.0 + 1e-12)
+
+
+def test_the_rows_of_an_adaptive_step_name_their_neighbours_in_the_callers_order() -> None:
+    """Each row of an adaptive step points at its neighbour in the order the caller gave
+    them (shared rows and rows of neighbours taken alone alike): the normal of a pair
+    row is -2 (x_i - x_j)."""
+    config = SimConfig(gamma_per_s=1.0)
+    controller = RobotController(config, "r1")
+    ids = ("r9", "r0", "r5")
+    neighbors = np.array([[0.25, 0.0], [0.0, 0.24], [-0.26, 0.02]])
+    trust = StalenessPolicy(config.safety_distance_m, config.max_speed_mps).assess(
+        np.zeros(3), cooperative=np.array([True, False, True])
+    )
+    command, shared = controller.step_shared(
+        0, np.zeros(2), 0.0, np.array([1.0, 1.0]), ids, neighbors, {}, trust
+    )
+    assert command.rows is shared.rows and command.rows is not None
+    assert command.rows.count == 3
+    for normal, k in zip(command.rows.normals, command.rows.neighbor, strict=True):
+        np.testing.assert_array_equal(normal, -2.0 * (np.zeros(2) - neighbors[k]))

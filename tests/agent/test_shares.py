@@ -169,7 +169,7 @@ def test_iterated_on_a_frozen_state_the_split_reaches_the_central_optimum_in_ran
     x = _spread(rng, count, 0.2 + 0.12 * count, 1.05 * DS)
     heading = rng.uniform(0.0, 2 * math.pi, count)
     desired = 0.99 * SPEED * np.column_stack([np.cos(heading), np.sin(heading)])
-    central = CentralFilter(DS, gamma, SPEED, speed_limit=limit).filter(x, desired)
+    central = CentralFilter(FilterParams(DS, gamma, SPEED, speed_limit=limit)).filter(x, desired)
     optimum = central.velocities
     assume(central.active_constraints > 0)
     params = FilterParams(DS, gamma, SPEED, speed_limit=limit)

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.agent.staleness import StalenessPolicy
+from cbfswarm.cbf import FilterParams
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.scenarios import circle_swap
 
@@ -112,7 +113,7 @@ def run_with_delayed_poses(
     scenario = circle_swap(count, 0.5)
     positions = scenario.start_positions.astype(np.float64).copy()
     goals = scenario.goals.astype(np.float64)
-    local = LocalFilter(DS, gamma, ALPHA)
+    local = LocalFilter(FilterParams(DS, gamma, ALPHA))
     rng = np.random.default_rng(seed)
     history = [positions.copy()]
     smallest = math.inf

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfswarm import CbfSwarmError
-from cbfswarm.cbf import FilterStatus
+from cbfswarm.cbf import FilterParams, FilterStatus
 from cbfswarm.coordinator.central_cbf import CentralFilter, central_rows
 from tests.support.builders import (
     MAX_SPEED_MPS,
@@ -28,7 +28,8 @@ def _filter(
     gamma: float, class_k: str = "linear", prune: bool = True, limit: str = "box"
 ) -> CentralFilter:
     return CentralFilter(
-        SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k, prune=prune, speed_limit=limit
+        FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k=class_k, speed_limit=limit),
+        prune=prune,
     )
 
 
@@ -125,9 +126,9 @@ def test_infeasible_when_robots_overlap_and_cannot_separate_fast_enough() -> Non
 @pytest.mark.parametrize(
     ("kwargs", "positions", "desired"),
     [
-        ({"safety_distance": -0.17}, np.zeros((2, 2)), np.zeros((2, 2))),
-        ({"gamma": 0.0}, np.zeros((2, 2)), np.zeros((2, 2))),
-        ({"max_speed": float("inf")}, np.zeros((2, 2)), np.zeros((2, 2))),
+        ({"safety_distance_m": -0.17}, np.zeros((2, 2)), np.zeros((2, 2))),
+        ({"gamma_per_s": 0.0}, np.zeros((2, 2)), np.zeros((2, 2))),
+        ({"max_speed_mps": float("inf")}, np.zeros((2, 2)), np.zeros((2, 2))),
         ({"class_k": "exp"}, np.zeros((2, 2)), np.zeros((2, 2))),
         ({}, [[0.0, np.nan], [1.0, 0.0]], np.zeros((2, 2))),
         ({}, np.zeros((3, 2)), np.zeros((2, 2))),
@@ -135,7 +136,7 @@ def test_infeasible_when_robots_overlap_and_cannot_separate_fast_enough() -> Non
     ],
 )
 def test_bad_arguments_raise_project_errors(kwargs: dict, positions, desired) -> None:
-    params = {"safety_distance": 0.17, "gamma": 1.0, "max_speed": 0.2, **kwargs}
+    params = {"safety_distance_m": 0.17, "gamma_per_s": 1.0, "max_speed_mps": 0.2, **kwargs}
     with pytest.raises(CbfSwarmError) as info:
-        CentralFilter(**params).filter(positions, desired)
+        CentralFilter(FilterParams(**params)).filter(positions, desired)
     assert isinstance(info.value, ValueError)

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfswarm import CbfSwarmError
-from cbfswarm.cbf import FilterStatus
+from cbfswarm.cbf import FilterParams, FilterStatus
 from cbfswarm.coordinator.central_cbf import CentralFilter
 from tests.support.builders import (
     MAX_SPEED_MPS,
@@ -43,7 +43,9 @@ def test_each_configuration_matches_quadprog(
     positions = random_swarm(rng, count, density=0.6)
     desired = random_desired(rng, count)
     central = CentralFilter(
-        SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k, solver=solver, working_set=working_set
+        FilterParams(SAFETY_DISTANCE_M, gamma, MAX_SPEED_MPS, class_k=class_k),
+        solver=solver,
+        working_set=working_set,
     )
     result = central.filter(positions, desired)
     expected = central_reference(central.params, positions, desired)
@@ -61,7 +63,9 @@ def test_warm_start_along_a_run_keeps_the_exact_optimum(solver: str, seed: int, 
     rng = np.random.default_rng(seed)
     positions = random_swarm(rng, count, density=0.5)
     goals = -positions
-    central = CentralFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS, solver=solver, working_set=True)
+    central = CentralFilter(
+        FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS), solver=solver, working_set=True
+    )
     for _ in range(25):
         desired = np.clip(goals - positions, -MAX_SPEED_MPS, MAX_SPEED_MPS)
         result = central.filter(positions, desired)
@@ -73,10 +77,10 @@ def test_warm_start_along_a_run_keeps_the_exact_optimum(solver: str, seed: int, 
 
 def test_default_solver_is_daqp_when_installed() -> None:
     pytest.importorskip("daqp")
-    central = CentralFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS)
+    central = CentralFilter(FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS))
     assert central.solver == "daqp" and central.working_set
 
 
 def test_unknown_solver_is_refused() -> None:
     with pytest.raises(CbfSwarmError):
-        CentralFilter(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS, solver="cvxopt")
+        CentralFilter(FilterParams(SAFETY_DISTANCE_M, 1.0, MAX_SPEED_MPS), solver="cvxopt")

@@ -45,8 +45,7 @@ async def agent_of_r0() -> AsyncIterator[tuple[Agent, zenoh.Session]]:
 
 
 def goal_of(agent: Agent) -> tuple[float, float] | None:
-    with agent._lock:
-        goal = agent._goal
+    goal = agent.goals.goal  # read under the agent's lock
     return None if goal is None else (float(goal[0]), float(goal[1]))
 
 

@@ -181,7 +181,7 @@ def test_local_batch_solutions_pass_the_checker(seed: int) -> None:
     positions = random_swarm(rng, 24, density=0.6)
     desired = rng.uniform(-0.2, 0.2, size=positions.shape)
     radius = no_bind_radius_m(PARAMS)
-    local = LocalFilter(0.17, 1.0, 0.2, sensing_radius=radius).filter_batch(positions, desired)
+    local = LocalFilter(FilterParams(0.17, 1.0, 0.2), radius).filter_batch(positions, desired)
     check = check_central_rows(PARAMS, positions, local.velocities, radius)
     assert check.rows > 0
     assert check.violations == 0, check

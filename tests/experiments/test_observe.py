@@ -78,9 +78,7 @@ def test_binding_pairs_of_the_local_filter_are_the_robots_it_steers_around() -> 
     # (its row with r0 is slack); r3 is far away and unbothered.
     positions = np.array([[0.0, 0.0], [0.3, 0.001], [-0.35, 0.0], [3.0, 3.0]])
     desired = np.array([[0.2, 0.0], [-0.2, 0.0], [-0.2, 0.0], [0.2, 0.0]])
-    result = LocalFilter(
-        safety_distance=0.17, gamma=1.0, max_speed=0.2, sensing_radius=1.0
-    ).filter_batch(positions, desired)
+    result = LocalFilter(FilterParams(0.17, 1.0, 0.2)).filter_batch(positions, desired)
     assert list(result.active_rows) == [1, 1, 0, 0]
     assert binding_pairs(positions, result.velocities, result.active_rows, PARAMS) == [(0, 1)]
     # Nothing binds when the filter reports no active row.
@@ -92,9 +90,7 @@ def test_binding_pairs_pick_the_tightest_rows_of_the_central_filter() -> None:
     # drives away from it; r4 is far away.
     positions = np.array([[0.0, 0.0], [0.25, 0.0], [0.5, 0.0], [-0.3, 0.0], [2.5, 2.5]])
     desired = np.array([[0.2, 0.0], [0.0, 0.05], [-0.2, 0.0], [-0.2, 0.0], [0.0, 0.1]])
-    result = CentralFilter(safety_distance=0.17, gamma=1.0, max_speed=0.2).filter(
-        positions, desired
-    )
+    result = CentralFilter(FilterParams(0.17, 1.0, 0.2)).filter(positions, desired)
     active = result.active_rows
     assert list(active) == [1, 2, 1, 0, 0]
     pairs = binding_pairs(positions, result.velocities, active, PARAMS, central=True)

@@ -197,12 +197,8 @@ class LocalAnalysis:
     def __post_init__(self) -> None:
         self.params = self.config.filter_params()
         self.radius_m = self.config.effective_sensing_radius_m()
-        self.central = CentralFilter(
-            self.config.safety_distance_m,
-            self.config.gamma_per_s,
-            self.config.max_speed_mps,
-            self.config.class_k,
-        )
+        # The configured speed limit too (the disc's rows are what the local filter kept).
+        self.central = CentralFilter(self.params)
 
     def observe(
         self, step: int, positions: FloatArray, desired: FloatArray, safe: FloatArray

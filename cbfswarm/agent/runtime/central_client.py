@@ -21,9 +21,9 @@ import zenoh
 from numpy.typing import NDArray
 
 from cbfswarm import wire
-from cbfswarm.agent import bad_input
-from cbfswarm.agent.certificate import CertificateRows, robot_rows
 from cbfswarm.agent.pipeline import RobotController, StepCommand
+from cbfswarm.agent.rows import RobotRows
+from cbfswarm.agent.runtime import bad_input
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.wire.receive import Receiver
 
@@ -138,7 +138,7 @@ class CentralClient:
         desired: NDArray[np.float64],
         heading_rad: float,
         perturbed: bool,
-        own_rows: CertificateRows,
+        own_rows: RobotRows,
     ) -> StepCommand:
         """The step with the coordinator's answer (``None``: brake), certified against
         this robot's rows: in lockstep, a unicycle's shares of the very solve it got; in
@@ -146,23 +146,32 @@ class CentralClient:
         :data:`MAX_ANSWER_AGE_TICKS` ago, its own half rows from its own (predicted) view,
         for both robot models (``own_rows``)."""
         config = controller.config
-        rows: CertificateRows | None = own_rows
+        rows: RobotRows | None = own_rows
         if self.lockstep:
             rows = own_rows if config.certified else None
             if config.certified and answer is not None and answer.share_rows:
                 shares = np.array(answer.share_rows, dtype=np.float64).reshape(-1, 3)
-                rows = robot_rows(shares[:, :2], shares[:, 2], config.max_speed_mps)
+                rows = RobotRows.of_pairs(
+                    shares[:, :2], shares[:, 2], own_rows.limit, config.safety_distance_m
+                )
         if answer is None:
             return controller.finish(
-                desired, np.zeros(2), heading_rad, FilterStatus.NO_ANSWER, 0, 0.0, perturbed, rows
+                desired=desired,
+                safe=np.zeros(2),
+                heading_rad=heading_rad,
+                status=FilterStatus.NO_ANSWER,
+                active_rows=0,
+                solve_time_s=0.0,
+                perturbed=perturbed,
+                rows=rows,
             )
         return controller.finish(
-            desired,
-            np.array([answer.vx_mps, answer.vy_mps]),
-            heading_rad,
-            FilterStatus(answer.status),
-            answer.active_rows,
-            answer.solve_time_s,
-            perturbed,
-            rows,
+            desired=desired,
+            safe=np.array([answer.vx_mps, answer.vy_mps]),
+            heading_rad=heading_rad,
+            status=FilterStatus(answer.status),
+            active_rows=answer.active_rows,
+            solve_time_s=answer.solve_time_s,
+            perturbed=perturbed,
+            rows=rows,
         )

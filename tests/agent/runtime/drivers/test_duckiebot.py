@@ -20,16 +20,16 @@ import numpy as np
 import pytest
 
 from cbfswarm import wire
-from cbfswarm.agent.drivers.duckiebot import (
+from cbfswarm.agent.mapper import WheelCalibration, unicycle_to_wheels
+from cbfswarm.agent.pipeline import RobotController
+from cbfswarm.agent.runtime import Agent, AgentOptions
+from cbfswarm.agent.runtime.drivers.duckiebot import (
     EXTRA_INSTALL,
     DuckiebotConnection,
     DuckiebotWheelDriver,
     kinematics_calibration_path,
     load_kinematics_calibration,
 )
-from cbfswarm.agent.mapper import WheelCalibration, unicycle_to_wheels
-from cbfswarm.agent.pipeline import RobotController
-from cbfswarm.agent.runtime import Agent, AgentOptions
 from cbfswarm.cli import main
 from cbfswarm.errors import ConfigError, MissingExtraError, RobotUnreachableError
 from cbfswarm.sim.runner import SimConfig

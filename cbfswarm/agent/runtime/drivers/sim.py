@@ -7,8 +7,8 @@ import time
 import zenoh
 
 from cbfswarm import wire
-from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.agent.mapper import WheelCalibration
+from cbfswarm.agent.runtime.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.wire.faults import FaultConfig, FaultInjector
 
 __all__ = ["SimWheelDriver"]

@@ -29,8 +29,8 @@ import zenoh
 from numpy.typing import NDArray
 
 from cbfswarm import wire
-from cbfswarm.agent import bad_input
 from cbfswarm.agent.neighbors import NeighborTable, NeighborView
+from cbfswarm.agent.runtime import bad_input
 from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, cell_distance_m, cell_of
 from cbfswarm.wire.receive import Receiver
 

@@ -1,13 +1,17 @@
 """The agent process: one robot's control loop over Zenoh.
 
 Each step: the robot's own pose and its neighbours' poses -> commander -> deadlock rule
--> local CBF filter (or the coordinator's centralized one, :mod:`cbfswarm.agent.central_client`)
--> motion mapper -> wheel driver, then a status report (:mod:`cbfswarm.agent.status`).
+-> local CBF filter (or the coordinator's centralized one,
+:mod:`cbfswarm.agent.runtime.central_client`) -> motion mapper -> wheel driver, then a
+status report (:mod:`cbfswarm.agent.runtime.status`). Goals come in through
+:mod:`~cbfswarm.agent.runtime.goals`, poses and liveliness through
+:mod:`~cbfswarm.agent.runtime.intake`; the step itself is
+:class:`cbfswarm.agent.pipeline.RobotController` (no transport).
 Two clocks:
 
 - ``lockstep``: the simulator publishes tick k with every pose; the agent answers with
   the command for tick k, computed from exactly those poses.
-- ``realtime``: poses arrive from a pose source (:mod:`cbfswarm.agent.pose_sources`);
+- ``realtime``: poses arrive from a pose source (:mod:`cbfswarm.agent.runtime.pose_sources`);
   the agent steps on each new one (or on its own timer) from the latest of each robot.
 
 Zenoh callbacks only decode, validate and hand data over (under a lock or through the
@@ -22,7 +26,7 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable, Coroutine
+from collections.abc import Coroutine
 from typing import Any
 
 import numpy as np
@@ -30,19 +34,20 @@ import zenoh
 from numpy.typing import NDArray
 
 from cbfswarm import wire
-from cbfswarm.agent import bad_input
-from cbfswarm.agent.central_client import CentralClient
-from cbfswarm.agent.certificate import CertificateRows
-from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
-from cbfswarm.agent.drivers.sim import SimWheelDriver
 from cbfswarm.agent.neighbors import NeighborPose, NeighborTable
-from cbfswarm.agent.options import MAX_EVENTS, AgentOptions, AgentReport
 from cbfswarm.agent.pipeline import RobotController, StepCommand
-from cbfswarm.agent.pose_sources import PoseSource, SourceLink, make_pose_source
 from cbfswarm.agent.prediction import MotionLog, PredictedPose, SentCommand
-from cbfswarm.agent.share_link import ShareLink
+from cbfswarm.agent.rows import RobotRows
+from cbfswarm.agent.runtime.central_client import CentralClient
+from cbfswarm.agent.runtime.drivers.base import DriveCommand, WheelDriver
+from cbfswarm.agent.runtime.drivers.sim import SimWheelDriver
+from cbfswarm.agent.runtime.goals import GoalIntake
+from cbfswarm.agent.runtime.intake import PoseIntake
+from cbfswarm.agent.runtime.options import MAX_EVENTS, AgentOptions, AgentReport
+from cbfswarm.agent.runtime.pose_sources import PoseSource, SourceLink, make_pose_source
+from cbfswarm.agent.runtime.share_link import ShareLink
+from cbfswarm.agent.runtime.status import StatusInputs, agent_status
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
-from cbfswarm.agent.status import StatusInputs, agent_status
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
 from cbfswarm.errors import InvalidParameterError
@@ -58,8 +63,9 @@ FloatArray = NDArray[np.float64]
 IDLE_STATUS_PERIOD_S = 0.2  # heartbeat status while no tick / no pose arrives
 
 JUMP_SPEED_FACTOR = 2.0
-"""The jump check allows a robot this many times the fastest it can drive: its box
-speed sqrt(2) alpha, times Algorithm 1's forward gain when that is larger than 1."""
+"""The jump check allows a robot this many times the fastest it can drive: its speed
+limit's corner speed (sqrt(2) alpha for the box), times Algorithm 1's forward gain when
+that is larger than 1."""
 
 
 def receiver_limits(options: AgentOptions, config: SwarmConfig) -> Limits:
@@ -91,7 +97,6 @@ class Agent:
         self.session = session
         self.robot = wire.validate_id("robot", options.robot)
         self.swarm = wire.validate_id("swarm", options.swarm)
-        self._goal_key = wire.goal_key(self.swarm, self.robot)
         sensing = config.effective_sensing_radius_m()
         cell_size_m = options.cell_size_m or (
             default_cell_size_m(sensing) if math.isfinite(sensing) else math.inf
@@ -114,6 +119,7 @@ class Agent:
             options.stale_after_s,
             options.static_after_s,
             options.motion_horizon_s,
+            config.speed_limit,
         )
         # The anchored share range needs every command executed: lockstep, no faults.
         exact = options.clock == "lockstep" and not (options.faults and options.faults.active)
@@ -127,7 +133,7 @@ class Agent:
         )
         self.motion = MotionLog()
         """The commands sent: the realtime step predicts its own pose with them."""
-        top_speed = math.sqrt(2.0) * config.max_speed_mps * max(1.0, config.gain_v)
+        top_speed = self.staleness.top_speed_mps * max(1.0, config.gain_v)
         self.neighbors = NeighborTable(JUMP_SPEED_FACTOR * top_speed, config.dt_s)
         self.report = AgentReport()
         self._lock = threading.Lock()
@@ -139,6 +145,18 @@ class Agent:
             receiver_limits(options, config),
         )
         self.report.drops = self.receiver.drops
+        self.goals = GoalIntake(
+            session, self.swarm, self.robot, self.receiver, self.report, self._lock
+        )
+        self.intake = PoseIntake(
+            self.robot,
+            self.neighbors,
+            self.staleness,
+            self.receiver,
+            self.report,
+            self._lock,
+            options.liveliness_grace_s,
+        )
         self.source: PoseSource | None = None
         # Lockstep steps on the simulator's ticks; per-robot poses still feed the table
         # there (what a mocap relay publishes beside the simulator).
@@ -150,7 +168,7 @@ class Agent:
                 self.neighbors,
                 self.receiver,
                 self._wake,
-                self._counted,
+                self.intake.counted,
             )
             self.source = make_pose_source(options.pose_source, link, cell_size_m)
         wakes = self.source is not None and self.source.wakes_on_arrival
@@ -176,11 +194,7 @@ class Agent:
         self._trust: NeighborTrust | None = None
         self._woken: asyncio.Event | None = None
         self._stale_pose_logged_s = -math.inf
-        self._lost: set[str] = set()  # robots whose token was withdrawn and not yet back
         self._next_status_s = -math.inf
-        self._goal: FloatArray | None = None
-        self._goal_from: tuple[float, str] | None = None  # (stamp_s, issuer) of the goal
-        self._new_goal = False
         self._started = time.monotonic()
         self._last: StepCommand | None = None
         self._tick = 0
@@ -194,127 +208,16 @@ class Agent:
         with self._lock:
             self.report.last_error = reason[: wire.MAX_TEXT_LEN]
 
-    def _on_goal(self, sample: zenoh.Sample) -> None:
-        # A goal that fails strict validation is still answered (rejected, with the
-        # decoder's reason) when its issuer can be read; otherwise it is only dropped.
-        if str(sample.key_expr) != self._goal_key:
-            # A put on a wildcard key (cbfswarm/S/*/goal, cbfswarm/S/**) reaches every
-            # matching subscriber: it is nobody's goal.
-            self.receiver.drop(
-                "goal", f"not this robot's goal key {self._goal_key!r}", sample.key_expr, "key"
-            )
-            return
-        reply = self.receiver.decode(sample, bad_input.GoalPayload)
-        if reply is None:
-            return
-        goal = reply.goal
-        accepted, reason = False, ""
-        if goal is None:
-            reason = f"invalid goal: {reply.reason}"
-            self.receiver.drop("goal", reason, category="decode")
-        elif goal.robot != self.robot:
-            reason = f"goal is for {goal.robot!r}, this is {self.robot!r}"
-        else:
-            problem = self.receiver.limits.problem(goal)
-            if problem is not None:  # answered, not counted as bad input
-                reason = f"goal ({goal.x_m}, {goal.y_m}): {problem.text}"
-            else:
-                accepted, reason = self._supersedes(goal)
-        reason = reason[: wire.MAX_TEXT_LEN]
-        with self._lock:
-            if accepted:
-                assert goal is not None
-                if self._goal_from != (goal.stamp_s, goal.issuer):
-                    self._goal = np.array([goal.x_m, goal.y_m])
-                    self._goal_from = (goal.stamp_s, goal.issuer)
-                    self._new_goal = True
-                self.report.goals_accepted += 1
-            else:
-                self.report.goals_rejected += 1
-                if not reason.startswith(wire.GOAL_SUPERSEDED):
-                    self.report.last_error = reason
-        ack = wire.GoalAck(
-            robot=self.robot,
-            accepted=accepted,
-            reason=reason,
-            stamp_s=time.time(),
-            issuer=reply.issuer,
-            goal_stamp_s=reply.goal_stamp_s,
-        )
-        self.session.put(wire.goal_ack_key(self.swarm, self.robot), ack.encode())
-
-    def _supersedes(self, goal: wire.Goal) -> tuple[bool, str]:
-        """(accepted, reason): the newest goal (largest stamp) wins, from any issuer; a
-        repeat of the current goal (same stamp and issuer: a retry) is accepted again."""
-        with self._lock:
-            current = self._goal_from
-        if current is None or goal.stamp_s > current[0] or (goal.stamp_s, goal.issuer) == current:
-            return True, ""
-        stamp_s, issuer = current
-        return False, (
-            f"{wire.GOAL_SUPERSEDED}: following a newer goal (stamp {stamp_s:.3f} s from "
-            f"{issuer!r}) than this one (stamp {goal.stamp_s:.3f} s)"
-        )
-
     def _on_tick(self, sample: zenoh.Sample) -> None:
-        tick = self.receiver.decode(sample, wire.SimTick, self._frame_problem)
+        tick = self.receiver.decode(sample, wire.SimTick, self.intake.frame_problem)
         if tick is None or self._loop is None or self._ticks is None:
             return
         self._loop.call_soon_threadsafe(self._ticks.put_nowait, tick)
-
-    def _frame_problem(self, frame: wire.SimTick) -> str | bad_input.Problem | None:
-        return bad_input.tick_problem(frame, time.time()) or self.receiver.stranger(
-            [p.robot for p in frame.poses]
-        )
 
     def _wake(self) -> None:
         """A new pose or frame is in (Zenoh thread): wake a pose-triggered loop."""
         if self._trigger == "pose" and self._loop is not None and self._woken is not None:
             self._loop.call_soon_threadsafe(self._woken.set)
-
-    def _counted(self, callback: Callable[[zenoh.Sample], None]) -> Callable[[zenoh.Sample], None]:
-        """``callback`` counting every sample it gets in ``report.pose_messages`` once the
-        run is on (from the first pose carrying a simulator tick: the simulator's startup
-        chatter is not the steady state)."""
-
-        def counting(sample: zenoh.Sample) -> None:
-            report = self.report
-            if report.run_started_s is not None:
-                size = len(sample.payload)
-                with self._lock:
-                    report.pose_messages += 1
-                    report.pose_bytes += size
-                    report.last_pose_message_s = time.monotonic()
-            callback(sample)
-
-        return counting
-
-    def _on_alive(self, sample: zenoh.Sample) -> None:
-        robot = self.receiver.key_robot(sample, wire.ALIVE_TOPIC)
-        if robot is None or robot == self.robot:
-            return
-        alive = sample.kind == zenoh.SampleKind.PUT
-        self.neighbors.set_alive(robot, alive, time.monotonic())
-        now_wall = time.time()
-        with self._lock:
-            # A token seen again after it was withdrawn: the robot rejoined.
-            changed = not alive or robot in self._lost
-            if alive:
-                self._lost.discard(robot)
-            else:
-                self._lost.add(robot)
-            events = self.report.liveliness_events
-            if changed and len(events) < MAX_EVENTS:
-                events.append((robot, "back" if alive else "lost", now_wall))
-        if not alive:
-            with self._lock:
-                self.report.agents_lost[robot] = now_wall
-            log.warning(
-                "%s: agent %s is gone (liveliness token withdrawn): full responsibility at "
-                "its last pose",
-                self.robot,
-                robot,
-            )
 
     # ---------------------------------------------------------------- main loop
     async def run(self, stop: asyncio.Event) -> AgentReport:
@@ -326,12 +229,12 @@ class Agent:
         self.controller.warm_up()
         swarm = self.swarm
         self._declared = [
-            self.session.declare_subscriber(wire.goal_key(swarm, self.robot), self._on_goal),
+            self.session.declare_subscriber(self.goals.key, self.goals.on_goal),
         ]
         if self.options.clock == "lockstep":
             self._declared.append(
                 self.session.declare_subscriber(
-                    wire.sim_tick_key(swarm), self._counted(self._on_tick)
+                    wire.sim_tick_key(swarm), self.intake.counted(self._on_tick)
                 )
             )
         if self.source is not None:
@@ -340,7 +243,7 @@ class Agent:
         # static obstacle this agent avoids alone. history=True: tokens already there.
         self._declared.append(
             self.session.liveliness().declare_subscriber(
-                wire.alive_key(swarm, "*"), self._on_alive, history=True
+                wire.alive_key(swarm, "*"), self.intake.on_alive, history=True
             )
         )
         if self.central is not None:
@@ -387,57 +290,20 @@ class Agent:
 
     async def _step_from_tick(self, tick: wire.SimTick) -> None:
         now = time.monotonic()
-        update = self.neighbors.update_all(tick.poses, now)
-        if update.jumped:
-            self.receiver.drop(
-                "sim_tick",
-                f"tick {tick.tick}: pose of {list(update.jumped)[:5]} farther from the last "
-                "than it can have moved (kept the previous)",
-                category="jump",
-            )
-        if self.robot in update.jumped:
-            return  # not this robot's tick: the genuine one is answered
-        own: NeighborPose | None = None
-        others = []
-        ids = []
-        headings = []
-        for pose in tick.poses:
-            if pose.robot == self.robot:
-                own = NeighborPose.of(pose, now)
-                continue
-            kept = self.neighbors.get(pose.robot) if pose.robot in update.jumped else None
-            if kept is None:
-                others.append((pose.x_m, pose.y_m))
-                headings.append(pose.theta_rad)
-            else:
-                others.append((float(kept.position_in_world[0]), float(kept.position_in_world[1])))
-                headings.append(kept.heading_rad)
-            ids.append(pose.robot)
-        if own is None:
-            self._note_error(f"tick {tick.tick} has no pose of {self.robot}")
+        view = self.intake.frame(tick, now)
+        if view is None:
+            if not any(pose.robot == self.robot for pose in tick.poses):
+                self._note_error(f"tick {tick.tick} has no pose of {self.robot}")
             return
-        neighbor_positions = np.array(others, dtype=np.float64).reshape(-1, 2)
         # A tick's poses are all of that tick: age zero.
-        trust = self._trust_in(tuple(ids), np.zeros(len(ids)), 0.0, now)
+        trust = self.intake.trust_in(view.robots, np.zeros(len(view.robots)), 0.0, now)
         await self._step(
-            own, neighbor_positions, tick.tick, trust, np.array(headings), neighbor_ids=tuple(ids)
-        )
-
-    def _trust_in(
-        self,
-        robots: tuple[str, ...],
-        ages_s: FloatArray,
-        own_age_s: float,
-        now_s: float,
-        own_error_m: float | None = None,
-    ) -> NeighborTrust:
-        """The stale-data rule's distances, shares and speed bounds for ``robots``."""
-        return self.staleness.assess(
-            ages_s,
-            own_age_s,
-            self.neighbors.cooperative(robots, now_s, self.options.liveliness_grace_s),
-            self.neighbors.lost_for(robots, now_s),
-            own_error_m,
+            view.own,
+            view.positions,
+            tick.tick,
+            trust,
+            view.headings_rad,
+            neighbor_ids=view.robots,
         )
 
     async def _run_realtime(self, stop: asyncio.Event) -> None:
@@ -508,7 +374,7 @@ class Agent:
         transit = max(0.0, own_age - max(0.0, now - own.received_s))
         own_error = max(self.options.own_error_m, self.motion.recent_residual_m(now_wall))
         own_error += self.staleness.top_speed_mps * transit
-        trust = self._trust_in(view.robots, view.ages_s + transit, own_age, now, own_error)
+        trust = self.intake.trust_in(view.robots, view.ages_s + transit, own_age, now, own_error)
         await self._step(
             own,
             view.positions,
@@ -574,9 +440,7 @@ class Agent:
         """One step from ``own`` (or its ``predicted`` pose) and the neighbours."""
         position = own.position_in_world if predicted is None else predicted.position_in_world
         heading = own.heading_rad if predicted is None else predicted.heading_rad
-        with self._lock:
-            goal = self._goal
-            fresh_goal, self._new_goal = self._new_goal, False
+        goal, fresh_goal = self.goals.take()
         if fresh_goal:
             self.controller.new_goal()
         if goal is None:
@@ -588,7 +452,7 @@ class Agent:
         if trust is not None:
             self.report.stale_neighbor_steps += bool(trust.stale.any())
             self.report.uncooperative_steps += bool(trust.uncooperative.any())
-        shares, distances, speeds = (None, None, None) if trust is None else trust.row_terms()
+        terms = None if trust is None else trust.terms
         if self.shares is not None and tick is not None:
             command = await self.shares.step(
                 self.controller,
@@ -599,17 +463,10 @@ class Agent:
             )
         elif self.config.filter == "local":
             command = self.controller.step(
-                position,
-                heading,
-                goal,
-                neighbor_positions,
-                shares,
-                distances,
-                speeds,
-                neighbor_headings,
+                position, heading, goal, neighbor_positions, terms, neighbor_headings
             )
         else:
-            rows = self.controller.own_rows(position, neighbor_positions, shares, distances, speeds)
+            rows = self.controller.centre_rows(position, neighbor_positions, terms)
             command = await self._step_without_local_filter(position, heading, goal, tick, rows)
         self._last = command
         self.report.steps += 1
@@ -638,7 +495,7 @@ class Agent:
         heading_rad: float,
         goal: FloatArray,
         tick: int | None,
-        own_rows: CertificateRows,
+        own_rows: RobotRows,
     ) -> StepCommand:
         """Filter ``none`` (desired passes) or ``central`` (ask the coordinator's QP),
         certified against this robot's rows: in lockstep its shares of the very solve it
@@ -647,7 +504,13 @@ class Agent:
         desired, perturbed = self.controller.desired(position, goal)
         if self.central is None:
             return self.controller.finish(
-                desired, desired, heading_rad, FilterStatus.OPTIMAL, 0, 0.0, perturbed
+                desired=desired,
+                safe=desired,
+                heading_rad=heading_rad,
+                status=FilterStatus.OPTIMAL,
+                active_rows=0,
+                solve_time_s=0.0,
+                perturbed=perturbed,
             )
         step_tick = self._tick + 1 if tick is None else tick
         answer = await self.central.ask(step_tick, float(desired[0]), float(desired[1]))
@@ -666,8 +529,8 @@ class Agent:
         filter_status: str | None = None,
         pose_age_s: float | None = None,
     ) -> None:
+        goal = self.goals.goal
         with self._lock:
-            goal = self._goal
             last_error = self.report.last_error or self.driver.last_error
         own_entry = self.neighbors.get(self.robot)
         if pose_age_s is None and own_entry is not None:

@@ -140,7 +140,7 @@ class AgentReport:
     @property
     def decode_errors(self) -> int:
         """Messages dropped as bad input: rejected by the decoder or by the receiver's
-        checks (:mod:`cbfswarm.wire.receive`, :mod:`cbfswarm.agent.bad_input`)."""
+        checks (:mod:`cbfswarm.wire.receive`, :mod:`cbfswarm.agent.runtime.bad_input`)."""
         return self.drops.total
 
     def to_dict(self) -> dict[str, Any]:

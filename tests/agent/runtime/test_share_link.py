@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from cbfswarm import wire
-from cbfswarm.agent.share_link import KEPT_TICKS, ShareLink
+from cbfswarm.agent.runtime.share_link import KEPT_TICKS, ShareLink
 from cbfswarm.wire.receive import Receiver
 
 

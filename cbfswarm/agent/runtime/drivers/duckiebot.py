@@ -50,8 +50,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.agent.mapper import WheelCalibration
+from cbfswarm.agent.runtime.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.errors import (
     ConfigError,
     InvalidParameterError,
@@ -71,7 +71,7 @@ __all__ = [
     "load_kinematics_calibration",
 ]
 
-log = logging.getLogger("cbfswarm.agent.drivers.duckiebot")
+log = logging.getLogger("cbfswarm.agent.runtime.drivers.duckiebot")
 
 EXTRA_INSTALL = "pip install 'cbfswarm[duckiebot]'"
 DEFAULT_SWITCHBOARD_PORT = 11911

@@ -3,9 +3,9 @@
 A small interface, in the spirit of upkie's backends: a driver takes the unicycle command
 ``(v, omega)`` the pipeline decided (and, for simulated holonomic robots, the planar
 velocity) and owns everything between it and the wheels: the wheel kinematics, the
-robot's calibration, the link. :class:`~cbfswarm.agent.drivers.sim.SimWheelDriver`
-publishes for the simulator process; :class:`~cbfswarm.agent.drivers.duckiebot.DuckiebotWheelDriver`
-(hardware extra) sends duty cycles to a Duckiebot. Every driver can be told to stop,
+robot's calibration, the link. :class:`~.sim.SimWheelDriver` publishes for the simulator
+process; :class:`~.duckiebot.DuckiebotWheelDriver` (hardware extra) sends duty cycles to a
+Duckiebot. Every driver can be told to stop,
 which commands zero wheels.
 """
 

@@ -28,8 +28,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from cbfswarm import wire
-from cbfswarm.agent import bad_input
-from cbfswarm.agent.runtime import Agent, AgentOptions
+from cbfswarm.agent.runtime import Agent, AgentOptions, bad_input
 from cbfswarm.cli import goto
 from cbfswarm.coordinator.goals import GoalIssuer
 from cbfswarm.errors import DecodeError, InvalidParameterError
@@ -451,8 +450,7 @@ def test_fuzzed_agent_drops_bad_input_and_answers_good_ticks_like_the_reference(
         if reply.goal is None:
             assert ack.reason == f"invalid goal: {reply.reason}"[: wire.MAX_TEXT_LEN]
     rig.assert_no_command_from_bad_data()
-    with rig.fuzzed._lock:
-        goal = rig.fuzzed._goal
+    goal = rig.fuzzed.goals.goal  # read under the agent's lock
     assert goal is not None and tuple(goal) == GOAL
 
 
@@ -505,8 +503,7 @@ def test_goto_reports_the_rejection_reason_and_validates_first(
     wait_until(lambda: _counters(rig.fuzzed)[0] >= before[0] + 1, what="the barrier counted")
     assert _counters(rig.fuzzed) == (before[0] + 1, before[1], before[2])
     # The goal of the fuzz run is still the one in force.
-    with rig.fuzzed._lock:
-        assert tuple(rig.fuzzed._goal) == GOAL  # type: ignore[arg-type]
+    assert tuple(rig.fuzzed.goals.goal) == GOAL  # type: ignore[arg-type]
 
 
 def pose_warning_allowed(drops: DropLog) -> bool:

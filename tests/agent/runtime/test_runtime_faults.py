@@ -13,10 +13,11 @@ import pytest
 import zenoh
 
 from cbfswarm import wire
-from cbfswarm.agent.drivers.base import DriveCommand, WheelDriver
-from cbfswarm.agent.drivers.sim import SimWheelDriver
 from cbfswarm.agent.pipeline import RobotController
+from cbfswarm.agent.rows import RowTerms
 from cbfswarm.agent.runtime import Agent, AgentOptions
+from cbfswarm.agent.runtime.drivers.base import DriveCommand, WheelDriver
+from cbfswarm.agent.runtime.drivers.sim import SimWheelDriver
 from cbfswarm.errors import DriverError
 from cbfswarm.sim.runner import SimConfig
 from tests.support.messages import pose
@@ -79,9 +80,7 @@ def expected_command(share: float, neighbour_speed_mps: float = 0.0) -> np.ndarr
             0.0,
             np.array([1.0, 0.0]),
             np.array([NEIGHBOUR]),
-            np.array([share]),
-            None,
-            np.array([neighbour_speed_mps]),
+            RowTerms(np.array([share]), None, np.array([neighbour_speed_mps])),
         )
         .safe
     )
@@ -252,7 +251,7 @@ async def test_an_infeasible_step_brakes_and_is_counted_in_the_status() -> None:
         assert status.filter_status == "infeasible" and status.infeasible_count == 1
         # A feasible scene again. r1 is 0.2 m from where it was: 20 ticks and half a
         # second later, as far as it can have moved (an instant jump would be dropped as
-        # a spoof: the jump check, tests/agent/test_hostile.py).
+        # a spoof: the jump check, tests/agent/runtime/test_hostile.py).
         await asyncio.sleep(0.5)
         command = await tick(tool, wheels, 20)
         assert command.vx_mps is not None and command.vx_mps > 0.0
