@@ -10,6 +10,7 @@ from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent.local_cbf import LocalFilter
+from cbfswarm.agent.rows import RowTerms
 from cbfswarm.agent.staleness import StalenessPolicy
 from cbfswarm.cbf import FilterParams
 from cbfswarm.errors import InvalidParameterError
@@ -131,7 +132,7 @@ def run_with_delayed_poses(
             else:
                 trust = policy.assess(np.full(count - 1, delay * DT), delay * DT)
                 result = local.filter(
-                    own, desired, others, trust.responsibility, trust.safety_distance_m
+                    own, desired, others, RowTerms(trust.responsibility, trust.safety_distance_m)
                 )
             moved[i] = positions[i] + DT * result.velocity
         positions = moved
