@@ -523,7 +523,8 @@ async def test_real_agent_acts_only_on_the_coordinator_goal(
         issuers = {wire.GoalAck.decode(p).issuer for _, p, _ in acks.samples}
         assert issuers == {"coordinator"}
         assert report.goals_accepted >= 1 and report.goals_rejected == 0
-        assert agent._goal is not None and list(agent._goal) == [0.5, 0.0]
+        goal = agent.goals.goal
+        assert goal is not None and list(goal) == [0.5, 0.0]
         for sub in subs:
             sub.undeclare()
 
