@@ -1,8 +1,11 @@
 """The package's layering holds: who may import whom, and no import cycles.
 
 Every module of ``cbfswarm`` is parsed (not imported); its imports are read at module
-level and inside functions alike, except under ``if TYPE_CHECKING:``. ``from cbfswarm
-import x`` counts as importing ``cbfswarm.x`` when that is a module. The package root
+level and inside functions alike. The layer rules leave out imports under ``if
+TYPE_CHECKING:`` (they load nothing); the cycle check counts them (two modules that
+need each other's types are still a circle: ``report`` and ``report_plots`` were one,
+hidden from this check while it skipped them). ``from cbfswarm import x`` counts as
+importing ``cbfswarm.x`` when that is a module. The package root
 (``cbfswarm/__init__.py``, lazy re-exports) is exempt, as importer and as imported.
 
 The layers, bottom up:
@@ -68,9 +71,10 @@ NEVER = {
 """Layer -> layers its modules must not import."""
 
 
-def import_graph(package_dir: Path = PACKAGE_DIR) -> list[Edge]:
-    """The package's imports; the root (lazy re-exports) is exempt."""
-    return _import_graph(package_dir, exempt=(ROOT,))
+def import_graph(package_dir: Path = PACKAGE_DIR, type_checking: bool = False) -> list[Edge]:
+    """The package's imports; the root (lazy re-exports) is exempt (``type_checking``:
+    with those under ``if TYPE_CHECKING:``)."""
+    return _import_graph(package_dir, exempt=(ROOT,), type_checking=type_checking)
 
 
 def layer_violations(edges: list[Edge]) -> list[str]:
@@ -115,7 +119,7 @@ def test_every_module_imports_only_what_its_layer_may() -> None:
 
 
 def test_there_are_no_import_cycles() -> None:
-    edges = import_graph()
+    edges = import_graph(type_checking=True)
     found = cycles(edges)
     details = []
     for component in found:
@@ -189,7 +193,7 @@ def test_a_forbidden_import_is_reported(
     assert len(problems) == 1 and expected in problems[0], problems
 
 
-def test_type_checking_imports_are_ignored_and_cycles_are_found(tmp_path: Path) -> None:
+def test_type_checking_imports_break_no_layer_and_cycles_are_found(tmp_path: Path) -> None:
     package = _fake_package(
         tmp_path,
         {
@@ -203,3 +207,21 @@ def test_type_checking_imports_are_ignored_and_cycles_are_found(tmp_path: Path) 
     edges = import_graph(package)
     assert not layer_violations(edges)
     assert cycles(edges) == [["cbfswarm.x", "cbfswarm.y"]]
+
+
+def test_a_cycle_through_a_type_only_import_is_found(tmp_path: Path) -> None:
+    """The shape ``report`` <-> ``report_plots`` had: one side imports the other inside
+    a function, the other only for its types."""
+    package = _fake_package(
+        tmp_path,
+        {
+            "experiments/report.py": "def write():\n"
+            "    from cbfswarm.experiments.report_plots import plot\n",
+            "experiments/report_plots.py": "from typing import TYPE_CHECKING\n"
+            "if TYPE_CHECKING:\n    from cbfswarm.experiments.report import Run\n",
+        },
+    )
+    assert cycles(import_graph(package)) == []  # what the check saw before
+    assert cycles(import_graph(package, type_checking=True)) == [
+        ["cbfswarm.experiments.report", "cbfswarm.experiments.report_plots"]
+    ]

@@ -14,7 +14,7 @@ from cbfswarm.sim.plots import _new_figure, _require_plotting
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
-    from cbfswarm.experiments.report import RecordedRun, RobotLog
+    from cbfswarm.experiments.recorded_run import RecordedRun, RobotLog
 
 __all__ = ["FILTER_DIR", "write_filter_plots"]
 

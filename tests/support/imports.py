@@ -1,8 +1,10 @@
 """Reading a package's imports without importing it (for the import-rule tests).
 
 Each module is parsed with :mod:`ast`; its imports count at module level and inside
-functions alike, except under ``if TYPE_CHECKING:``. ``from pkg import x`` counts as
-importing ``pkg.x`` when that is a module of the package, else ``pkg``.
+functions alike, and those under ``if TYPE_CHECKING:`` only when asked for
+(``type_checking=True``: a type-only import loads nothing, but is still a dependency).
+``from pkg import x`` counts as importing ``pkg.x`` when that is a module of the
+package, else ``pkg``.
 """
 
 from __future__ import annotations
@@ -48,27 +50,33 @@ def _is_type_checking(test: ast.expr) -> bool:
     )
 
 
-def _import_nodes(node: ast.AST) -> Iterator[ast.Import | ast.ImportFrom]:
-    """Import statements anywhere below ``node``, skipping ``if TYPE_CHECKING:`` bodies."""
+def _import_nodes(
+    node: ast.AST, type_checking: bool = False
+) -> Iterator[ast.Import | ast.ImportFrom]:
+    """Import statements anywhere below ``node``, skipping ``if TYPE_CHECKING:`` bodies
+    unless ``type_checking``."""
     for child in ast.iter_child_nodes(node):
-        if isinstance(child, ast.If) and _is_type_checking(child.test):
+        if not type_checking and isinstance(child, ast.If) and _is_type_checking(child.test):
             for other in child.orelse:
                 yield from _import_nodes(ast.Module(body=[other], type_ignores=[]))
             continue
         if isinstance(child, ast.Import | ast.ImportFrom):
             yield child
-        yield from _import_nodes(child)
+        yield from _import_nodes(child, type_checking)
 
 
-def imports_of(name: str, path: Path, known: set[str], package_dir: Path) -> list[Edge]:
+def imports_of(
+    name: str, path: Path, known: set[str], package_dir: Path, type_checking: bool = False
+) -> list[Edge]:
     """What module ``name`` (file ``path``) imports, one edge per imported module; a
     dotted name that is not one of ``known`` is cut back to its longest known prefix
-    (or its top-level package, for other packages)."""
+    (or its top-level package, for other packages). ``type_checking``: count the
+    imports under ``if TYPE_CHECKING:`` too."""
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     is_package = path.name == "__init__.py"
     where = str(path.relative_to(package_dir.parent))
     edges: list[Edge] = []
-    for node in _import_nodes(tree):
+    for node in _import_nodes(tree, type_checking):
         if isinstance(node, ast.Import):
             targets = [alias.name for alias in node.names]
         else:
@@ -91,9 +99,12 @@ def imports_of(name: str, path: Path, known: set[str], package_dir: Path) -> lis
     return edges
 
 
-def import_graph(package_dir: Path, exempt: tuple[str, ...] = ()) -> list[Edge]:
+def import_graph(
+    package_dir: Path, exempt: tuple[str, ...] = (), type_checking: bool = False
+) -> list[Edge]:
     """Every import of one of the package's modules by another (``exempt``: modules
-    left out as importers and as imported)."""
+    left out as importers and as imported; ``type_checking``: with the imports under
+    ``if TYPE_CHECKING:``)."""
     root = package_dir.name
     found = modules(package_dir)
     known = set(found)
@@ -103,7 +114,7 @@ def import_graph(package_dir: Path, exempt: tuple[str, ...] = ()) -> list[Edge]:
             continue
         edges += [
             e
-            for e in imports_of(name, path, known, package_dir)
+            for e in imports_of(name, path, known, package_dir, type_checking)
             if in_layer(e.target, root) and e.target not in exempt
         ]
     return edges
