@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from cbfswarm.experiments.observe import STATUS_CLASSES, STATUS_COLOURS
-from cbfswarm.sim.plots import _new_figure, _require_plotting
+from cbfswarm.sim.plots import new_figure, require_plotting
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -48,7 +48,7 @@ def _times(run: RecordedRun, log: RobotLog) -> list[float]:
 
 def plot_robot(robot: str, log: RobotLog, path: Path, times_s: list[float], label: str) -> Path:
     """Desired vs safe speed, binding rows, and status class and token over time."""
-    figure = _new_figure(8.0, 6.0)
+    figure = new_figure(8.0, 6.0)
     speed, rows, status = figure.subplots(3, 1, sharex=True, height_ratios=(3, 2, 1.4))
     times = np.array(times_s)
     desired = np.hypot(*np.array(log.desired).reshape(-1, 2).T)
@@ -79,7 +79,7 @@ def plot_robot(robot: str, log: RobotLog, path: Path, times_s: list[float], labe
 def plot_status_timeline(run: RecordedRun, path: Path) -> Path:
     """Every robot's status class over time, one row per robot."""
     ids = run.trajectory.robot_ids
-    figure = _new_figure(9.0, max(2.5, 0.22 * len(ids) + 1.2))
+    figure = new_figure(9.0, max(2.5, 0.22 * len(ids) + 1.2))
     axes = figure.subplots()
     for row, robot in enumerate(ids):
         log = run.robots.get(robot)
@@ -101,7 +101,7 @@ def plot_status_timeline(run: RecordedRun, path: Path) -> Path:
 
 def plot_latency(run: RecordedRun, path: Path) -> Path:
     """Pose-to-command latency over time and its distribution."""
-    figure = _new_figure(9.0, 3.2)
+    figure = new_figure(9.0, 3.2)
     over_time, histogram = figure.subplots(1, 2, width_ratios=(2, 1))
     latencies_ms = 1e3 * np.array(run.latencies_s)
     over_time.plot(run.latency_times_s, latencies_ms, ".", ms=1.5, color="#1f77b4")
@@ -122,7 +122,7 @@ def plot_latency(run: RecordedRun, path: Path) -> Path:
 def write_filter_plots(run: RecordedRun, out: Path) -> list[Path]:
     """``filter/<robot>.png`` for every robot that reported, ``status_timeline.png`` and
     ``latency.png``."""
-    _require_plotting()
+    require_plotting()
     directory = out / FILTER_DIR
     directory.mkdir(parents=True, exist_ok=True)
     written = [

@@ -28,9 +28,11 @@ if TYPE_CHECKING:
 
 __all__ = [
     "animate",
+    "new_figure",
     "plot_min_distance",
     "plot_min_distance_many",
     "plot_trajectories",
+    "require_plotting",
     "write_run_plots",
     "zoom_limits_m",
 ]
@@ -45,7 +47,7 @@ _GIF_COLOURS = 64
 _BUFFER_NOTE = "circles: radius Ds/2 (overlap ⇔ closer than Ds)"
 
 
-def _require_plotting() -> None:
+def require_plotting() -> None:
     """Import matplotlib and Pillow, or say which extra to install."""
     try:
         import matplotlib  # noqa: F401
@@ -54,7 +56,7 @@ def _require_plotting() -> None:
         raise ModuleNotFoundError(_INSTALL_HINT, name=exc.name) from exc
 
 
-def _new_figure(width_in: float, height_in: float) -> Figure:
+def new_figure(width_in: float, height_in: float) -> Figure:
     """A figure with its own Agg canvas (no pyplot, no GUI backend)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -163,7 +165,7 @@ def plot_trajectories(
     Returns:
         ``path`` as a :class:`~pathlib.Path`.
     """
-    _require_plotting()
+    require_plotting()
     from matplotlib.lines import Line2D
     from matplotlib.patches import Circle
 
@@ -183,7 +185,7 @@ def plot_trajectories(
     min_distance = trajectory.min_pair_distance_per_step()
     aspect = (ylim[1] - ylim[0]) / (xlim[1] - xlim[0])
     panel_in = 3.4 if len(indices) > 1 else 5.0
-    figure = _new_figure(panel_in * len(indices), panel_in * aspect + 1.3)
+    figure = new_figure(panel_in * len(indices), panel_in * aspect + 1.3)
     axes_row = figure.subplots(1, len(indices), squeeze=False)[0]
 
     from matplotlib.collections import LineCollection
@@ -269,8 +271,8 @@ def plot_min_distance_many(
     """
     if not runs:
         raise InvalidParameterError("runs", runs, "needs at least one trajectory")
-    _require_plotting()
-    figure = _new_figure(7.0, 5.6)
+    require_plotting()
+    figure = new_figure(7.0, 5.6)
     full, zoom = figure.subplots(2, 1, height_ratios=(1.0, 1.2))
     top = 0.0
     safety = sorted({trajectory.safety_distance_m for _, trajectory in runs})
@@ -349,7 +351,7 @@ def animate(
         raise InvalidParameterError("fps", fps, "must be positive")
     if max_frames < 1:
         raise InvalidParameterError("max_frames", max_frames, "must be at least 1")
-    _require_plotting()
+    require_plotting()
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.collections import LineCollection
     from PIL import Image
@@ -366,7 +368,7 @@ def animate(
     stride = _stride(len(times), _MAX_PATH_POINTS)
 
     aspect = (ylim[1] - ylim[0]) / (xlim[1] - xlim[0])
-    figure = _new_figure(5.0, min(5.0 * aspect, 8.0) + 0.6)
+    figure = new_figure(5.0, min(5.0 * aspect, 8.0) + 0.6)
     figure.set_dpi(_GIF_DPI)
     axes = figure.add_subplot()
     axes.set_xlim(*xlim)

@@ -8,28 +8,16 @@ the makespan and solve time against N. Without matplotlib and pillow it draws no
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from cbfswarm.experiments.compare.analysis import LocalAnalysis, RunOutcome, scaling_runs
 from cbfswarm.experiments.compare.suite import RunSpec
+from cbfswarm.sim.plots import new_figure
 from cbfswarm.sim.trajectory import Trajectory
 
-if TYPE_CHECKING:
-    from matplotlib.figure import Figure
-
 __all__ = ["write_figures"]
-
-
-def _new_figure(width_in: float, height_in: float) -> Figure:
-    """A figure with its own Agg canvas (no pyplot, no display), as in sim/plots.py."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    figure = Figure(figsize=(width_in, height_in), layout="constrained")
-    FigureCanvasAgg(figure)
-    return figure
 
 
 _COLOURS = {"none": "0.55", "central": "tab:blue", "local": "tab:orange", "local-mp": "tab:green"}
@@ -112,7 +100,7 @@ def write_figures(
 def _plot_min_distance(series: list[tuple[str, Trajectory]], path: Path) -> None:
     """Smallest pair distance over time, y axis zoomed on the band near Ds (the helper
     in sim/plots.py starts at 0, which flattens curves that all hug Ds)."""
-    figure = _new_figure(7.5, 4.4)
+    figure = new_figure(7.5, 4.4)
     axes = figure.add_subplot()
     ds = series[0][1].safety_distance_m
     low, high = ds, ds
@@ -148,7 +136,7 @@ def _plot_min_distance(series: list[tuple[str, Trajectory]], path: Path) -> None
 
 
 def _plot_gap(analysis: LocalAnalysis, case: str, path: Path) -> None:
-    figure = _new_figure(7.0, 3.6)
+    figure = new_figure(7.0, 3.6)
     axes = figure.add_subplot()
     t = np.array(analysis.gap_steps) * analysis.config.dt_s
     axes.plot(
@@ -170,7 +158,7 @@ def _plot_gap(analysis: LocalAnalysis, case: str, path: Path) -> None:
 
 
 def _plot_makespan(records: list[dict[str, Any]], path: Path) -> None:
-    figure = _new_figure(6.5, 4.0)
+    figure = new_figure(6.5, 4.0)
     axes = figure.add_subplot()
     lone: dict[int, float] = {}
     unfinished = False
@@ -225,7 +213,7 @@ def _plot_makespan(records: list[dict[str, Any]], path: Path) -> None:
 
 
 def _plot_solve_time(records: list[dict[str, Any]], fits: dict[str, Any], path: Path) -> None:
-    figure = _new_figure(6.5, 4.2)
+    figure = new_figure(6.5, 4.2)
     axes = figure.add_subplot()
     for kind in ("central", "local"):
         runs = [r for r in scaling_runs(records, kind) if r["solve_time_median_s"]]
