@@ -4,6 +4,10 @@
 Everything that travels between processes (simulator, mocap relay, agents, coordinator,
 operator tools) is a message defined here; ``docs/protocol.md`` describes the same
 thing for people who do not use Python (a test keeps the two in step).
+
+Over 600 lines on purpose: one declaration per wire message, each with its field
+documentation and its own checks, and the tables of them all; splitting it would scatter
+the protocol that ``docs/protocol.md`` mirrors in one place.
 """
 
 from __future__ import annotations
@@ -15,6 +19,32 @@ from typing import Any, NamedTuple, TypeAlias
 import msgpack
 
 from cbfswarm.errors import DecodeError
+from cbfswarm.wire.checks import (
+    ANGLE,
+    BARRIER,
+    DISTANCE,
+    DURATION,
+    DUTY,
+    GOAL_POSITION,
+    ISSUER,
+    MAX_TEXT_LEN,
+    POSITION,
+    ROBOT,
+    SPEED,
+    STAMP,
+    TURN_RATE,
+    CheckInfo,
+    FieldError,
+    bool_check,
+    choice,
+    float_check,
+    int_check,
+    optional,
+    register_check,
+    text,
+    token,
+    type_name,
+)
 from cbfswarm.wire.keys import (
     DESIRED_TOPIC,
     GOAL_ACK_TOPIC,
@@ -32,36 +62,12 @@ from cbfswarm.wire.keys import (
     is_valid_id,
 )
 from cbfswarm.wire.schema import (
-    ANGLE,
-    BARRIER,
-    DISTANCE,
-    DURATION,
-    DUTY,
-    GOAL_POSITION,
-    ISSUER,
     MAX_CONTAINERS,
-    MAX_TEXT_LEN,
-    POSITION,
-    ROBOT,
-    SPEED,
-    STAMP,
-    TURN_RATE,
-    CheckInfo,
-    FieldError,
     MessageBase,
-    _register,
-    bool_check,
     check_version,
-    choice,
-    float_check,
-    int_check,
     json_schema,
     message,
-    optional,
     payload_size,
-    text,
-    token,
-    type_name,
     unpack,
     wire_field,
 )
@@ -385,7 +391,7 @@ def _check_share_rows(value: object) -> tuple[float, ...]:
     return value if type(value) is tuple and rows == value else rows
 
 
-_register(
+register_check(
     _check_share_rows,
     CheckInfo("array of float", f"[-1e14, 1e14] each, at most {MAX_SHARE_ROWS} triples"),
 )
@@ -489,7 +495,7 @@ def _poses_from_wire(value: object) -> tuple[Pose, ...]:
 
 _POSE_ITEM_BYTES = _worst_pose_item_bytes()
 
-_register(_check_poses, CheckInfo("array of maps", f"at most {MAX_SIM_TICK_POSES} poses"))
+register_check(_check_poses, CheckInfo("array of maps", f"at most {MAX_SIM_TICK_POSES} poses"))
 
 
 def _poses_to_wire(poses: tuple[Pose, ...]) -> list[dict[str, Any]]:
@@ -542,8 +548,10 @@ def _check_claims(value: object) -> tuple[float, ...]:
 
 
 SHARE_CLAIM = float_check(-MAX_SHARE_CLAIM_M2PS, MAX_SHARE_CLAIM_M2PS)
-_register(_check_neighbours, CheckInfo("array of str", f"at most {MAX_SHARE_CLAIMS} distinct ids"))
-_register(
+register_check(
+    _check_neighbours, CheckInfo("array of str", f"at most {MAX_SHARE_CLAIMS} distinct ids")
+)
+register_check(
     _check_claims,
     CheckInfo("array of float", f"[-{MAX_SHARE_CLAIM_M2PS:g}, {MAX_SHARE_CLAIM_M2PS:g}] each"),
 )

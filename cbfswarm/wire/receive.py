@@ -23,9 +23,10 @@ from collections.abc import Callable, Collection
 from typing import Any, Protocol, TypeAlias, TypeVar
 
 from cbfswarm.errors import DecodeError
+from cbfswarm.wire.checks import MAX_FUTURE_STAMP_S, describe
 from cbfswarm.wire.keys import parse_robot_key
 from cbfswarm.wire.messages import SimTick, sim_tick_payload_limit
-from cbfswarm.wire.schema import MAX_FUTURE_STAMP_S, MessageBase, describe
+from cbfswarm.wire.schema import MessageBase
 
 __all__ = [
     "SPEED_TOLERANCE",
@@ -69,7 +70,7 @@ class Limits:
     """The per-field range rules of one receiver, on top of the protocol's own bounds.
 
     Each field of a message declares a *role* with its check (``stamp``, ``position``,
-    ``goal``, ``speed``; :class:`cbfswarm.wire.schema.CheckInfo`); this applies the
+    ``goal``, ``speed``; :class:`cbfswarm.wire.checks.CheckInfo`); this applies the
     receiver's limit for each role to every field that has it, nested poses included.
 
     Attributes:

@@ -17,7 +17,7 @@ from cbfswarm import wire
 from cbfswarm.config import SwarmConfig
 from cbfswarm.wire import keys
 from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, cell_of, default_cell_size_m
-from cbfswarm.wire.schema import describe
+from cbfswarm.wire.checks import describe
 
 ROOT = Path(__file__).resolve().parents[2]
 DOC = (ROOT / "docs" / "protocol.md").read_text(encoding="utf-8")

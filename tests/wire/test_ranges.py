@@ -10,8 +10,8 @@ import pytest
 
 from cbfswarm import wire
 from cbfswarm.errors import DecodeError
+from cbfswarm.wire.checks import describe
 from cbfswarm.wire.receive import Limits
-from cbfswarm.wire.schema import describe
 from tests.support.messages import pose
 
 EXAMPLES: list[wire.Message] = [
