@@ -26,7 +26,7 @@ DESCRIPTION = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from cbfswarm.cbf import SPEED_LIMITS
     from cbfswarm.config import CERTIFICATES, RESPONSIBILITIES
-    from cbfswarm.experiments.suite import DEFAULT_COUNT, GOAL_SPACING_FACTOR
+    from cbfswarm.experiments.suite_cases import DEFAULT_COUNT, GOAL_SPACING_FACTOR
 
     parser.add_argument(
         "--count",
@@ -121,15 +121,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """``cbfswarm suite``: run the suite, write suite.json and summary.md."""
     from cbfswarm.experiments.reporting import prepare_out_dir, progress_bar
-    from cbfswarm.experiments.suite import (
-        TARGET_RATE,
-        draw_suite,
-        json_default,
-        markdown,
-        named_cases,
-        run_suite,
-        summarize,
-    )
+    from cbfswarm.experiments.suite import run_suite
+    from cbfswarm.experiments.suite_cases import draw_suite, named_cases
+    from cbfswarm.experiments.suite_summary import TARGET_RATE, json_default, markdown, summarize
 
     prepare_out_dir(args.out)
     jobs = args.jobs if args.jobs is not None else max(1, min(2, os.cpu_count() or 1))

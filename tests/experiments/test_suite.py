@@ -14,8 +14,9 @@ from hypothesis import strategies as st
 
 from cbfswarm.cli import main
 from cbfswarm.errors import InvalidParameterError
-from cbfswarm.experiments import suite
-from cbfswarm.experiments.suite import KINDS, SuiteCase, draw_case, draw_suite, run_case, run_suite
+from cbfswarm.experiments import suite_cases, suite_summary
+from cbfswarm.experiments.suite import run_case, run_suite
+from cbfswarm.experiments.suite_cases import KINDS, SuiteCase, draw_case, draw_suite
 
 DS = 0.17
 CI_CASES = 24
@@ -32,14 +33,14 @@ def _min_pair_distance(points: np.ndarray) -> float:
 @given(
     suite_seed=st.integers(0, 2**31 - 1),
     index=st.integers(0, 10_000),
-    goal_spacing=st.sampled_from([1.05, 1.5, suite.GOAL_SPACING_FACTOR]),
+    goal_spacing=st.sampled_from([1.05, 1.5, suite_cases.GOAL_SPACING_FACTOR]),
 )
 def test_drawn_scenarios_are_valid(suite_seed: int, index: int, goal_spacing: float) -> None:
     case = draw_case(suite_seed, index, goal_spacing)
     scenario = case.build()
     assert case.kind in KINDS and case.name.startswith(f"{index:03d}-{case.kind}")
     assert scenario.count == case.agents
-    assert 2 <= scenario.count <= suite.MAX_AGENTS
+    assert 2 <= scenario.count <= suite_cases.MAX_AGENTS
     assert np.all(np.isfinite(scenario.start_positions)) and np.all(np.isfinite(scenario.goals))
     # Starts pairwise, and goals pairwise, at least Ds apart.
     assert _min_pair_distance(scenario.start_positions) >= DS
@@ -57,12 +58,12 @@ def test_drawn_scenarios_are_valid(suite_seed: int, index: int, goal_spacing: fl
     # The step budget covers the longest trip at full speed, many times over.
     longest = np.linalg.norm(scenario.goals - scenario.start_positions, axis=1).max()
     slowdown = max(1.0, 1.0 / case.gamma_per_s)
-    assert case.max_steps * case.dt_s >= suite.BUDGET_FACTOR * slowdown * longest / 0.2
+    assert case.max_steps * case.dt_s >= suite_cases.BUDGET_FACTOR * slowdown * longest / 0.2
     # Even cases are unicycles, with a drawn mapper, gain and step.
     if index % 2 == 0:
         assert case.dynamics == "unicycle" and case.mapper in ("algorithm1", "near_identity")
-        assert case.gamma_per_s in suite.UNICYCLE_GAMMAS
-        assert case.dt_s in suite.UNICYCLE_STEPS_S
+        assert case.gamma_per_s in suite_cases.UNICYCLE_GAMMAS
+        assert case.dt_s in suite_cases.UNICYCLE_STEPS_S
         assert case.gamma_per_s * case.dt_s <= 1.0
     else:
         assert case.dynamics == "single" and (case.gamma_per_s, case.dt_s) == (1.0, 0.033)
@@ -107,14 +108,14 @@ def test_ci_subset_all_finish_safely() -> None:
         assert record["deadlock_unresolved"] == 0
         assert record["deadlock_resolved"] == record["deadlock_episodes"]
         assert record["deadlock_episodes"] <= record["deadlock_events"]
-    summary = suite.summarize(records)
+    summary = suite_summary.summarize(records)
     assert summary["overall"]["completion_rate"] == 1.0
     assert summary["unfinished"] == []
     assert summary["overall"]["deadlock_events"] == sum(r["deadlock_events"] for r in records)
 
 
 def test_exact_head_on_case_needs_the_rule() -> None:
-    case = next(c for c in suite.named_cases() if c.name == "head_on-exact")
+    case = next(c for c in suite_cases.named_cases() if c.name == "head_on-exact")
     plain = run_case(case, deadlock="none")
     assert not plain["finished"] and plain["deadlock_events"] == 0
     ruled = run_case(case)
@@ -220,7 +221,7 @@ def test_bad_cases_are_rejected() -> None:
 
 @pytest.mark.parametrize("index", range(0, 40, 3))
 def test_hard_cases_are_valid_and_reproducible(index: int) -> None:
-    from cbfswarm.experiments.suite import ALL_KINDS, draw_hard_case
+    from cbfswarm.experiments.suite_cases import ALL_KINDS, draw_hard_case
     from cbfswarm.experiments.suite_families import HARD_KINDS
 
     case = draw_hard_case(0, index)
