@@ -34,8 +34,9 @@ after reaching it), is recorded with every goal change, and runs on without end 
 saturates, and counted.
 
 What the agents send is stored by :class:`cbfswarm.sim.inbox.Inbox` (the Zenoh
-callbacks' state); what the run integrates is kept by
-:class:`cbfswarm.sim.recorder.Recorder`.
+callbacks' state) and applied to the world by :mod:`cbfswarm.sim.wheels`; what the run
+integrates is kept by :class:`cbfswarm.sim.recorder.Recorder`; what it publishes goes out
+through :class:`cbfswarm.sim.publisher.StatePublisher`. This module runs the ticks.
 """
 
 from __future__ import annotations
@@ -55,35 +56,26 @@ import zenoh
 from numpy.typing import NDArray
 
 from cbfswarm.errors import InvalidParameterError
-from cbfswarm.sim.inbox import NAN_VELOCITIES, Inbox, held_segments, status_velocities
+from cbfswarm.sim.inbox import NAN_VELOCITIES, Inbox, status_velocities
+from cbfswarm.sim.publisher import StatePublisher
 from cbfswarm.sim.recorder import Recorder
 from cbfswarm.sim.runner import SimConfig
 from cbfswarm.sim.saturation import WheelLimits
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
-from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
+from cbfswarm.sim.wheels import integrate_commands, integrate_held
 from cbfswarm.wire import (
     DEFAULT_SWARM,
-    Pose,
-    SimTick,
     WheelCommand,
     alive_key,
-    pose_key,
-    sim_cell_key,
     sim_ready_key,
-    sim_tick_key,
     status_key,
     validate_id,
     wheels_key,
 )
-from cbfswarm.wire.cells import cells_covering
-from cbfswarm.wire.faults import FaultConfig, FaultInjector
+from cbfswarm.wire.faults import FaultConfig
 
-__all__ = [
-    "SimulatorOptions",
-    "SimulatorProcess",
-    "SimulatorReport",
-]
+__all__ = ["SimulatorOptions", "SimulatorProcess", "SimulatorReport"]
 
 FloatArray = NDArray[np.float64]
 Clock = Literal["lockstep", "realtime"]
@@ -95,9 +87,6 @@ STARTUP_POSE_PERIOD_S = 0.1
 
 STATUS_GRACE_S = 0.3
 """After the last tick, how long to wait for AgentStatus messages still in flight (s)."""
-
-POSE_FRAME = "world"
-POSE_SOURCE = "sim"
 
 
 @dataclass(frozen=True)
@@ -236,33 +225,15 @@ class SimulatorProcess:
         self.options = options
         self.session = session
         swarm = options.swarm
+        self._publisher = StatePublisher(
+            session, swarm, scenario.robot_ids, config.dt_s, options.cell_size_m, options.faults
+        )
         # Key builders validate the ids (raise InvalidParameterError for a bad one).
-        self._pose_keys = [pose_key(swarm, robot) for robot in scenario.robot_ids]
         for robot in scenario.robot_ids:
             wheels_key(swarm, robot)
-        self._tick_key = sim_tick_key(swarm)
-        self._faults = FaultInjector(options.faults) if options.faults is not None else None
         self._watchdog_stops = 0
         self._limits = WheelLimits.from_config(config)
         self._goal_changes = 0
-
-    def _put(self, publisher: zenoh.Publisher, payload: bytes) -> None:
-        """Publish, through the fault injector when there is one."""
-        if self._faults is None:
-            publisher.put(payload)
-        else:
-            self._faults.put(lambda: publisher.put(payload))
-
-    def _put_key(self, key: str, payload: bytes) -> None:
-        """Put on a key without a declared publisher (cells come and go)."""
-
-        def send() -> None:
-            self.session.put(key, payload, express=True)
-
-        if self._faults is None:
-            send()
-        else:
-            self._faults.put(send)
 
     # ----------------------------------------------------------------------------------
 
@@ -291,38 +262,17 @@ class SimulatorProcess:
                     alive_key(swarm, "*"), inbox.on_alive, history=True
                 )
             )
-            # Lockstep cannot afford a lost tick: block rather than drop when the queue
-            # is full (Zenoh's default for put is to drop).
-            publishers.append(
-                self.session.declare_publisher(
-                    self._tick_key,
-                    express=True,
-                    congestion_control=zenoh.CongestionControl.BLOCK,
-                )
-            )
-            publishers.extend(
-                self.session.declare_publisher(key, express=True) for key in self._pose_keys
-            )
-            return self._run(inbox, publishers[0], publishers[1:], stop, started_at)
+            self._publisher.declare(publishers)
+            return self._run(inbox, stop, started_at)
         finally:
-            if self._faults is not None:
-                self._faults.close()
+            self._publisher.close()
             for entity in (*subscribers, *publishers):
                 try:
                     entity.undeclare()
                 except Exception as error:  # closing must not hide the real outcome
                     log.warning("undeclare failed: %s", error)
 
-    def _run(
-        self,
-        inbox: Inbox,
-        tick_publisher: zenoh.Publisher,
-        pose_publishers: list[zenoh.Publisher],
-        stop: threading.Event,
-        started_at: float,
-    ) -> SimulatorReport:
-        self._tick_publisher = tick_publisher
-        self._pose_publishers = pose_publishers
+    def _run(self, inbox: Inbox, stop: threading.Event, started_at: float) -> SimulatorReport:
         positions = self.scenario.start_positions.astype(np.float64).copy()
         headings = self.scenario.start_headings.astype(np.float64).copy()
         end = self._await_agents(inbox, positions, headings, stop)
@@ -400,34 +350,9 @@ class SimulatorProcess:
                     ", ".join(missing),
                 )
                 return "start_timeout"
-            self._publish_poses(positions, headings, None, time.time())
+            self._publisher.publish_poses(positions, headings, None, time.time())
             if stop.wait(STARTUP_POSE_PERIOD_S):
                 return "stopped"
-
-    def _poses(
-        self, positions: FloatArray, headings: FloatArray, tick: int | None, stamp_s: float
-    ) -> list[Pose]:
-        return [
-            Pose(
-                robot,
-                stamp_s,
-                POSE_FRAME,
-                float(positions[i, 0]),
-                float(positions[i, 1]),
-                float(headings[i]),
-                POSE_SOURCE,
-                tick,
-            )
-            for i, robot in enumerate(self.scenario.robot_ids)
-        ]
-
-    def _publish_poses(
-        self, positions: FloatArray, headings: FloatArray, tick: int | None, stamp_s: float
-    ) -> None:
-        for publisher, pose in zip(
-            self._pose_publishers, self._poses(positions, headings, tick, stamp_s), strict=True
-        ):
-            self._put(publisher, pose.encode())
 
     def _publish_tick(
         self,
@@ -442,90 +367,8 @@ class SimulatorProcess:
         the stamp."""
         inbox.open_tick(tick)
         stamp_s = time.time() if measured_s is None else measured_s
-        poses = self._poses(positions, headings, tick, stamp_s)
-        message = SimTick(tick, tick * self.config.dt_s, stamp_s, tuple(poses))
-        self._put(self._tick_publisher, message.encode())
-        if self.options.cell_size_m is not None:
-            self._publish_cells(tick, poses, positions, stamp_s)
-        for publisher, pose in zip(self._pose_publishers, poses, strict=True):
-            self._put(publisher, pose.encode())
+        self._publisher.publish_tick(tick, positions, headings, stamp_s)
         return stamp_s
-
-    def _publish_cells(
-        self, tick: int, poses: list[Pose], positions: FloatArray, stamp_s: float
-    ) -> None:
-        assert self.options.cell_size_m is not None
-        sim_time_s = tick * self.config.dt_s
-        for (cell_x, cell_y), members in cells_covering(
-            positions, self.options.cell_size_m
-        ).items():
-            frame = SimTick(tick, sim_time_s, stamp_s, tuple(poses[i] for i in members))
-            key = sim_cell_key(self.options.swarm, self.options.cell_size_m, cell_x, cell_y)
-            payload = frame.encode()
-            # A cell nobody is in has no subscriber: Zenoh sends nothing for it.
-            self._put_key(key, payload)
-
-    def _integrate(
-        self,
-        positions: FloatArray,
-        headings: FloatArray,
-        commands: list[WheelCommand | None],
-    ) -> tuple[FloatArray, FloatArray]:
-        """One step with the given commands (None = brake), as ``simulate()`` does."""
-        return self._integrate_for(positions, headings, commands, self.config.dt_s)
-
-    def _integrate_for(
-        self,
-        positions: FloatArray,
-        headings: FloatArray,
-        commands: list[WheelCommand | None],
-        dt: float,
-    ) -> tuple[FloatArray, FloatArray]:
-        """``commands`` (None = brake) held for ``dt`` (s), exactly."""
-        count = len(commands)
-        limits = self._limits  # a motor driver saturates: commands beyond are cut
-        if self.config.dynamics == "single":
-            velocities = np.zeros((count, 2), dtype=np.float64)
-            for i, command in enumerate(commands):
-                if command is not None and command.vx_mps is not None:
-                    velocities[i] = limits.planar(command.vx_mps, command.vy_mps or 0.0)
-            return integrate_single_integrator(positions, velocities, dt), headings
-        v = np.zeros(count, dtype=np.float64)
-        omega = np.zeros(count, dtype=np.float64)
-        for i, command in enumerate(commands):
-            if command is not None:
-                v[i], omega[i] = limits.unicycle(command.v_mps, command.omega_radps)
-        return integrate_unicycle(positions, headings, v, omega, dt)
-
-    def _integrate_held(
-        self,
-        positions: FloatArray,
-        headings: FloatArray,
-        in_force: list[WheelCommand | None],
-        latest: list[WheelCommand | None],
-        arrivals: dict[int, list[tuple[float, WheelCommand]]],
-        begin_s: float,
-        end_s: float,
-    ) -> tuple[FloatArray, FloatArray]:
-        """Realtime: the wall-clock time since the last step, in which each command acted
-        from the moment it arrived (real wheels do not wait for a tick, nor stop when the
-        simulator is late), ``None`` (watchdog, agent gone) braking throughout; exact
-        over every stretch. Agents predict their own poses on that same clock."""
-        dt = end_s - begin_s
-        positions, headings = positions.copy(), headings.copy()
-        for i, command in enumerate(latest):
-            segments = (
-                [(dt, None)]
-                if command is None
-                else held_segments(in_force[i], arrivals.get(i, []), begin_s, end_s, dt)
-            )
-            for duration, held in segments:
-                if held is not None and duration > 0.0:
-                    robot = slice(i, i + 1)
-                    positions[robot], headings[robot] = self._integrate_for(
-                        positions[robot], headings[robot], [held], duration
-                    )
-        return positions, headings
 
     # ----------------------------------------------------------------------------------
 
@@ -567,12 +410,15 @@ class SimulatorProcess:
                 if late:  # gone agents are not worth a warning at every tick
                     log.warning("tick %d: no command from %s in time", step, ", ".join(late))
             answered.append({i for i, command in enumerate(commands) if command is not None})
-            positions, headings = self._integrate(positions, headings, commands)
+            # One step with the given commands (None = brake), as simulate() does.
+            positions, headings = integrate_commands(
+                positions, headings, commands, self.config.dt_s, self.config.dynamics, self._limits
+            )
             record.add_step(positions, headings)
         steps = record.steps
         loop_time = time.monotonic() - loop_start
         # Final state for outside tools (poses only: a SimTick would ask for commands).
-        self._publish_poses(positions, headings, steps, time.time())
+        self._publisher.publish_poses(positions, headings, steps, time.time())
         statuses = inbox.await_statuses(answered, STATUS_GRACE_S, stop)
         for step in range(steps):
             record.add_velocities(
@@ -642,8 +488,16 @@ class SimulatorProcess:
                     or command.pose_stamp_s < stamp_s
                 ):
                     missed += 1
-            positions, headings = self._integrate_held(
-                positions, headings, in_force, commands, inbox.take_arrivals(), last_step_at, now
+            positions, headings = integrate_held(
+                positions,
+                headings,
+                in_force,
+                commands,
+                inbox.take_arrivals(),
+                last_step_at,
+                now,
+                self.config.dynamics,
+                self._limits,
             )
             in_force = commands
             record.add_step(positions, headings, now - loop_start)
@@ -719,7 +573,7 @@ class SimulatorProcess:
             started=started,
             end_reason=end,
             watchdog_stops=self._watchdog_stops,
-            faults=None if self._faults is None else asdict(self._faults.stats),
+            faults=self._publisher.fault_stats(),
             saturated_commands=inbox.saturated,
             goal_changes=self._goal_changes,
         )
