@@ -16,10 +16,15 @@ The layers, bottom up:
 * ``agent`` and ``coordinator``, side by side and blind to each other;
 * ``sim`` (may use agent and coordinator pieces to simulate a swarm in one process);
 * ``experiments``; then ``cli``, which may import anything.
+
+Two rules of the package's shape are checked here too: no module takes another module's
+private names (``_x``), and no module is over :data:`MAX_MODULE_LINES` lines unless its
+docstring says why (a sentence starting :data:`LENGTH_REASON`).
 """
 
 from __future__ import annotations
 
+import ast
 import json
 import subprocess
 import sys
@@ -28,7 +33,7 @@ from pathlib import Path
 import pytest
 
 import cbfswarm
-from tests.support.imports import Edge, cycles, in_layer, modules
+from tests.support.imports import Edge, cycles, in_layer, modules, private_uses
 from tests.support.imports import import_graph as _import_graph
 
 PACKAGE_DIR = Path(cbfswarm.__file__).resolve().parent
@@ -69,6 +74,14 @@ NEVER = {
     "cbfswarm.experiments": ("cbfswarm.cli",),
 }
 """Layer -> layers its modules must not import."""
+
+SHAPE_PENDING = ("cbfswarm.agent",)
+"""Layers the shape rules (private names, module length) leave out for now: ``agent`` is
+being restructured (issue 21), which settles its kernels' shared helpers and its long
+modules."""
+
+MAX_MODULE_LINES = 600
+LENGTH_REASON = "Over 600 lines on purpose:"
 
 
 def import_graph(package_dir: Path = PACKAGE_DIR, type_checking: bool = False) -> list[Edge]:
@@ -127,6 +140,36 @@ def test_there_are_no_import_cycles() -> None:
         details.append(" <-> ".join(component))
         details += [f"    {e}" for e in edges if e.source in members and e.target in members]
     assert not found, "import cycles:\n" + "\n".join(details)
+
+
+def test_no_module_takes_another_modules_private_names() -> None:
+    """A name another module needs is public: ``sim.plots._new_figure`` used by
+    ``experiments.report_plots`` was one."""
+    found = private_uses(PACKAGE_DIR, exempt=SHAPE_PENDING)
+    assert not found, "private names used across modules:\n" + "\n".join(map(str, found))
+
+
+def long_modules(package_dir: Path = PACKAGE_DIR) -> list[str]:
+    """Modules over MAX_MODULE_LINES lines whose docstring does not say why."""
+    long = []
+    for name, path in modules(package_dir).items():
+        if any(in_layer(name, layer) for layer in SHAPE_PENDING):
+            continue
+        text = path.read_text(encoding="utf-8")
+        count = len(text.splitlines())
+        if count > MAX_MODULE_LINES and LENGTH_REASON not in (
+            ast.get_docstring(ast.parse(text)) or ""
+        ):
+            long.append(f"{path.relative_to(package_dir.parent)}: {count} lines")
+    return long
+
+
+def test_no_module_is_over_600_lines_without_a_stated_reason() -> None:
+    long = long_modules()
+    assert not long, (
+        "split these by concern, or say why not in the module docstring "
+        f"({LENGTH_REASON!r} ...):\n" + "\n".join(long)
+    )
 
 
 def test_an_agent_process_loads_no_simulator_coordinator_experiment_or_cli() -> None:
@@ -225,3 +268,37 @@ def test_a_cycle_through_a_type_only_import_is_found(tmp_path: Path) -> None:
     assert cycles(import_graph(package, type_checking=True)) == [
         ["cbfswarm.experiments.report", "cbfswarm.experiments.report_plots"]
     ]
+
+
+def test_private_names_taken_across_modules_are_found(tmp_path: Path) -> None:
+    package = _fake_package(
+        tmp_path,
+        {
+            "sim/plots.py": "def _new_figure():\n    pass\n",
+            "experiments/a.py": "from cbfswarm.sim.plots import _new_figure\n",
+            "experiments/b.py": "from cbfswarm.sim import plots\nplots._new_figure()\n",
+            "experiments/c.py": "import cbfswarm.sim.plots\ncbfswarm.sim.plots._new_figure()\n",
+            "experiments/d.py": "def f():\n    from ..sim.plots import _new_figure\n",
+            "_helpers.py": "",
+            "experiments/ok.py": "from cbfswarm import _helpers\nfrom cbfswarm.sim import plots\n"
+            "plots.new_figure = None\n",
+            "agent/x.py": "from cbfswarm.sim.plots import _new_figure\n",
+        },
+    )
+    found = private_uses(package, exempt=("cbfswarm.agent",))
+    assert sorted(e.source for e in found) == [f"cbfswarm.experiments.{m}" for m in "abcd"]
+    assert {e.target for e in found} == {"cbfswarm.sim.plots._new_figure"}
+
+
+def test_long_modules_need_a_stated_reason(tmp_path: Path) -> None:
+    body = "x = 1\n" * MAX_MODULE_LINES
+    package = _fake_package(
+        tmp_path,
+        {
+            "sim/short.py": '"""Short."""\n' + "x = 1\n" * (MAX_MODULE_LINES - 1),
+            "sim/long.py": '"""Long."""\n' + body,
+            "wire/catalogue.py": f'"""A catalogue.\n\n{LENGTH_REASON} one entry each."""\n' + body,
+            "agent/pending.py": '"""Pending."""\n' + body,
+        },
+    )
+    assert long_modules(package) == [f"cbfswarm/sim/long.py: {MAX_MODULE_LINES + 1} lines"]

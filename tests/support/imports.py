@@ -65,6 +65,16 @@ def _import_nodes(
         yield from _import_nodes(child, type_checking)
 
 
+def _from_base(name: str, node: ast.ImportFrom, is_package: bool) -> str:
+    """The module a ``from ... import`` in module ``name`` imports from (relative
+    imports resolved against its package)."""
+    if not node.level:
+        return node.module or ""
+    base_parts = name.split(".") if is_package else name.split(".")[:-1]
+    base_parts = base_parts[: len(base_parts) - (node.level - 1)]
+    return ".".join([*base_parts, *([node.module] if node.module else [])])
+
+
 def imports_of(
     name: str, path: Path, known: set[str], package_dir: Path, type_checking: bool = False
 ) -> list[Edge]:
@@ -80,12 +90,7 @@ def imports_of(
         if isinstance(node, ast.Import):
             targets = [alias.name for alias in node.names]
         else:
-            if node.level:  # relative: resolve against this module's package
-                base_parts = name.split(".") if is_package else name.split(".")[:-1]
-                base_parts = base_parts[: len(base_parts) - (node.level - 1)]
-                base = ".".join([*base_parts, *([node.module] if node.module else [])])
-            else:
-                base = node.module or ""
+            base = _from_base(name, node, is_package)
             targets = []
             for alias in node.names:
                 candidate = f"{base}.{alias.name}"
@@ -118,6 +123,56 @@ def import_graph(
             if in_layer(e.target, root) and e.target not in exempt
         ]
     return edges
+
+
+def _is_private(name: str) -> bool:
+    return name.startswith("_") and not name.startswith("__")
+
+
+def _module_of(node: ast.expr, aliases: dict[str, str]) -> str | None:
+    """The dotted module name an expression such as ``plots`` or ``cbfswarm.sim.plots``
+    stands for, given the names bound to modules (``aliases``); else None."""
+    if isinstance(node, ast.Name):
+        return aliases.get(node.id)
+    if isinstance(node, ast.Attribute):
+        parent = _module_of(node.value, aliases)
+        return None if parent is None else f"{parent}.{node.attr}"
+    return None
+
+
+def private_uses(package_dir: Path, exempt: tuple[str, ...] = ()) -> list[Edge]:
+    """Every private name (``_x``, not a module) one module of the package takes from
+    another: ``from pkg.a import _x`` or ``a._x`` with ``a`` an imported module. An
+    edge's ``target`` is ``module._x``; importers in the ``exempt`` layers are left out."""
+    found = modules(package_dir)
+    known = set(found)
+    uses: list[Edge] = []
+    for name, path in found.items():
+        if any(in_layer(name, layer) for layer in exempt):
+            continue
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        where = str(path.relative_to(package_dir.parent))
+        aliases: dict[str, str] = {}
+        for node in _import_nodes(tree, type_checking=True):
+            if isinstance(node, ast.Import):
+                for alias in node.names:
+                    if alias.asname is not None:
+                        aliases[alias.asname] = alias.name
+                    else:
+                        aliases[alias.name.split(".")[0]] = alias.name.split(".")[0]
+                continue
+            base = _from_base(name, node, path.name == "__init__.py")
+            for alias in node.names:
+                if f"{base}.{alias.name}" in known:
+                    aliases[alias.asname or alias.name] = f"{base}.{alias.name}"
+                elif _is_private(alias.name) and base in known and base != name:
+                    uses.append(Edge(name, f"{base}.{alias.name}", where, node.lineno))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and _is_private(node.attr):
+                owner = _module_of(node.value, aliases)
+                if owner in known and owner != name and f"{owner}.{node.attr}" not in known:
+                    uses.append(Edge(name, f"{owner}.{node.attr}", where, node.lineno))
+    return uses
 
 
 def cycles(edges: list[Edge]) -> list[list[str]]:
