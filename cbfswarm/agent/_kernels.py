@@ -101,8 +101,9 @@ BOX_NORMALS = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 """The box's rows in the order every solver appends them (+x, -x, +y, -y)."""
 
 
-_jit = Kernels(globals())
+KERNELS = Kernels(globals())
 """This module's kernels (compiled together on first use)."""
+_jit = KERNELS  # the decorator
 
 # The pair-row formulas, written once in cbfswarm.cbf (numpy rows) and compiled here.
 pair_bound = _jit.adopt(cbf_pair_bound)
@@ -110,7 +111,7 @@ limit_reach = _jit.adopt(cbf_limit_reach)
 
 
 def _compile() -> None:
-    _jit.compile()
+    KERNELS.compile()
 
 
 @_jit

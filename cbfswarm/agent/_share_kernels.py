@@ -45,7 +45,8 @@ SHARE_ROUNDING = 1.0 - 2.0**-50
 sum of a pair's two shares never exceeds its bound (the exact sum is b)."""
 POLYGON_TOLERANCE = 1e-15  # inside test of the polygon minimizer (m/s scale)
 
-_jit = Kernels(globals(), after=(_kernels._jit,))
+KERNELS = Kernels(globals(), after=(_kernels.KERNELS,))
+_jit = KERNELS  # the decorator
 """This module's kernels (compiled on first use, after :mod:`._kernels`')."""
 
 # The pair-row formulas, written once in cbfswarm.cbf and compiled here too.
@@ -58,7 +59,7 @@ SPLIT, FALLBACK, NEW = 0, 1, 2
 
 def compile_kernels() -> None:
     """Compile every kernel of this module (and :mod:`._kernels`, which they call)."""
-    _jit.compile()
+    KERNELS.compile()
 
 
 # ------------------------------------------------------------------------ pair terms
