@@ -4,6 +4,11 @@ Properties over random states (many pairs within a hair of Ds), headings, gains,
 both robot models, both filters, both mappers (and raw commands), with and without the
 row-aware turn, and with wheel calibrations that saturate: the one-step barrier
 condition ``h_{k+1} >= (1 - gamma dt) h_k`` must hold to rounding for every pair.
+
+The robots are moved with an arc integration of the tests' own
+(:func:`tests.support.arcs.exact_arc`, the textbook closed form), not with the
+certificate's ``arc_step`` (which the simulator uses too): an error in the chord would
+otherwise be certified and integrated alike, and pass.
 """
 
 from __future__ import annotations
@@ -16,11 +21,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent.certificate import (
-    arc_step,
     certify_motion,
     certify_motion_batch,
     certify_planar_batch,
-    chord_direction,
     chord_turn_batch,
     robot_rows,
     speed_interval_batch,
@@ -36,7 +39,8 @@ from cbfswarm.agent.pipeline import (
 from cbfswarm.cbf import CertificateRows, FilterParams
 from cbfswarm.coordinator.central_cbf import central_shares
 from cbfswarm.sim.runner import SimConfig, make_step_filter
-from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
+from cbfswarm.sim.world import integrate_single_integrator
+from tests.support.arcs import exact_arc
 
 DS = 0.17
 ALPHA = 0.2
@@ -83,6 +87,12 @@ def calibration(rng: np.random.Generator) -> WheelCalibration:
         trim=float(rng.uniform(-0.3, 0.3)),
         limit=float(rng.uniform(0.2, 1.0)),
     )
+
+
+def chord_per_unit_speed(headings: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
+    """The chord velocity per unit ``v`` (N, 2) of the exact arcs: displacement / dt."""
+    end, _ = exact_arc(np.zeros((len(headings), 2)), headings, 1.0, omega, dt)
+    return end / dt
 
 
 def assert_barrier_condition(before: np.ndarray, after: np.ndarray, gamma: float, dt: float):
@@ -141,7 +151,7 @@ def test_the_simulators_unicycle_step_keeps_every_pair(
     # What the wheels execute is what was certified (nothing saturates any more).
     again = executed_by_wheels_batch(motion.v_mps, motion.omega_radps, wheels)
     np.testing.assert_allclose(again, (motion.v_mps, motion.omega_radps), atol=1e-12)
-    after, _ = integrate_unicycle(positions, headings, motion.v_mps, motion.omega_radps, dt)
+    after, _ = exact_arc(positions, headings, motion.v_mps, motion.omega_radps, dt)
     assert_barrier_condition(positions, after, gamma, dt)
 
 
@@ -188,7 +198,7 @@ def test_any_command_is_made_safe(
         omega_max_radps=8.0,
         execute=lambda v_, w_: executed_by_wheels_batch(v_, w_, wheels),
     )
-    after, _ = arc_step(positions, headings, motion.v_mps, motion.omega_radps, dt)
+    after, _ = exact_arc(positions, headings, motion.v_mps, motion.omega_radps, dt)
     assert_barrier_condition(positions, after, gamma, dt)
     # Turning in place is always allowed (every b >= 0): the clip only ever cuts v
     # towards 0, never grows or flips it, where the wheels did not saturate.
@@ -231,7 +241,7 @@ def test_stale_inflated_rows_keep_the_inflated_barrier(
             execute=executed_by_wheels_batch,
         )
         v_out[i], omega_out[i] = command.v_mps, command.omega_radps
-    after, _ = arc_step(positions, headings, v_out, omega_out, dt)
+    after, _ = exact_arc(positions, headings, v_out, omega_out, dt)
     slack = barriers(after, distance) - (1.0 - gamma * dt) * barriers(positions, distance)
     assert slack.min() >= -ROUNDING
 
@@ -266,7 +276,7 @@ def test_a_robust_row_holds_whatever_the_neighbour_does(
     )
     if len(b) and b[0] > unfloored[0]:
         return  # the escape floor binds: the robot backs out, no one-step guarantee
-    chord = command.v_mps * chord_direction(
+    chord = command.v_mps * chord_per_unit_speed(
         np.array([heading]), np.array([command.omega_radps]), dt
     )
     if len(b) and (A @ chord[0])[0] > b[0] + 1e-12:
@@ -274,7 +284,7 @@ def test_a_robust_row_holds_whatever_the_neighbour_does(
         # unicycle cannot retreat sideways): it stops, and nothing is guaranteed.
         assert command.v_mps == 0.0
         return
-    mine, _ = arc_step(
+    mine, _ = exact_arc(
         positions[:1],
         np.array([heading]),
         np.array([command.v_mps]),
@@ -348,7 +358,7 @@ def test_the_interval_is_exact_along_the_chord() -> None:
     exactly the speed that closes half the barrier budget."""
     positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
     rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
-    direction = chord_direction(np.array([0.0, np.pi]), np.zeros(2), 0.033)
+    direction = chord_per_unit_speed(np.array([0.0, np.pi]), np.zeros(2), 0.033)
     lo, hi = speed_interval_batch(rows, direction)
     h = (DS + 0.001) ** 2 - DS**2
     expected = 0.5 * h / (2.0 * (DS + 0.001))
@@ -362,7 +372,7 @@ def test_the_clip_keeps_the_largest_safe_speed() -> None:
     positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
     rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
     headings, omega = np.array([0.1, np.pi]), np.array([1.0, 0.0])
-    _, hi = speed_interval_batch(rows, chord_direction(headings, omega, 0.033))
+    _, hi = speed_interval_batch(rows, chord_per_unit_speed(headings, omega, 0.033))
     motion = certify_motion_batch(
         rows,
         headings,
@@ -395,7 +405,7 @@ def test_a_saturated_turn_rate_is_certified_as_executed() -> None:
         omega_max_radps=8.0,
         execute=executed_by_wheels_batch,
     )
-    _, hi = speed_interval_batch(rows, chord_direction(headings, np.array([8.0, 0.0]), 0.033))
+    _, hi = speed_interval_batch(rows, chord_per_unit_speed(headings, np.array([8.0, 0.0]), 0.033))
     np.testing.assert_allclose(motion.omega_radps[0], 8.0, rtol=1e-12)
     np.testing.assert_allclose(motion.v_mps[0], hi[0], rtol=1e-9)
     assert motion.v_mps[0] > 0.0
@@ -454,7 +464,7 @@ def test_saturating_trim_falls_back_to_turning_in_place_or_stopping() -> None:
         omega_max_radps=8.0,
         execute=lambda v, w: executed_by_wheels_batch(v, w, wheels),
     )
-    after, _ = arc_step(positions, np.array([0.0, np.pi]), motion.v_mps, motion.omega_radps, 0.05)
+    after, _ = exact_arc(positions, np.array([0.0, np.pi]), motion.v_mps, motion.omega_radps, 0.05)
     assert barriers(after)[0] >= -ROUNDING
 
 

@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle, pair_distances
+from tests.support.arcs import exact_arc
 
 
 @settings(max_examples=100, deadline=None, derandomize=True)
@@ -24,20 +25,8 @@ def test_unicycle_follows_the_exact_arc(v: float, omega: float, heading: float, 
     for _ in range(steps):
         position, theta = integrate_unicycle(position, theta, np.array([v]), np.array([omega]), dt)
     t = steps * dt
-    if abs(omega) > 1e-9:
-        expected = (
-            v
-            / omega
-            * np.array(
-                [
-                    math.sin(heading + omega * t) - math.sin(heading),
-                    math.cos(heading) - math.cos(heading + omega * t),
-                ]
-            )
-        )
-    else:
-        expected = v * t * np.array([math.cos(heading), math.sin(heading)])
-    np.testing.assert_allclose(position[0], expected, atol=1e-9)
+    expected, _ = exact_arc(np.zeros((1, 2)), [heading], [v], [omega], t)
+    np.testing.assert_allclose(position[0], expected[0], rtol=0, atol=1e-12)
     wrapped = (heading + omega * t + math.pi) % (2 * math.pi) - math.pi
     assert math.isclose(math.cos(theta[0]), math.cos(wrapped), abs_tol=1e-9)
     assert -math.pi <= theta[0] < math.pi
