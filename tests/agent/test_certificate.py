@@ -24,6 +24,7 @@ from cbfswarm.agent.certificate import (
     certify_motion,
     certify_motion_batch,
     certify_planar_batch,
+    certify_speed_batch,
     chord_turn_batch,
     robot_rows,
     speed_interval_batch,
@@ -386,6 +387,37 @@ def test_the_clip_keeps_the_largest_safe_speed() -> None:
     assert motion.clipped[0] and not motion.clipped[1]
     np.testing.assert_allclose(motion.v_mps[0], hi[0], rtol=1e-9)
     assert motion.v_mps[0] > 0.0
+
+
+def test_backing_away_keeps_the_allowed_negative_speed() -> None:
+    """The interval's lower end is a speed too: a robot backing away from a neighbour
+    keeps its reverse speed (up to the box), and one with a neighbour 1 mm behind it gets
+    exactly the reverse speed that row allows, not 0 (0 is the fallback's answer)."""
+    gap = DS + 0.001
+    facing = np.array([[0.0, 0.0], [gap, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(facing)
+    headings, omega = np.array([0.0, np.pi]), np.zeros(2)  # each faces the other
+    # Robot 0 asks -0.1 m/s (allowed: kept); robot 1 -0.5 m/s, beyond the box: -alpha.
+    v = certify_speed_batch(rows, headings, np.array([-0.1, -0.5]), omega, 0.033)
+    np.testing.assert_array_equal(v, [-0.1, -ALPHA])
+
+    sandwiched = np.array([[0.0, 0.0], [gap, 0.0], [-gap, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(sandwiched)
+    allowed = -0.5 * (gap**2 - DS**2) / (2.0 * gap)  # half the budget of the row behind
+    lo, _ = speed_interval_batch(rows, chord_per_unit_speed(np.zeros(3), np.zeros(3), 0.033))
+    np.testing.assert_allclose(lo[0], allowed, rtol=1e-12)
+    motion = certify_motion_batch(
+        rows,
+        np.zeros(3),
+        np.array([-0.15, 0.0, 0.0]),
+        np.zeros(3),
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=executed_by_wheels_batch,
+    )
+    assert motion.clipped[0] and motion.v_mps[0] < 0.0
+    np.testing.assert_allclose(motion.v_mps[0], allowed, rtol=1e-9)
 
 
 def test_a_saturated_turn_rate_is_certified_as_executed() -> None:
