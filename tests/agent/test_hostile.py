@@ -328,38 +328,6 @@ async def test_garbage_and_absurd_values_on_every_key_are_counted() -> None:
 # --------------------------------------------------------------------------------------
 
 
-def test_drop_counts_messages_not_poses() -> None:
-    # The status's ``drop`` once counted every pose of a late frame.
-    from cbfswarm.agent.neighbors import NeighborTable
-
-    table = NeighborTable()
-    now = time.time()
-    fresh = tuple(pose(f"r{i}", 0.0, float(i), 2, now) for i in range(5))
-    late = tuple(pose(f"r{i}", 0.0, float(i), 1, now - 0.1) for i in range(5))
-    table.update_all(fresh, 1.0)
-    result = table.update_all(late, 1.1)
-    assert result.older == 5
-    assert table.out_of_order_messages == 1 and table.out_of_order == 5
-
-
-def test_the_jump_check_allows_motion_and_gaps_but_not_teleports() -> None:
-    from cbfswarm.agent.neighbors import JUMP_MARGIN_M, JUMP_SLACK_S, NeighborTable
-
-    speed = 0.57
-    table = NeighborTable(jump_speed_mps=speed, tick_period_s=0.033)
-    now = time.time()
-    assert table.update(pose("r1", 0.0, 0.0, 0, now), 10.0)
-    # A tick later, as far as the top speed goes in a tick: fine.
-    x1 = 0.033 * speed + JUMP_MARGIN_M * 0.9
-    assert table.update(pose("r1", x1, 0.0, 1, now), 10.033)
-    # A far tick claimed by a pose arriving at once: only the arrival gap + slack counts.
-    far = x1 + speed * (JUMP_SLACK_S + 0.1) + JUMP_MARGIN_M
-    assert not table.update(pose("r1", far, 0.0, 10**6, now + 0.2), 10.04)
-    assert table.jumps == 1
-    # After a long silence, a robot really moved elsewhere is taken again.
-    assert table.update(pose("r1", 1.0, 0.0, 200, now + 6.6), 16.6)
-
-
 def test_wildcard_keys_and_strangers_are_counted_with_their_reason() -> None:
     from cbfswarm.wire.receive import Receiver
 

@@ -252,7 +252,7 @@ async def test_an_infeasible_step_brakes_and_is_counted_in_the_status() -> None:
         assert status.filter_status == "infeasible" and status.infeasible_count == 1
         # A feasible scene again. r1 is 0.2 m from where it was: 20 ticks and half a
         # second later, as far as it can have moved (an instant jump would be dropped as
-        # a spoof: the jump check, tests/agent/test_hostile.py).
+        # a spoof: the jump check, tests/agent/test_neighbors.py).
         await asyncio.sleep(0.5)
         command = await tick(tool, wheels, 20)
         assert command.vx_mps is not None and command.vx_mps > 0.0
