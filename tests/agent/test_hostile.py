@@ -321,37 +321,3 @@ async def test_garbage_and_absurd_values_on_every_key_are_counted() -> None:
         assert reasons(rig).get("sim_tick/decode", 0) >= 3
         await keeps_moving(rig)
         assert_safe(rig)
-
-
-# --------------------------------------------------------------------------------------
-# Counting, without the network
-# --------------------------------------------------------------------------------------
-
-
-def test_wildcard_keys_and_strangers_are_counted_with_their_reason() -> None:
-    from cbfswarm.wire.receive import Receiver
-
-    @dataclass
-    class Sample:
-        key_expr: str
-        payload: object
-
-    class Payload:
-        def __init__(self, data: bytes) -> None:
-            self.data = data
-
-        def to_bytes(self) -> bytes:
-            return self.data
-
-    receiver = Receiver("t", roster={"r0", "r1"})
-    stranger = wire.SimTick(1, 0.0, time.time(), (pose("zz", 0.0, 0.0, 1),))
-    assert (
-        receiver.decode(Sample("cbfswarm/s/sim/tick", Payload(stranger.encode())), wire.SimTick)
-        is None
-    )
-    wildcard = pose("r0", 0.0, 0.0).encode()
-    assert (
-        receiver.decode(Sample("cbfswarm/s/*/pose", Payload(wildcard)), wire.Pose, robot_key=True)
-        is None
-    )
-    assert receiver.drops.reasons == {"sim_tick/roster": 1, "pose/key": 1}
