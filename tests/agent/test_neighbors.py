@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from cbfswarm.agent.neighbors import JUMP_MARGIN_M, JUMP_SLACK_S, NeighborTable
 from cbfswarm.wire import Pose
@@ -105,3 +106,62 @@ def test_the_jump_check_allows_motion_and_gaps_but_not_teleports() -> None:
     assert table.jumps == 1
     # After a long silence, a robot really moved elsewhere is taken again.
     assert table.update(messages.pose("r1", 1.0, 0.0, 200, now + 6.6), 16.6)
+
+
+def test_one_older_pose_in_a_frame_counts_one_message_and_the_rest_is_stored() -> None:
+    table = NeighborTable()
+    table.update_all((messages.pose("r0", 0.0, 0.0, 5, 2.0),), 1.0)
+    frame = (messages.pose("r0", 9.0, 0.0, 4, 1.0), messages.pose("r1", 1.0, 0.0, 4, 1.0))
+    result = table.update_all(frame, 1.1)
+    assert result.older == 1 and result.jumped == ()
+    assert table.out_of_order == 1 and table.out_of_order_messages == 1
+    # The pose after the older one is still stored.
+    assert table.robots() == ("r0", "r1")
+    np.testing.assert_array_equal(table.get("r0").position_in_world, [0.0, 0.0])  # type: ignore[union-attr]
+
+
+def test_a_robot_standing_still_away_from_the_origin_is_no_jump() -> None:
+    table = NeighborTable(jump_speed_mps=0.5, tick_period_s=0.033)
+    assert table.update(messages.pose("r1", 1.0, 2.0, 7, 100.0), 10.0)
+    assert table.update(messages.pose("r1", 1.0, 2.0, 8, 100.033), 10.033)
+    assert table.update(messages.pose("r1", 1.0, 2.0, None, 100.066), 10.066)
+    assert table.jumps == 0
+
+
+@pytest.mark.parametrize("ticks", [True, False])
+def test_a_pose_one_tick_later_may_have_moved_one_ticks_worth_however_late_it_came(
+    ticks: bool,
+) -> None:
+    """The claimed time (ticks times the period, or the stamps' difference) bounds the
+    motion even when the pose arrives a second later; a realtime pose (no tick) is
+    timed by its stamp, also in a table that knows a tick period."""
+    speed, period = 0.5, 0.033
+    table = NeighborTable(jump_speed_mps=speed, tick_period_s=period)
+    first = (1000, 2000) if ticks else (None, None)
+    assert table.update(messages.pose("r1", 1.0, 1.0, first[0], 500.0), 10.0)
+    reach = speed * period + JUMP_MARGIN_M
+    late = 10.0 + 1.0  # arrival a second after the last pose
+    second = (1001, 2001) if ticks else (None, None)
+    assert not table.update(messages.pose("r1", 1.0 + 1.5 * reach, 1.0, second[0], 500.033), late)
+    assert table.jumps == 1
+    assert table.update(messages.pose("r1", 1.0, 1.0 + 0.9 * reach, second[0], 500.033), late)
+
+
+def test_a_pose_claiming_an_earlier_tick_may_still_move_within_the_margin() -> None:
+    """A newer stamp with an earlier tick (a simulator restarted) claims no time: the
+    margin alone, never less."""
+    table = NeighborTable(jump_speed_mps=0.5, tick_period_s=0.033)
+    assert table.update(messages.pose("r1", 0.0, 0.0, 100, 10.0), 10.0)
+    assert table.update(messages.pose("r1", 0.9 * JUMP_MARGIN_M, 0.0, 90, 10.5), 10.5)
+    assert not table.update(messages.pose("r1", 0.0, 2.0 * JUMP_MARGIN_M, 80, 11.0), 11.0)
+
+
+def test_a_pose_exactly_as_far_as_the_robot_can_go_is_kept() -> None:
+    speed, period = 1.0, 0.25  # exact in binary: reach is one rounding of the margin
+    table = NeighborTable(jump_speed_mps=speed, tick_period_s=period)
+    assert table.update(messages.pose("r1", 0.0, 0.0, 0, 10.0), 10.0)
+    reach = speed * period + JUMP_MARGIN_M
+    assert table.update(messages.pose("r1", reach, 0.0, 1, 10.25), 11.0)
+    assert not table.update(
+        messages.pose("r1", 2.0 * reach + 1e-9, 0.0, 2, 10.5), 12.0
+    )  # one tick: reach again
