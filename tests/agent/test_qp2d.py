@@ -1,7 +1,10 @@
 """The exact 2-D projection solver agrees with quadprog on random problems.
 
 The path is the default one: compiled when numba is installed, numpy under
-``CBFSWARM_KERNELS=numpy`` (scripts/test runs this module both ways).
+``CBFSWARM_KERNELS=numpy`` (scripts/test runs this module both ways). The kernels' own
+projection (``cbfswarm.agent._kernels``), which an agent's adaptive filter runs as
+plain Python, is checked the same way through :class:`AgentShares` (its executed QP
+with the rows of neighbours it takes alone, and nothing else).
 """
 
 from __future__ import annotations
@@ -11,6 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent.qp2d import FEASIBILITY_TOLERANCE, project_onto_polygons
+from cbfswarm.agent.shares import AgentShares, ShareConfig
+from cbfswarm.cbf import FilterParams, FilterStatus
 from tests.support.builders import QUADPROG_AGREEMENT_MPS, quadprog_projection
 
 
@@ -64,3 +69,38 @@ def test_vertex_optimum() -> None:
     result = project_onto_polygons(np.array([[1.0, 1.0]]), A, np.zeros((1, 2)))
     np.testing.assert_allclose(result.solution, [[0.0, 0.0]], atol=1e-15)
     np.testing.assert_array_equal(result.active, [[True, True]])
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1), rows=st.integers(0, 12), batch=st.integers(1, 8))
+def test_an_agents_executed_qp_is_the_exact_projection(seed: int, rows: int, batch: int) -> None:
+    """The projection an agent's adaptive filter executes (the desired velocity onto the
+    rows it takes alone and its box), against quadprog: solution, feasibility, and which
+    rows hold or are violated by the desired velocity (the deadlock rule's input)."""
+    rng = np.random.default_rng(seed)
+    alpha = float(rng.choice([0.5, 3.0]))
+    agent = AgentShares(
+        "r0", FilterParams(0.17, 1.0, alpha), ShareConfig("zero", execute="desired"), 0.033
+    )
+    for k in range(batch):
+        A = rng.normal(size=(rows, 2))
+        b = rng.normal(size=rows) + 0.5
+        if rows and rng.uniform() < 0.2:  # a row twice, or reversed: parallel lines
+            A[-1], b[-1] = -A[0] if rng.uniform() < 0.5 else 2.0 * A[0], b[0]
+        target = rng.normal(scale=2.0, size=2)
+        step = agent.step(k, np.zeros(2), target, {}, {}, extra_rows=(A, b))
+        expected = quadprog_projection(target, A, b, box=alpha)
+        assert step.rows == rows
+        if expected is None:
+            assert step.status is FilterStatus.INFEASIBLE
+            np.testing.assert_array_equal(step.velocity, [0.0, 0.0])
+            continue
+        assert step.status is FilterStatus.OPTIMAL
+        np.testing.assert_allclose(step.velocity, expected, atol=QUADPROG_AGREEMENT_MPS)
+        residual = A @ step.velocity - b
+        assert np.all(residual <= 1e-9)
+        tolerance = FEASIBILITY_TOLERANCE * (
+            1.0 + np.abs(b) + np.linalg.norm(A, axis=1) * np.linalg.norm(target)
+        )
+        holds = np.abs(residual) <= tolerance
+        assert step.blocked == int(np.sum(holds | (A @ target > b)))
