@@ -165,3 +165,13 @@ def test_a_pose_exactly_as_far_as_the_robot_can_go_is_kept() -> None:
     assert not table.update(
         messages.pose("r1", 2.0 * reach + 1e-9, 0.0, 2, 10.5), 12.0
     )  # one tick: reach again
+
+
+def test_a_pose_that_jumps_in_a_frame_leaves_the_others_of_that_frame_stored() -> None:
+    table = NeighborTable(jump_speed_mps=0.5, tick_period_s=0.033)
+    table.update_all((messages.pose("r0", 0.0, 0.0, 1, 10.0),), 10.0)
+    frame = (messages.pose("r0", 5.0, 0.0, 2, 10.033), messages.pose("r1", 1.0, 0.0, 2, 10.033))
+    result = table.update_all(frame, 10.033)
+    assert result.jumped == ("r0",) and result.older == 0 and table.jumps == 1
+    assert table.robots() == ("r0", "r1")
+    np.testing.assert_array_equal(table.get("r0").position_in_world, [0.0, 0.0])  # type: ignore[union-attr]
