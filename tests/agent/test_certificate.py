@@ -21,6 +21,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent.certificate import (
+    arc_step,
     certify_motion,
     certify_motion_batch,
     certify_planar_batch,
@@ -418,6 +419,60 @@ def test_backing_away_keeps_the_allowed_negative_speed() -> None:
     )
     assert motion.clipped[0] and motion.v_mps[0] < 0.0
     np.testing.assert_allclose(motion.v_mps[0], allowed, rtol=1e-9)
+
+
+def test_the_box_along_a_diagonal_chord_allows_more_speed() -> None:
+    """The box bounds each component: along a 45-degree chord, |v| up to sqrt(2) alpha."""
+    rows = CertificateRows(np.zeros((2, 0, 2)), np.zeros((2, 0)), np.zeros((2, 0), bool), ALPHA)
+    headings = np.array([0.25 * np.pi, 0.0])
+    lo, hi = speed_interval_batch(rows, chord_per_unit_speed(headings, np.zeros(2), 0.033))
+    np.testing.assert_allclose(hi, [math.sqrt(2.0) * ALPHA, ALPHA], rtol=1e-12)
+    np.testing.assert_allclose(lo, -hi, rtol=1e-12)
+
+
+def test_a_robot_with_no_speed_left_along_its_chord_still_turns_in_place() -> None:
+    """Robot 0 inside Ds of a neighbour ahead and one behind: no speed along its chord
+    meets both rows (the interval is empty), so it turns in place (its centre does not
+    move, which is always allowed) rather than stop turning."""
+    positions = np.array([[0.0, 0.0], [0.9 * DS, 0.0], [-0.9 * DS, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    lo, hi = speed_interval_batch(rows, chord_per_unit_speed(np.zeros(3), np.zeros(3), 0.033))
+    assert lo[0] > hi[0]
+    motion = certify_motion_batch(
+        rows,
+        np.zeros(3),
+        np.array([0.2, 0.0, 0.0]),
+        np.array([3.0, 0.0, 0.0]),
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert motion.v_mps[0] == 0.0 and motion.omega_radps[0] == 3.0
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(
+    seed=seeds,
+    scale=st.sampled_from([0.0, 1e-9, 1e-4, 1.0]),
+    dt=steps_s,
+)
+def test_arc_step_is_the_exact_arc(seed: int, scale: float, dt: float) -> None:
+    """The step the simulator takes (and the certificate's chord form) is the closed-form
+    arc, tiny turn rates included; headings wrap to [-pi, pi)."""
+    rng = np.random.default_rng(seed)
+    count = 8
+    positions = rng.uniform(-1.0, 1.0, (count, 2))
+    headings = rng.uniform(-np.pi, np.pi, count)
+    headings[0] = np.pi - 1e-3  # turning across the wrap
+    v = rng.uniform(-0.5, 0.5, count)
+    omega = scale * rng.uniform(-10.0, 10.0, count)
+    omega[0] = 8.0
+    moved, turned = arc_step(positions, headings, v, omega, dt)
+    expected, expected_heading = exact_arc(positions, headings, v, omega, dt)
+    np.testing.assert_allclose(moved, expected, rtol=0, atol=1e-15)
+    assert np.all((turned >= -np.pi) & (turned < np.pi))
+    np.testing.assert_allclose(turned, expected_heading, atol=1e-12)
 
 
 def test_a_saturated_turn_rate_is_certified_as_executed() -> None:

@@ -86,6 +86,10 @@ def test_strangers_are_dropped_whole_and_named() -> None:
     problem = receiver.stranger([f"x{i}" for i in range(7)] + ["r0"])
     assert problem is not None and problem.category == "roster"
     assert problem.text == "unknown robot id(s) ['x0', 'x1', 'x2', 'x3', 'x4'] and 2 more"
+    six = receiver.stranger([f"x{i}" for i in range(6)])
+    assert six is not None and six.text.endswith("'x4'] and 1 more")
+    five = receiver.stranger([f"x{i}" for i in range(5)])
+    assert five is not None and five.text.endswith("'x4']")
     assert receiver.stranger(["x1"]).text == "unknown robot id(s) ['x1']"  # type: ignore[union-attr]
     assert receiver.stranger(["r0"]) is None
 
