@@ -13,6 +13,7 @@ otherwise be certified and integrated alike, and pass.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -276,6 +277,8 @@ def test_a_robust_row_holds_whatever_the_neighbour_does(
         omega_max_radps=8.0,
         execute=executed_by_wheels_batch,
     )
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        command.v_mps = 0.0  # type: ignore[misc]  # a certified command is not edited
     if len(b) and b[0] > unfloored[0]:
         return  # the escape floor binds: the robot backs out, no one-step guarantee
     chord = command.v_mps * chord_per_unit_speed(
@@ -534,6 +537,29 @@ def test_the_turn_bends_the_arc_instead_of_braking() -> None:
     )
     assert clip.v_mps[0] < 0.02 and clip.clipped[0]
     assert turn.turned[0] and turn.v_mps[0] > 0.19 and turn.omega_radps[0] > 0.0
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_the_turn_bends_either_way_within_the_turn_rate_limit(side: float) -> None:
+    """Heading +x with a neighbour 1 mm outside Ds at 85 degrees to its right (left):
+    going straight closes on it; the closest allowed chord turns about 5 degrees away, inside
+    the 7.6 degrees a step of 8 rad/s allows, at nearly full speed."""
+    bearing = -side * np.radians(85.0)
+    neighbour = (DS + 0.001) * np.array([np.cos(bearing), np.sin(bearing)])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(np.array([[0.0, 0.0], neighbour]))
+    motion = certify_motion_batch(
+        rows,
+        np.array([0.0, bearing + np.pi]),
+        np.array([0.2, 0.0]),
+        np.zeros(2),
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert motion.turned[0] and motion.v_mps[0] > 0.19
+    turn = side * motion.omega_radps[0] * 0.033 / 2.0  # the chord's angle, away from it
+    assert np.radians(4.5) < turn <= 0.5 * 8.0 * 0.033 + 1e-12
 
 
 def test_saturating_trim_falls_back_to_turning_in_place_or_stopping() -> None:

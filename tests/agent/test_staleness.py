@@ -59,6 +59,29 @@ def test_lost_or_unheard_neighbours_are_taken_alone_moving_until_they_must_have_
     assert trust.neighbor_speed_mps[4] == pytest.approx(v_max)
 
 
+def test_the_default_thresholds_are_the_documented_ones() -> None:
+    """0.1 s to stale, 1 s to take the whole row, 1 s of coasting (docs/faults.md)."""
+    assert StalenessPolicy(DS, ALPHA) == POLICY
+
+
+def test_a_predicted_own_pose_counts_as_new_up_to_its_error() -> None:
+    trust = POLICY.assess([0.05, 0.95], own_age_s=0.5, own_error_m=0.01)
+    np.testing.assert_allclose(
+        trust.safety_distance_m, DS + 0.01 + math.sqrt(2) * ALPHA * np.array([0.05, 0.95])
+    )
+    # Only the neighbours' ages count toward stale and static (the own pose is new).
+    np.testing.assert_array_equal(trust.stale, [False, True])
+    np.testing.assert_array_equal(trust.uncooperative, [False, False])
+    assert POLICY.assess([0.05], own_age_s=0.06).stale[0]  # without a prediction it does
+
+
+def test_a_lost_neighbour_within_its_horizon_moves_for_its_poses_age_only() -> None:
+    v_max = math.sqrt(2) * ALPHA
+    trust = POLICY.assess([0.2, 0.0], cooperative=[False, False], lost_for_s=[0.5, 0.5])
+    np.testing.assert_allclose(trust.safety_distance_m, [DS + v_max * 0.2, DS])
+    np.testing.assert_allclose(trust.neighbor_speed_mps, [v_max, v_max])
+
+
 def test_bad_thresholds_are_rejected() -> None:
     with pytest.raises(InvalidParameterError):
         StalenessPolicy(DS, ALPHA, stale_after_s=1.0, static_after_s=0.5)
