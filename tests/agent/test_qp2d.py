@@ -10,9 +10,11 @@ with the rows of neighbours it takes alone, and nothing else).
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cbfswarm.agent import _kernels
 from cbfswarm.agent.qp2d import FEASIBILITY_TOLERANCE, project_onto_polygons
 from cbfswarm.agent.shares import AgentShares, ShareConfig
 from cbfswarm.cbf import FilterParams, FilterStatus
@@ -87,9 +89,12 @@ def test_an_agents_executed_qp_is_the_exact_projection(seed: int, rows: int, bat
         b = rng.normal(size=rows) + 0.5
         if rows and rng.uniform() < 0.2:  # a row twice, or reversed: parallel lines
             A[-1], b[-1] = -A[0] if rng.uniform() < 0.5 else 2.0 * A[0], b[0]
+        if rows > 1 and rng.uniform() < 0.2:  # a zero row (two robots at one point)
+            A[-2], b[-2] = 0.0, 0.0
         target = rng.normal(scale=2.0, size=2)
         step = agent.step(k, np.zeros(2), target, {}, {}, extra_rows=(A, b))
-        expected = quadprog_projection(target, A, b, box=alpha)
+        real = np.linalg.norm(A, axis=1) > 0.0
+        expected = quadprog_projection(target, A[real], b[real], box=alpha)
         assert step.rows == rows
         if expected is None:
             assert step.status is FilterStatus.INFEASIBLE
@@ -102,5 +107,24 @@ def test_an_agents_executed_qp_is_the_exact_projection(seed: int, rows: int, bat
         tolerance = FEASIBILITY_TOLERANCE * (
             1.0 + np.abs(b) + np.linalg.norm(A, axis=1) * np.linalg.norm(target)
         )
-        holds = np.abs(residual) <= tolerance
+        holds = real & (np.abs(residual) <= tolerance)  # a zero row never holds as active
         assert step.blocked == int(np.sum(holds | (A @ target > b)))
+
+
+def test_the_default_path_follows_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Under CBFSWARM_KERNELS=numpy the default (compiled=None) never reaches the
+    compiled kernels; told compiled=True it does."""
+    calls: list[str] = []
+
+    def compiled(*args: object) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        calls.append("compiled")
+        return np.zeros((1, 2)), np.ones(1, dtype=bool), np.zeros((1, 1), dtype=bool)
+
+    monkeypatch.setattr(_kernels, "project_batch", compiled)
+    monkeypatch.setenv(_kernels.ENV_VAR, "numpy")
+    A, b = np.array([[[1.0, 0.0]]]), np.array([[0.5]])
+    result = project_onto_polygons(np.array([[2.0, 1.0]]), A, b)
+    np.testing.assert_allclose(result.solution, [[0.5, 1.0]])
+    assert calls == []
+    project_onto_polygons(np.array([[2.0, 1.0]]), A, b, compiled=True)
+    assert calls == ["compiled"]
