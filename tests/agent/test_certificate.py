@@ -540,11 +540,15 @@ def test_the_turn_bends_the_arc_instead_of_braking() -> None:
 
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
-def test_the_turn_bends_either_way_within_the_turn_rate_limit(side: float) -> None:
-    """Heading +x with a neighbour 1 mm outside Ds at 85 degrees to its right (left):
-    going straight closes on it; the closest allowed chord turns about 5 degrees away, inside
-    the 7.6 degrees a step of 8 rad/s allows, at nearly full speed."""
-    bearing = -side * np.radians(85.0)
+@pytest.mark.parametrize(("dt", "off_axis_deg"), [(0.033, 85.0), (0.05, 80.0)])
+def test_the_turn_bends_either_way_within_the_turn_rate_limit(
+    side: float, dt: float, off_axis_deg: float
+) -> None:
+    """Heading +x with a neighbour 1 mm outside Ds at 85 (80) degrees to its right
+    (left): going straight closes on it; the closest allowed chord turns about 5 (10)
+    degrees away, inside the 7.6 (11.5) degrees a step of 8 rad/s allows, at nearly full
+    speed."""
+    bearing = -side * np.radians(off_axis_deg)
     neighbour = (DS + 0.001) * np.array([np.cos(bearing), np.sin(bearing)])
     rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(np.array([[0.0, 0.0], neighbour]))
     motion = certify_motion_batch(
@@ -552,14 +556,44 @@ def test_the_turn_bends_either_way_within_the_turn_rate_limit(side: float) -> No
         np.array([0.0, bearing + np.pi]),
         np.array([0.2, 0.0]),
         np.zeros(2),
-        0.033,
+        dt,
         turn=True,
         omega_max_radps=8.0,
         execute=lambda v, omega: (v, omega),
     )
     assert motion.turned[0] and motion.v_mps[0] > 0.19
-    turn = side * motion.omega_radps[0] * 0.033 / 2.0  # the chord's angle, away from it
-    assert np.radians(4.5) < turn <= 0.5 * 8.0 * 0.033 + 1e-12
+    turn = side * motion.omega_radps[0] * dt / 2.0  # the chord's angle, away from it
+    assert np.radians(90.0 - off_axis_deg - 0.5) < turn <= 0.5 * 8.0 * dt + 1e-12
+
+
+def test_wheels_that_creep_when_turning_in_place_make_the_fallback_stop() -> None:
+    """Wheels that add 5 cm/s to every command (a bad calibration): at exactly Ds from a
+    neighbour ahead no forward speed passes, and turning in place creeps forward too,
+    so the robot stops: no speed, no turn."""
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(np.array([[0.0, 0.0], [DS, 0.0]]))
+    motion = certify_motion_batch(
+        rows,
+        np.array([0.0, 0.5 * np.pi]),
+        np.array([0.3, 0.0]),
+        np.array([2.0, 0.0]),
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v + 0.05, omega),
+    )
+    assert (motion.v_mps[0], motion.omega_radps[0]) == (0.0, 0.0)
+
+
+def test_the_planar_certificate_takes_the_closest_velocity_in_the_box() -> None:
+    """Beyond the box in one component: the closest velocity inside it keeps the other
+    component (not the whole velocity scaled down)."""
+    rows = CertificateRows(np.zeros((4, 0, 2)), np.zeros((4, 0)), np.zeros((4, 0), bool), ALPHA)
+    asked = np.array([[0.1, 0.3], [0.1, -0.3], [0.3, 0.1], [-0.3, 0.1]])
+    certified, changed = certify_planar_batch(rows, asked)
+    np.testing.assert_allclose(
+        certified, [[0.1, ALPHA], [0.1, -ALPHA], [ALPHA, 0.1], [-ALPHA, 0.1]], atol=1e-15
+    )
+    assert changed.all()
 
 
 def test_saturating_trim_falls_back_to_turning_in_place_or_stopping() -> None:

@@ -9,6 +9,8 @@ with the rows of neighbours it takes alone, and nothing else).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -45,6 +47,12 @@ def test_random_polygons_match_quadprog(seed: int, rows: int, batch: int) -> Non
             )
         else:
             np.testing.assert_array_equal(result.solution[k], [0.0, 0.0])
+
+
+def test_a_projection_is_frozen() -> None:
+    result = project_onto_polygons(np.zeros((1, 2)), np.zeros((1, 0, 2)), np.zeros((1, 0)))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        result.feasible = result.feasible  # type: ignore[misc]
 
 
 def test_padding_rows_are_ignored() -> None:
@@ -85,8 +93,9 @@ def test_an_agents_executed_qp_is_the_exact_projection(seed: int, rows: int, bat
         "r0", FilterParams(0.17, 1.0, alpha), ShareConfig("zero", execute="desired"), 0.033
     )
     for k in range(batch):
-        A = rng.normal(size=(rows, 2))
-        b = rng.normal(size=rows) + 0.5
+        scale = float(rng.choice([1e-3, 1.0, 1e3]))  # the same polygon, rows scaled
+        A = scale * rng.normal(size=(rows, 2))
+        b = scale * (rng.normal(size=rows) + 0.5)
         if rows and rng.uniform() < 0.2:  # a row twice, or reversed: parallel lines
             A[-1], b[-1] = -A[0] if rng.uniform() < 0.5 else 2.0 * A[0], b[0]
         if rows > 1 and rng.uniform() < 0.2:  # a zero row (two robots at one point)

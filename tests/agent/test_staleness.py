@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -80,6 +81,20 @@ def test_a_lost_neighbour_within_its_horizon_moves_for_its_poses_age_only() -> N
     trust = POLICY.assess([0.2, 0.0], cooperative=[False, False], lost_for_s=[0.5, 0.5])
     np.testing.assert_allclose(trust.safety_distance_m, [DS + v_max * 0.2, DS])
     np.testing.assert_allclose(trust.neighbor_speed_mps, [v_max, v_max])
+
+
+def test_the_thresholds_are_strict_and_the_policy_is_frozen() -> None:
+    """Exactly stale_after_s old is not stale yet; lost exactly motion_horizon_s ago is
+    stopped; equal stale and static thresholds are allowed."""
+    assert not POLICY.assess([0.1]).stale[0] and POLICY.assess([0.1001]).stale[0]
+    assert not POLICY.assess([1.0]).uncooperative[0] and POLICY.assess([1.001]).uncooperative[0]
+    lost = POLICY.assess([0.0, 0.0], cooperative=[False, False], lost_for_s=[1.0, 0.999])
+    np.testing.assert_allclose(lost.neighbor_speed_mps, [0.0, math.sqrt(2) * ALPHA])
+    StalenessPolicy(DS, ALPHA, stale_after_s=0.5, static_after_s=0.5)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        POLICY.stale_after_s = 1.0  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        lost.stale = lost.stale  # type: ignore[misc]
 
 
 def test_bad_thresholds_are_rejected() -> None:
