@@ -137,3 +137,30 @@ def test_the_default_path_follows_the_environment(monkeypatch: pytest.MonkeyPatc
     assert calls == []
     project_onto_polygons(np.array([[2.0, 1.0]]), A, b, compiled=True)
     assert calls == ["compiled"]
+
+
+# Seeds of badly scaled polygons (rows 1e-6..1e6 with bounds 1e-6..1e6 around a target
+# near 0) on which the kernels' one-vertex shortcut finds no vertex that passes (rounding
+# at the tolerance) and the full search over every pair of rows runs: 7 in 90,000.
+FULL_SEARCH_SEEDS = (2842, 11342, 21051, 54375, 61980, 80749, 84922)
+
+
+@pytest.mark.parametrize("seed", FULL_SEARCH_SEEDS)
+def test_badly_scaled_polygons_are_projected_as_the_numpy_solver_does(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rows = int(rng.integers(1, 14))
+    A = rng.normal(size=(rows, 2)) * 10.0 ** rng.integers(-6, 7)
+    b = (rng.normal(size=rows) + 0.5) * 10.0 ** rng.integers(-6, 7)
+    target = rng.normal(scale=0.1, size=2)
+    params = FilterParams(0.17, 1.0, 0.2)
+    agent = AgentShares("r0", params, ShareConfig("zero", execute="desired"), 0.033)
+    step = agent.step(0, np.zeros(2), target, {}, {}, extra_rows=(A, b))
+    normals, bounds = params.limit().rows()
+    reference = project_onto_polygons(
+        target[None],
+        np.concatenate([A, normals])[None],
+        np.concatenate([b, bounds])[None],
+        compiled=False,
+    )
+    assert step.status is FilterStatus.OPTIMAL and reference.feasible[0]
+    np.testing.assert_allclose(step.velocity, reference.solution[0], rtol=0, atol=1e-12)

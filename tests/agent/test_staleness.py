@@ -97,6 +97,16 @@ def test_the_thresholds_are_strict_and_the_policy_is_frozen() -> None:
         lost.stale = lost.stale  # type: ignore[misc]
 
 
+def test_a_negative_age_counts_as_zero_and_an_alive_agent_is_never_lost() -> None:
+    """Clock skew can make a pose look newer than now: age 0. A lost_for given for an
+    agent whose token is declared again does not make it stopped."""
+    v_max = math.sqrt(2) * ALPHA
+    assert POLICY.assess([-0.5]).safety_distance_m[0] == DS
+    trust = POLICY.assess([2.0], cooperative=[True], lost_for_s=[3.0])
+    assert trust.safety_distance_m[0] == pytest.approx(DS + v_max * 2.0)
+    assert trust.uncooperative[0] and trust.neighbor_speed_mps[0] == pytest.approx(v_max)
+
+
 def test_bad_thresholds_are_rejected() -> None:
     with pytest.raises(InvalidParameterError):
         StalenessPolicy(DS, ALPHA, stale_after_s=1.0, static_after_s=0.5)
