@@ -21,7 +21,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cbfswarm.agent import _kernels
 from cbfswarm.agent.certificate import (
+    arc_margin_m,
     arc_step,
     certify_motion,
     certify_motion_batch,
@@ -452,6 +454,38 @@ def test_a_robot_with_no_speed_left_along_its_chord_still_turns_in_place() -> No
         execute=lambda v, omega: (v, omega),
     )
     assert motion.v_mps[0] == 0.0 and motion.omega_radps[0] == 3.0
+    # The bare certificate says 0 for an empty interval; the turn finds no chord either.
+    speeds = certify_speed_batch(rows, np.zeros(3), np.array([0.2, 0.0, 0.0]), np.zeros(3), 0.033)
+    assert speeds[0] == 0.0
+    turned = certify_motion_batch(
+        rows,
+        np.zeros(3),
+        np.array([0.2, 0.0, 0.0]),
+        np.array([3.0, 0.0, 0.0]),
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert turned.v_mps[0] == 0.0 and turned.omega_radps[0] == 3.0
+
+
+def test_a_robot_the_turn_cannot_move_keeps_its_turn_rate() -> None:
+    """At exactly Ds, facing the neighbour: no chord of the turn cone moves it; it keeps
+    its own turn rate and speed 0, and nothing was cut by the clip."""
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(np.array([[0.0, 0.0], [DS, 0.0]]))
+    motion = certify_motion_batch(
+        rows,
+        np.array([0.0, np.pi]),
+        np.array([0.2, 0.0]),
+        np.array([0.5, 0.0]),
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert motion.turned[0] and not motion.clipped[0]
+    assert (motion.v_mps[0], motion.omega_radps[0]) == (0.0, 0.5)
 
 
 @settings(max_examples=200, deadline=None, derandomize=True)
@@ -502,11 +536,27 @@ def test_a_saturated_turn_rate_is_certified_as_executed() -> None:
 
 
 def test_a_passing_command_is_kept_bit_for_bit() -> None:
-    rows = CertificateRows(np.zeros((2, 0, 2)), np.zeros((2, 0)), np.zeros((2, 0), bool), ALPHA)
-    v, omega = np.array([0.15, -0.1]), np.array([1.3, -7.9])
-    v_t, omega_t, turned = chord_turn_batch(rows, np.array([0.3, 2.0]), v, omega, 0.033, 8.0)
+    """Any command inside its interval, at its end too (robot 2 drives at exactly the
+    box along +x): not turned, not clipped, the same floats."""
+    rows = CertificateRows(np.zeros((3, 0, 2)), np.zeros((3, 0)), np.zeros((3, 0), bool), ALPHA)
+    headings = np.array([0.3, 2.0, 0.0])
+    v, omega = np.array([0.15, -0.1, ALPHA]), np.array([1.3, -7.9, 0.0])
+    v_t, omega_t, turned = chord_turn_batch(rows, headings, v, omega, 0.033, 8.0)
     assert not turned.any()
     assert np.array_equal(v_t, v) and np.array_equal(omega_t, omega)
+    motion = certify_motion_batch(
+        rows,
+        headings,
+        v,
+        omega,
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v_, w_: (v_, w_),
+    )
+    assert not motion.turned.any() and not motion.clipped.any()
+    np.testing.assert_allclose(motion.v_mps, v, rtol=1e-11)
+    assert np.array_equal(motion.omega_radps, omega)
 
 
 def test_the_turn_bends_the_arc_instead_of_braking() -> None:
@@ -561,9 +611,67 @@ def test_the_turn_bends_either_way_within_the_turn_rate_limit(
         omega_max_radps=8.0,
         execute=lambda v, omega: (v, omega),
     )
-    assert motion.turned[0] and motion.v_mps[0] > 0.19
+    assert motion.turned[0] and motion.v_mps[0] > 0.19 and not motion.clipped[0]
     turn = side * motion.omega_radps[0] * dt / 2.0  # the chord's angle, away from it
-    assert np.radians(90.0 - off_axis_deg - 0.5) < turn <= 0.5 * 8.0 * dt + 1e-12
+    assert np.radians(90.0 - off_axis_deg - 0.5) < turn <= np.radians(90.0 - off_axis_deg)
+
+
+@pytest.mark.parametrize(
+    ("omega_max", "dt", "off_axis_deg"), [(8.0, 0.033, 80.0), (100.0, 0.05, 45.0)]
+)
+def test_the_turn_never_bends_beyond_the_turn_rate_limit(
+    omega_max: float, dt: float, off_axis_deg: float
+) -> None:
+    """Getting clear of a neighbour 80 degrees to the right would take a 10-degree bend;
+    a step of 8 rad/s allows 7.6: the turn stays within it. A fast turner (100 rad/s,
+    50 ms: past a quarter turn, where the cone is capped at 0.49 pi) bends the full 45
+    degrees a neighbour 45 degrees to its right asks for."""
+    bearing = -np.radians(off_axis_deg)
+    neighbour = (DS + 0.001) * np.array([np.cos(bearing), np.sin(bearing)])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(np.array([[0.0, 0.0], neighbour]))
+    motion = certify_motion_batch(
+        rows,
+        np.array([0.0, bearing + np.pi]),
+        np.array([0.2, 0.0]),
+        np.zeros(2),
+        dt,
+        turn=True,
+        omega_max_radps=omega_max,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert motion.turned[0]
+    turn = motion.omega_radps[0] * dt / 2.0
+    limit = min(0.5 * omega_max * dt, 0.49 * np.pi)
+    assert 0.0 < turn <= limit + 1e-12
+    if limit > np.radians(90.0 - off_axis_deg):
+        assert turn == pytest.approx(np.radians(90.0 - off_axis_deg), abs=np.radians(0.5))
+
+
+def test_the_certificate_never_calls_the_compiled_kernels(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Agents run without numba: the certificate's projections take the numpy path."""
+
+    def forbidden(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the certificate called a compiled kernel")
+
+    monkeypatch.setattr(_kernels, "project_batch", forbidden)
+    positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    certify_planar_batch(rows, np.array([[0.2, 0.1], [-0.2, 0.0]]))
+    chord_turn_batch(rows, np.array([0.1, np.pi]), np.array([0.2, 0.2]), np.zeros(2), 0.033, 8.0)
+
+
+def test_the_arc_margin_bounds_how_far_an_arc_leaves_its_chord() -> None:
+    """|v omega| dt^2 / 8 (0.3 mm at 0.28 m/s, 8 rad/s, 33 ms), the sagitta to leading
+    order: measured on the exact arc, at the middle of the step."""
+    v, omega, dt = 0.28, 8.0, 0.033
+    assert arc_margin_m(v, omega, dt) == pytest.approx(v * omega * dt * dt / 8.0, rel=1e-15)
+    assert arc_margin_m(-v, omega, dt) == arc_margin_m(v, -omega, dt) > 0.0
+    start = np.zeros((1, 2))
+    end, _ = exact_arc(start, [0.0], [v], [omega], dt)
+    middle, _ = exact_arc(start, [0.0], [v], [omega], dt / 2.0)
+    chord = end[0] / np.linalg.norm(end[0])
+    off = abs(chord[0] * middle[0, 1] - chord[1] * middle[0, 0])  # distance to the chord
+    assert off <= arc_margin_m(v, omega, dt) <= off * 1.01
 
 
 def test_wheels_that_creep_when_turning_in_place_make_the_fallback_stop() -> None:

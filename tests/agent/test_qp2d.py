@@ -73,6 +73,14 @@ def test_parallel_and_duplicate_rows() -> None:
     assert not empty.feasible[0]
 
 
+def test_a_zero_row_is_never_active_and_never_a_line() -> None:
+    """0ᵀu <= 0 (two robots at one point) holds everywhere: it bounds nothing."""
+    A = np.array([[[0.0, 0.0], [1.0, 0.0]]])
+    result = project_onto_polygons(np.array([[2.0, 1.0]]), A, np.array([[0.0, 0.5]]))
+    np.testing.assert_allclose(result.solution, [[0.5, 1.0]])
+    np.testing.assert_array_equal(result.active, [[False, True]])
+
+
 def test_vertex_optimum() -> None:
     # x <= 0 and y <= 0; the target (1, 1) projects to the corner.
     A = np.array([[[1.0, 0.0], [0.0, 1.0]]])
