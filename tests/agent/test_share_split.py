@@ -18,7 +18,7 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from cbfswarm.agent import _share_kernels as sk
@@ -144,14 +144,16 @@ def test_the_agreement_test_reaches_claims_far_beyond_the_bound() -> None:
 
 
 @settings(max_examples=400, deadline=None, derandomize=True)
-@given(q_lo=claims, q_hi=claims, bound=bounds, low=st.floats(0.0, 1.0), high=st.floats(0.0, 1.0))
+@given(q_lo=claims, q_hi=claims, bound=bounds, low=st.floats(-1.0, 1.0), high=st.floats(-1.0, 1.0))
 def test_the_split_of_any_two_claims_stays_within_the_bound(
     q_lo: float, q_hi: float, bound: float, low: float, high: float
 ) -> None:
     """Whatever the claims (the wire lets through up to its bound), the projected pair
-    sums to at most b, robot lo's share lies in its range, and the rounded shares
-    ``y_lo`` and ``b - y_lo`` add up to at most b."""
-    lo_lo, lo_hi = low * bound * 0.5, high * bound * 0.5
+    sums to at most b, robot lo's share lies in its range (anchored lower ends may be
+    negative, or above b/2), and the rounded shares ``y_lo`` and ``b - y_lo`` add up to
+    at most b."""
+    lo_lo, lo_hi = low * bound, high * bound
+    assume(lo_lo + lo_hi <= bound)  # the range is never empty (the anchor lemma)
     s_lo, s_hi = sk.project_pair(q_lo, q_hi, bound)
     if q_lo + q_hi <= bound:
         assert (s_lo, s_hi) == (q_lo, q_hi)
@@ -273,3 +275,81 @@ def test_the_anchored_range_lets_a_retreating_robot_keep_retreating() -> None:
     kappa = (1.0 - DT) * (1.0 - 1e-9)
     assert math.isclose(lo.low, kappa * usage, rel_tol=1e-12) and lo.low < 0.0
     assert hi.low == 0.0 and math.isclose(hi.high, lo.bound - lo.low, rel_tol=1e-15)
+
+
+def _usage(agent: AgentShares, step_plan: np.ndarray, poses: dict, other: str) -> float:
+    """``a_ij u^A`` of the robot's plan, as the filter computes it (``a = -2 d`` for
+    robot lo, ``2 d`` for robot hi, ``d = x_lo - x_hi``)."""
+    mine, theirs = poses[agent.robot], poses[other]
+    x_lo, x_hi = (mine, theirs) if agent.robot < other else (theirs, mine)
+    n0, n1 = 2.0 * (x_lo[0] - x_hi[0]), 2.0 * (x_lo[1] - x_hi[1])
+    a0, a1 = (-n0, -n1) if agent.robot < other else (n0, n1)
+    return a0 * step_plan[0] + a1 * step_plan[1]
+
+
+def test_the_claims_are_the_admm_messages_of_the_kept_state() -> None:
+    """Each tick's claim is ``q = r a u^A + (1 - r) s + w`` of the state the rule keeps:
+    a new pair starts from its share and no dual; a split from the projected pair and
+    the dual ``q - s``; a fallback keeps the last tick's state; after a missed tick the
+    state restarts from the lower end (bit for bit)."""
+    a, b, poses = _pair()
+    r = a.config.relaxation
+    state = {}  # robot -> (s, w) the next claim is built from
+    # Tick 0: new pair.
+    (lo, step_a), (hi, step_b) = _step(a, 0, poses, {}), _step(b, 0, poses, {})
+    state = {"a": (lo.share, 0.0), "b": (hi.share, 0.0)}
+    for agent, step, other in ((a, step_a, "b"), (b, step_b, "a")):
+        s_kept, w_kept = state[agent.robot]
+        assert step.claims == (
+            (other, sk.message(_usage(agent, step.plan, poses, other), s_kept, w_kept, r)),
+        )
+    q = {"a": step_a.claims[0][1], "b": step_b.claims[0][1]}
+    # Tick 1: both messages: the split.
+    (lo, step_a), (hi, step_b) = (
+        _step(a, 1, poses, {"b": (0, q["b"])}),
+        _step(b, 1, poses, {"a": (0, q["a"])}),
+    )
+    assert lo.rule == hi.rule == "split"
+    s_lo, s_hi = sk.project_pair(q["a"], q["b"], lo.bound)
+    state = {"a": (s_lo, q["a"] - s_lo), "b": (s_hi, q["b"] - s_hi)}
+    for agent, step, other in ((a, step_a, "b"), (b, step_b, "a")):
+        s_kept, w_kept = state[agent.robot]
+        assert step.claims[0][1] == sk.message(
+            _usage(agent, step.plan, poses, other), s_kept, w_kept, r
+        )
+    # Tick 2: no message: the fallback keeps the state of tick 1.
+    (lo, step_a), (hi, step_b) = _step(a, 2, poses, {}), _step(b, 2, poses, {})
+    assert lo.rule == hi.rule == "fallback"
+    for agent, step, other in ((a, step_a, "b"), (b, step_b, "a")):
+        s_kept, w_kept = state[agent.robot]
+        assert step.claims[0][1] == sk.message(
+            _usage(agent, step.plan, poses, other), s_kept, w_kept, r
+        )
+    # Tick 4 after a missed tick 3: the lower end and no dual, whatever state it had.
+    lo, step_a = _step(a, 4, poses, {"b": (3, 0.01)})
+    assert lo.rule == "fallback" and a.counters.gaps == 1
+    assert step_a.claims[0][1] == sk.message(_usage(a, step_a.plan, poses, "b"), lo.low, 0.0, r)
+
+
+def test_a_pair_entering_with_an_anchored_range_takes_the_clipped_half() -> None:
+    """Robot a drove at b fast while out of the exchange radius and b backed away: their
+    lower ends at the new pair are far from b/2 (a's above it, b's negative); a new pair
+    splits b/2 clipped to a's range, and b takes the rest."""
+    params = FilterParams(DS, 1.0, 0.2)
+    config = ShareConfig("anchor")
+    a, b = AgentShares("a", params, config, DT), AgentShares("b", params, config, DT)
+    radius = exchange_radius_m(params)
+    before = {"a": np.array([0.0, 0.0]), "b": np.array([radius + 0.008, 0.0])}
+    # a closes 2 m/s, b opens 1.5 m/s: 0.5 m/s net, within what the bound allows.
+    after = {"a": np.array([2.0 * DT, 0.0]), "b": before["b"] + np.array([1.5 * DT, 0.0])}
+    for agent in (a, b):
+        other = "b" if agent.robot == "a" else "a"
+        step = agent.step(0, before[agent.robot], np.zeros(2), {other: before[other]}, {})
+        assert step.pairs == {}
+    lo = a.step(1, after["a"], np.zeros(2), {"b": after["b"]}, {}).pairs["b"]
+    hi = b.step(1, after["b"], np.zeros(2), {"a": after["a"]}, {}).pairs["a"]
+    assert lo.rule == hi.rule == "new"
+    assert lo.low > 0.5 * lo.bound and hi.low < 0.0
+    y_lo = sk.fresh_share_lo(lo.bound, lo.low, hi.low)
+    assert y_lo == lo.low
+    assert (lo.share, hi.share) == (sk.round_share(y_lo), sk.round_share(lo.bound - y_lo))
