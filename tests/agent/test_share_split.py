@@ -207,7 +207,8 @@ def _pair(share_range: str = "zero") -> tuple[AgentShares, AgentShares, dict]:
 
 def _step(agent: AgentShares, tick: int, poses: dict, inbox: dict) -> PairShare:
     other = "b" if agent.robot == "a" else "a"
-    desired = np.array([0.2, 0.0]) if agent.robot == "a" else np.array([-0.2, 0.0])
+    # Not mirrored: the two robots' claims (and so their projected targets) differ.
+    desired = np.array([0.2, 0.0]) if agent.robot == "a" else np.array([-0.12, 0.05])
     step = agent.step(tick, poses[agent.robot], desired, {other: poses[other]}, inbox)
     return step.pairs[other], step
 
@@ -311,6 +312,7 @@ def test_the_claims_are_the_admm_messages_of_the_kept_state() -> None:
     )
     assert lo.rule == hi.rule == "split"
     s_lo, s_hi = sk.project_pair(q["a"], q["b"], lo.bound)
+    assert s_lo != s_hi
     state = {"a": (s_lo, q["a"] - s_lo), "b": (s_hi, q["b"] - s_hi)}
     for agent, step, other in ((a, step_a, "b"), (b, step_b, "a")):
         s_kept, w_kept = state[agent.robot]

@@ -102,6 +102,7 @@ def test_a_negative_age_counts_as_zero_and_an_alive_agent_is_never_lost() -> Non
     agent whose token is declared again does not make it stopped."""
     v_max = math.sqrt(2) * ALPHA
     assert POLICY.assess([-0.5]).safety_distance_m[0] == DS
+    assert POLICY.assess([-0.5], own_age_s=0.15).stale[0]  # 0 + 0.15, not -0.35
     trust = POLICY.assess([2.0], cooperative=[True], lost_for_s=[3.0])
     assert trust.safety_distance_m[0] == pytest.approx(DS + v_max * 2.0)
     assert trust.uncooperative[0] and trust.neighbor_speed_mps[0] == pytest.approx(v_max)
