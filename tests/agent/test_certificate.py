@@ -27,6 +27,7 @@ from cbfswarm.agent.certificate import (
     arc_step,
     certify_motion,
     certify_motion_batch,
+    certify_planar,
     certify_planar_batch,
     certify_speed_batch,
     chord_turn_batch,
@@ -468,6 +469,31 @@ def test_a_robot_with_no_speed_left_along_its_chord_still_turns_in_place() -> No
         execute=lambda v, omega: (v, omega),
     )
     assert turned.v_mps[0] == 0.0 and turned.omega_radps[0] == 3.0
+
+
+def test_inside_ds_a_robot_may_back_out_but_not_slide_along() -> None:
+    """Robot 0 inside Ds of a neighbour ahead: backing out is allowed (its row's bound is
+    negative, the interval excludes 0 but not reverse speeds). Robot 2 inside Ds of a
+    neighbour exactly to its left, heading +x: no speed along its chord changes the
+    distance, and none meets the row, so it gets 0."""
+    positions = np.array([[0.0, 0.0], [0.9 * DS, 0.0], [5.0, 0.0], [5.0, 0.9 * DS]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    lo, hi = speed_interval_batch(rows, chord_per_unit_speed(np.zeros(4), np.zeros(4), 0.033))
+    assert lo[0] == -ALPHA and -ALPHA < hi[0] < 0.0
+    assert lo[2] > hi[2]
+    v = certify_speed_batch(rows, np.zeros(4), np.array([-0.15, 0.0, 0.1, 0.0]), np.zeros(4), 0.033)
+    assert v[0] == -0.15 and v[2] == 0.0
+
+
+def test_one_robots_planar_certificate_is_its_batch_of_one() -> None:
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(
+        np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+    )
+    batch, changed = certify_planar_batch(rows, np.array([[0.2, 0.1], [0.0, 0.1]]))
+    one = robot_rows(rows.A[0][rows.used[0]], rows.b[0][rows.used[0]], ALPHA)
+    velocity, clipped = certify_planar(one, np.array([0.2, 0.1]))
+    assert velocity.shape == (2,) and clipped == changed[0] and clipped
+    np.testing.assert_array_equal(velocity, batch[0])
 
 
 def test_a_robot_the_turn_cannot_move_keeps_its_turn_rate() -> None:

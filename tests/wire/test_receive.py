@@ -12,7 +12,7 @@ from cbfswarm import wire
 from cbfswarm.errors import DecodeError
 from cbfswarm.wire.keys import pose_key, robot_key
 from cbfswarm.wire.messages import sim_tick_payload_limit
-from cbfswarm.wire.receive import Limits, Problem, Receiver
+from cbfswarm.wire.receive import SPEED_TOLERANCE, Limits, Problem, Receiver
 from tests.support.messages import pose
 
 SWARM = "s"
@@ -194,6 +194,21 @@ def test_limits_at_their_bounds_pass_and_just_beyond_fail() -> None:
     assert ahead.text == (
         "field 's' (stamp_s) = 1002.000 s is 2 s ahead of this clock (clock-skew bound 0.5 s)"
     )
+
+
+def test_fields_after_an_empty_one_are_still_checked() -> None:
+    """A wheel command without a planar velocity (None) still has its pose stamp checked."""
+    now = 1000.0
+    command = wire.WheelCommand("r1", now, 0.0, 0.0, 0.1, 0.0, None, None, None, now + 5.0)
+    found = Limits(max_future_stamp_s=0.5).problem(command, now)
+    assert found is not None and found.category == "future_stamp"
+    assert "pose_stamp_s" in found.text
+
+
+def test_a_speed_exactly_at_the_limit_passes() -> None:
+    limit = 0.2 * (1.0 + SPEED_TOLERANCE) + 1e-9
+    limits = Limits(max_speed_mps=0.2)
+    assert limits.problem(wire.SafeVelocity("r0", 5.0, 3, limit, -limit, "optimal"), 5.0) is None
 
 
 @pytest.mark.parametrize("robot", ["r0", "r1"])
