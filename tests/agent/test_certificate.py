@@ -429,10 +429,11 @@ def test_backing_away_keeps_the_allowed_negative_speed() -> None:
 
 def test_the_box_along_a_diagonal_chord_allows_more_speed() -> None:
     """The box bounds each component: along a 45-degree chord, |v| up to sqrt(2) alpha."""
-    rows = CertificateRows(np.zeros((2, 0, 2)), np.zeros((2, 0)), np.zeros((2, 0), bool), ALPHA)
-    headings = np.array([0.25 * np.pi, 0.0])
-    lo, hi = speed_interval_batch(rows, chord_per_unit_speed(headings, np.zeros(2), 0.033))
-    np.testing.assert_allclose(hi, [math.sqrt(2.0) * ALPHA, ALPHA], rtol=1e-12)
+    rows = CertificateRows(np.zeros((4, 0, 2)), np.zeros((4, 0)), np.zeros((4, 0), bool), ALPHA)
+    headings = np.array([0.25 * np.pi, 0.0, 0.5 * np.pi, np.pi / 3.0])
+    lo, hi = speed_interval_batch(rows, chord_per_unit_speed(headings, np.zeros(4), 0.033))
+    expected = [math.sqrt(2.0) * ALPHA, ALPHA, ALPHA, ALPHA / math.sin(np.pi / 3.0)]
+    np.testing.assert_allclose(hi, expected, rtol=1e-12)
     np.testing.assert_allclose(lo, -hi, rtol=1e-12)
 
 
@@ -492,7 +493,7 @@ def test_one_robots_planar_certificate_is_its_batch_of_one() -> None:
     batch, changed = certify_planar_batch(rows, np.array([[0.2, 0.1], [0.0, 0.1]]))
     one = robot_rows(rows.A[0][rows.used[0]], rows.b[0][rows.used[0]], ALPHA)
     velocity, clipped = certify_planar(one, np.array([0.2, 0.1]))
-    assert velocity.shape == (2,) and clipped == changed[0] and clipped
+    assert velocity.shape == (2,) and clipped == changed[0] and clipped and not changed[1]
     np.testing.assert_array_equal(velocity, batch[0])
 
 
@@ -721,13 +722,15 @@ def test_wheels_that_creep_when_turning_in_place_make_the_fallback_stop() -> Non
 def test_the_planar_certificate_takes_the_closest_velocity_in_the_box() -> None:
     """Beyond the box in one component: the closest velocity inside it keeps the other
     component (not the whole velocity scaled down)."""
-    rows = CertificateRows(np.zeros((4, 0, 2)), np.zeros((4, 0)), np.zeros((4, 0), bool), ALPHA)
-    asked = np.array([[0.1, 0.3], [0.1, -0.3], [0.3, 0.1], [-0.3, 0.1]])
+    rows = CertificateRows(np.zeros((5, 0, 2)), np.zeros((5, 0)), np.zeros((5, 0), bool), ALPHA)
+    asked = np.array([[0.1, 0.3], [0.1, -0.3], [0.3, 0.1], [-0.3, 0.1], [0.1, -0.15]])
     certified, changed = certify_planar_batch(rows, asked)
     np.testing.assert_allclose(
-        certified, [[0.1, ALPHA], [0.1, -ALPHA], [ALPHA, 0.1], [-ALPHA, 0.1]], atol=1e-15
+        certified,
+        [[0.1, ALPHA], [0.1, -ALPHA], [ALPHA, 0.1], [-ALPHA, 0.1], [0.1, -0.15]],
+        atol=1e-15,
     )
-    assert changed.all()
+    np.testing.assert_array_equal(changed, [True, True, True, True, False])
 
 
 def test_saturating_trim_falls_back_to_turning_in_place_or_stopping() -> None:
