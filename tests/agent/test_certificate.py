@@ -484,6 +484,35 @@ def test_inside_ds_a_robot_may_back_out_but_not_slide_along() -> None:
     assert lo[2] > hi[2]
     v = certify_speed_batch(rows, np.zeros(4), np.array([-0.15, 0.0, 0.1, 0.0]), np.zeros(4), 0.033)
     assert v[0] == -0.15 and v[2] == 0.0
+    # Standing still is not a command to bend: the turn leaves v = 0 to the certificate,
+    # which backs robot 0 out (the closest allowed speed).
+    motion = certify_motion_batch(
+        rows,
+        np.zeros(4),
+        np.zeros(4),
+        np.zeros(4),
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert not motion.turned.any()
+    assert motion.v_mps[0] == pytest.approx(hi[0], rel=1e-9) and motion.v_mps[0] < 0.0
+
+
+def test_a_planar_velocity_too_slow_to_get_out_is_made_faster() -> None:
+    """Inside Ds of a neighbour ahead, backing out at 6 mm/s is too slow for the row (it
+    asks for 1.5 times that): the certificate projects it to the closest velocity that
+    backs out fast enough."""
+    positions = np.array([[0.0, 0.0], [0.9 * DS, 0.0]])
+    rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(positions)
+    slow = np.array([[-0.006, 0.0], [0.0, 0.0]])
+    lo, _ = speed_interval_batch(rows, slow)
+    assert 1.0 < lo[0] < 2.0
+    certified, changed = certify_planar_batch(rows, slow)
+    (row,) = np.flatnonzero(rows.used[0])
+    assert changed[0] and rows.A[0, row] @ certified[0] <= rows.b[0, row]
+    np.testing.assert_allclose(certified[0], lo[0] * slow[0], rtol=1e-9)
 
 
 def test_one_robots_planar_certificate_is_its_batch_of_one() -> None:
@@ -563,11 +592,11 @@ def test_a_saturated_turn_rate_is_certified_as_executed() -> None:
 
 
 def test_a_passing_command_is_kept_bit_for_bit() -> None:
-    """Any command inside its interval, at its end too (robot 2 drives at exactly the
-    box along +x): not turned, not clipped, the same floats."""
-    rows = CertificateRows(np.zeros((3, 0, 2)), np.zeros((3, 0)), np.zeros((3, 0), bool), ALPHA)
-    headings = np.array([0.3, 2.0, 0.0])
-    v, omega = np.array([0.15, -0.1, ALPHA]), np.array([1.3, -7.9, 0.0])
+    """Any command inside its interval, at its ends too (robots 2 and 3 drive at exactly
+    the box along +x, forward and backward): not turned, not clipped, the same floats."""
+    rows = CertificateRows(np.zeros((4, 0, 2)), np.zeros((4, 0)), np.zeros((4, 0), bool), ALPHA)
+    headings = np.array([0.3, 2.0, 0.0, 0.0])
+    v, omega = np.array([0.15, -0.1, ALPHA, -ALPHA]), np.array([1.3, -7.9, 0.0, 0.0])
     v_t, omega_t, turned = chord_turn_batch(rows, headings, v, omega, 0.033, 8.0)
     assert not turned.any()
     assert np.array_equal(v_t, v) and np.array_equal(omega_t, omega)
@@ -618,29 +647,42 @@ def test_the_turn_bends_the_arc_instead_of_braking() -> None:
 
 @pytest.mark.parametrize("side", [1.0, -1.0])
 @pytest.mark.parametrize(("dt", "off_axis_deg"), [(0.033, 85.0), (0.05, 80.0)])
+@pytest.mark.parametrize("frame", [0.0, 1.0])
+@pytest.mark.parametrize("reverse", [False, True])
 def test_the_turn_bends_either_way_within_the_turn_rate_limit(
-    side: float, dt: float, off_axis_deg: float
+    side: float, dt: float, off_axis_deg: float, frame: float, reverse: bool
 ) -> None:
-    """Heading +x with a neighbour 1 mm outside Ds at 85 (80) degrees to its right
-    (left): going straight closes on it; the closest allowed chord turns about 5 (10)
-    degrees away, inside the 7.6 (11.5) degrees a step of 8 rad/s allows, at nearly full
-    speed."""
-    bearing = -side * np.radians(off_axis_deg)
+    """Moving along ``frame`` (forward, or backing up while facing the other way) with a
+    neighbour 1 mm outside Ds at 85 (80) degrees to its right (left): going straight
+    closes on it; the closest allowed chord turns about 5 (10) degrees away, inside the
+    7.6 (11.5) degrees a step of 8 rad/s allows, keeps nearly full speed, and ends on the
+    row's boundary (the closest chord, not a shorter one)."""
+    bearing = frame - side * np.radians(off_axis_deg)
     neighbour = (DS + 0.001) * np.array([np.cos(bearing), np.sin(bearing)])
     rows = LocalFilter(DS, 1.0, ALPHA).certificate_rows_batch(np.array([[0.0, 0.0], neighbour]))
+    heading = frame + np.pi if reverse else frame
+    speed = -0.2 if reverse else 0.2
     motion = certify_motion_batch(
         rows,
-        np.array([0.0, bearing + np.pi]),
-        np.array([0.2, 0.0]),
+        np.array([heading, bearing + np.pi]),
+        np.array([speed, 0.0]),
         np.zeros(2),
         dt,
         turn=True,
         omega_max_radps=8.0,
         execute=lambda v, omega: (v, omega),
     )
-    assert motion.turned[0] and motion.v_mps[0] > 0.19 and not motion.clipped[0]
+    assert motion.turned[0] and not motion.clipped[0]
+    assert abs(motion.v_mps[0]) > 0.19 and np.sign(motion.v_mps[0]) == np.sign(speed)
     turn = side * motion.omega_radps[0] * dt / 2.0  # the chord's angle, away from it
     assert np.radians(90.0 - off_axis_deg - 0.5) < turn <= np.radians(90.0 - off_axis_deg)
+    chord = (
+        motion.v_mps[0] * chord_per_unit_speed(np.array([heading]), motion.omega_radps[:1], dt)[0]
+    )
+    (row,) = np.flatnonzero(rows.used[0])
+    assert abs(rows.A[0, row] @ chord - rows.b[0, row]) <= 1e-10
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        motion.turned = motion.turned  # type: ignore[misc]
 
 
 @pytest.mark.parametrize(
