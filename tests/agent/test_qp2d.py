@@ -56,12 +56,12 @@ def test_a_projection_is_frozen() -> None:
 
 
 def test_padding_rows_are_ignored() -> None:
-    A = np.array([[[1.0, 0.0], [5.0, 5.0]]])
-    b = np.array([[0.5, -100.0]])
-    used = np.array([[True, False]])
-    result = project_onto_polygons(np.array([[2.0, 1.0]]), A, b, used)
-    np.testing.assert_allclose(result.solution, [[0.5, 1.0]])
-    np.testing.assert_array_equal(result.active, [[True, False]])
+    A = np.array([[[1.0, 0.0], [5.0, 5.0]], [[0.0, 1.0], [5.0, 5.0]]])
+    b = np.array([[0.5, -100.0], [-2.0, -100.0]])
+    used = np.array([[True, False], [True, False]])
+    result = project_onto_polygons(np.array([[2.0, 1.0], [0.0, 0.0]]), A, b, used)
+    np.testing.assert_allclose(result.solution, [[0.5, 1.0], [0.0, -2.0]])
+    np.testing.assert_array_equal(result.active, [[True, False], [True, False]])
 
 
 def test_parallel_and_duplicate_rows() -> None:
