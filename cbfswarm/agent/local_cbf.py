@@ -231,7 +231,8 @@ class LocalFilter:
                 active_mask = projection.active[0, :count]
         else:
             feasible, velocity, active_mask = self._proxsuite(desired_a, rows.normals, rows.bounds)
-        if not feasible:
+        if not feasible or rows.impossible:
+            feasible = False
             velocity = np.zeros(2)
             active_mask = np.zeros(count, dtype=bool)
         modified = bool(np.linalg.norm(velocity - desired_a) > CHANGED_TOLERANCE_MPS)

@@ -212,6 +212,14 @@ class RobotRows:
             self.limit,
         )
 
+    @property
+    def impossible(self) -> bool:
+        """Whether a row holds for no velocity at all: a zero normal with a negative
+        bound (two robots at one point, closer than Ds). The 2-D projection skips zero
+        rows, so the solvers check this first and brake."""
+        zero = (self.normals[:, 0] == 0.0) & (self.normals[:, 1] == 0.0)
+        return bool(np.any(zero & (self.bounds < 0.0)))
+
     def constraints(self) -> tuple[FloatArray, FloatArray]:
         """``(A (k + m, 2), b (k + m,))``: the rows, then the speed limit's ``m`` rows,
         in the order every solver takes them."""

@@ -390,6 +390,7 @@ class AgentShares:
         target = (plan_x, plan_y) if self.config.execute == "plan" else desired_a
         A, b = rows.constraints()
         ux, uy, ok, active = _kernels.project_rows(target[0], target[1], A, b)
+        ok = ok and not rows.impossible  # a zero row no velocity meets: brake
         blocked = 0
         for r in range(rows.count):
             if active[r] or A[r, 0] * desired_a[0] + A[r, 1] * desired_a[1] > b[r]:

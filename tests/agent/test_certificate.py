@@ -4,10 +4,16 @@ Properties over random states (many pairs within a hair of Ds), headings, gains,
 both robot models, both filters, both mappers (and raw commands), with and without the
 row-aware turn, and with wheel calibrations that saturate: the one-step barrier
 condition ``h_{k+1} >= (1 - gamma dt) h_k`` must hold to rounding for every pair.
+
+The robots are moved with an arc integration of the tests' own
+(:func:`tests.support.arcs.exact_arc`, the textbook closed form), not with the
+certificate's ``arc_step`` (which the simulator uses too): an error in the chord would
+otherwise be certified and integrated alike, and pass.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -15,12 +21,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from cbfswarm.agent import _kernels
 from cbfswarm.agent.certificate import (
+    arc_margin_m,
     arc_step,
     certify_motion,
     certify_motion_batch,
+    certify_planar,
     certify_planar_batch,
-    chord_direction,
+    certify_speed_batch,
     chord_turn_batch,
     robot_rows,
     speed_interval_batch,
@@ -37,7 +46,8 @@ from cbfswarm.agent.rows import RowTerms
 from cbfswarm.cbf import CertificateRows, FilterParams
 from cbfswarm.coordinator.central_cbf import central_shares
 from cbfswarm.sim.runner import SimConfig, make_step_filter
-from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
+from cbfswarm.sim.world import integrate_single_integrator
+from tests.support.arcs import exact_arc
 
 DS = 0.17
 ALPHA = 0.2
@@ -84,6 +94,12 @@ def calibration(rng: np.random.Generator) -> WheelCalibration:
         trim=float(rng.uniform(-0.3, 0.3)),
         limit=float(rng.uniform(0.2, 1.0)),
     )
+
+
+def chord_per_unit_speed(headings: np.ndarray, omega: np.ndarray, dt: float) -> np.ndarray:
+    """The chord velocity per unit ``v`` (N, 2) of the exact arcs: displacement / dt."""
+    end, _ = exact_arc(np.zeros((len(headings), 2)), headings, 1.0, omega, dt)
+    return end / dt
 
 
 def assert_barrier_condition(before: np.ndarray, after: np.ndarray, gamma: float, dt: float):
@@ -142,7 +158,7 @@ def test_the_simulators_unicycle_step_keeps_every_pair(
     # What the wheels execute is what was certified (nothing saturates any more).
     again = executed_by_wheels_batch(motion.v_mps, motion.omega_radps, wheels)
     np.testing.assert_allclose(again, (motion.v_mps, motion.omega_radps), atol=1e-12)
-    after, _ = integrate_unicycle(positions, headings, motion.v_mps, motion.omega_radps, dt)
+    after, _ = exact_arc(positions, headings, motion.v_mps, motion.omega_radps, dt)
     assert_barrier_condition(positions, after, gamma, dt)
 
 
@@ -189,7 +205,7 @@ def test_any_command_is_made_safe(
         omega_max_radps=8.0,
         execute=lambda v_, w_: executed_by_wheels_batch(v_, w_, wheels),
     )
-    after, _ = arc_step(positions, headings, motion.v_mps, motion.omega_radps, dt)
+    after, _ = exact_arc(positions, headings, motion.v_mps, motion.omega_radps, dt)
     assert_barrier_condition(positions, after, gamma, dt)
     # Turning in place is always allowed (every b >= 0): the clip only ever cuts v
     # towards 0, never grows or flips it, where the wheels did not saturate.
@@ -232,7 +248,7 @@ def test_stale_inflated_rows_keep_the_inflated_barrier(
             execute=executed_by_wheels_batch,
         )
         v_out[i], omega_out[i] = command.v_mps, command.omega_radps
-    after, _ = arc_step(positions, headings, v_out, omega_out, dt)
+    after, _ = exact_arc(positions, headings, v_out, omega_out, dt)
     slack = barriers(after, distance) - (1.0 - gamma * dt) * barriers(positions, distance)
     assert slack.min() >= -ROUNDING
 
@@ -266,9 +282,11 @@ def test_a_robust_row_holds_whatever_the_neighbour_does(
         omega_max_radps=8.0,
         execute=executed_by_wheels_batch,
     )
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        command.v_mps = 0.0  # type: ignore[misc]  # a certified command is not edited
     if len(b) and b[0] > unfloored[0]:
         return  # the escape floor binds: the robot backs out, no one-step guarantee
-    chord = command.v_mps * chord_direction(
+    chord = command.v_mps * chord_per_unit_speed(
         np.array([heading]), np.array([command.omega_radps]), dt
     )
     if len(b) and (A @ chord[0])[0] > b[0] + 1e-12:
@@ -276,7 +294,7 @@ def test_a_robust_row_holds_whatever_the_neighbour_does(
         # unicycle cannot retreat sideways): it stops, and nothing is guaranteed.
         assert command.v_mps == 0.0
         return
-    mine, _ = arc_step(
+    mine, _ = exact_arc(
         positions[:1],
         np.array([heading]),
         np.array([command.v_mps]),
@@ -350,7 +368,7 @@ def test_the_interval_is_exact_along_the_chord() -> None:
     exactly the speed that closes half the barrier budget."""
     positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
     rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
-    direction = chord_direction(np.array([0.0, np.pi]), np.zeros(2), 0.033)
+    direction = chord_per_unit_speed(np.array([0.0, np.pi]), np.zeros(2), 0.033)
     lo, hi = speed_interval_batch(rows, direction)
     h = (DS + 0.001) ** 2 - DS**2
     expected = 0.5 * h / (2.0 * (DS + 0.001))
@@ -364,7 +382,7 @@ def test_the_clip_keeps_the_largest_safe_speed() -> None:
     positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
     rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
     headings, omega = np.array([0.1, np.pi]), np.array([1.0, 0.0])
-    _, hi = speed_interval_batch(rows, chord_direction(headings, omega, 0.033))
+    _, hi = speed_interval_batch(rows, chord_per_unit_speed(headings, omega, 0.033))
     motion = certify_motion_batch(
         rows,
         headings,
@@ -378,6 +396,180 @@ def test_the_clip_keeps_the_largest_safe_speed() -> None:
     assert motion.clipped[0] and not motion.clipped[1]
     np.testing.assert_allclose(motion.v_mps[0], hi[0], rtol=1e-9)
     assert motion.v_mps[0] > 0.0
+
+
+def test_backing_away_keeps_the_allowed_negative_speed() -> None:
+    """The interval's lower end is a speed too: a robot backing away from a neighbour
+    keeps its reverse speed (up to the box), and one with a neighbour 1 mm behind it gets
+    exactly the reverse speed that row allows, not 0 (0 is the fallback's answer)."""
+    gap = DS + 0.001
+    facing = np.array([[0.0, 0.0], [gap, 0.0]])
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(facing)
+    headings, omega = np.array([0.0, np.pi]), np.zeros(2)  # each faces the other
+    # Robot 0 asks -0.1 m/s (allowed: kept); robot 1 -0.5 m/s, beyond the box: -alpha.
+    v = certify_speed_batch(rows, headings, np.array([-0.1, -0.5]), omega, 0.033)
+    np.testing.assert_array_equal(v, [-0.1, -ALPHA])
+
+    sandwiched = np.array([[0.0, 0.0], [gap, 0.0], [-gap, 0.0]])
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(sandwiched)
+    allowed = -0.5 * (gap**2 - DS**2) / (2.0 * gap)  # half the budget of the row behind
+    lo, _ = speed_interval_batch(rows, chord_per_unit_speed(np.zeros(3), np.zeros(3), 0.033))
+    np.testing.assert_allclose(lo[0], allowed, rtol=1e-12)
+    motion = certify_motion_batch(
+        rows,
+        np.zeros(3),
+        np.array([-0.15, 0.0, 0.0]),
+        np.zeros(3),
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=executed_by_wheels_batch,
+    )
+    assert motion.clipped[0] and motion.v_mps[0] < 0.0
+    np.testing.assert_allclose(motion.v_mps[0], allowed, rtol=1e-9)
+
+
+def test_the_box_along_a_diagonal_chord_allows_more_speed() -> None:
+    """The box bounds each component: along a 45-degree chord, |v| up to sqrt(2) alpha."""
+    rows = CertificateRows(np.zeros((4, 0, 2)), np.zeros((4, 0)), np.zeros((4, 0), bool), ALPHA)
+    headings = np.array([0.25 * np.pi, 0.0, 0.5 * np.pi, np.pi / 3.0])
+    lo, hi = speed_interval_batch(rows, chord_per_unit_speed(headings, np.zeros(4), 0.033))
+    expected = [math.sqrt(2.0) * ALPHA, ALPHA, ALPHA, ALPHA / math.sin(np.pi / 3.0)]
+    np.testing.assert_allclose(hi, expected, rtol=1e-12)
+    np.testing.assert_allclose(lo, -hi, rtol=1e-12)
+
+
+def test_a_robot_with_no_speed_left_along_its_chord_still_turns_in_place() -> None:
+    """Robot 0 inside Ds of a neighbour ahead and one behind: no speed along its chord
+    meets both rows (the interval is empty), so it turns in place (its centre does not
+    move, which is always allowed) rather than stop turning."""
+    positions = np.array([[0.0, 0.0], [0.9 * DS, 0.0], [-0.9 * DS, 0.0]])
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
+    lo, hi = speed_interval_batch(rows, chord_per_unit_speed(np.zeros(3), np.zeros(3), 0.033))
+    assert lo[0] > hi[0]
+    motion = certify_motion_batch(
+        rows,
+        np.zeros(3),
+        np.array([0.2, 0.0, 0.0]),
+        np.array([3.0, 0.0, 0.0]),
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert motion.v_mps[0] == 0.0 and motion.omega_radps[0] == 3.0
+    # The bare certificate says 0 for an empty interval; the turn finds no chord either.
+    speeds = certify_speed_batch(rows, np.zeros(3), np.array([0.2, 0.0, 0.0]), np.zeros(3), 0.033)
+    assert speeds[0] == 0.0
+    turned = certify_motion_batch(
+        rows,
+        np.zeros(3),
+        np.array([0.2, 0.0, 0.0]),
+        np.array([3.0, 0.0, 0.0]),
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert turned.v_mps[0] == 0.0 and turned.omega_radps[0] == 3.0
+
+
+def test_inside_ds_a_robot_may_back_out_but_not_slide_along() -> None:
+    """Robot 0 inside Ds of a neighbour ahead: backing out is allowed (its row's bound is
+    negative, the interval excludes 0 but not reverse speeds). Robot 2 inside Ds of a
+    neighbour exactly to its left, heading +x: no speed along its chord changes the
+    distance, and none meets the row, so it gets 0."""
+    positions = np.array([[0.0, 0.0], [0.9 * DS, 0.0], [5.0, 0.0], [5.0, 0.9 * DS]])
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
+    lo, hi = speed_interval_batch(rows, chord_per_unit_speed(np.zeros(4), np.zeros(4), 0.033))
+    assert lo[0] == -ALPHA and -ALPHA < hi[0] < 0.0
+    assert lo[2] > hi[2]
+    v = certify_speed_batch(rows, np.zeros(4), np.array([-0.15, 0.0, 0.1, 0.0]), np.zeros(4), 0.033)
+    assert v[0] == -0.15 and v[2] == 0.0
+    # Standing still is not a command to bend: the turn leaves v = 0 to the certificate,
+    # which backs robot 0 out (the closest allowed speed).
+    motion = certify_motion_batch(
+        rows,
+        np.zeros(4),
+        np.zeros(4),
+        np.zeros(4),
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert not motion.turned.any()
+    assert motion.v_mps[0] == pytest.approx(hi[0], rel=1e-9) and motion.v_mps[0] < 0.0
+
+
+def test_a_planar_velocity_too_slow_to_get_out_is_made_faster() -> None:
+    """Inside Ds of a neighbour ahead, backing out at 6 mm/s is too slow for the row (it
+    asks for 1.5 times that): the certificate projects it to the closest velocity that
+    backs out fast enough."""
+    positions = np.array([[0.0, 0.0], [0.9 * DS, 0.0]])
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
+    slow = np.array([[-0.006, 0.0], [0.0, 0.0]])
+    lo, _ = speed_interval_batch(rows, slow)
+    assert 1.0 < lo[0] < 2.0
+    certified, changed = certify_planar_batch(rows, slow)
+    (row,) = np.flatnonzero(rows.used[0])
+    assert changed[0] and rows.A[0, row] @ certified[0] <= rows.b[0, row]
+    np.testing.assert_allclose(certified[0], lo[0] * slow[0], rtol=1e-9)
+
+
+def test_one_robots_planar_certificate_is_its_batch_of_one() -> None:
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(
+        np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+    )
+    batch, changed = certify_planar_batch(rows, np.array([[0.2, 0.1], [0.0, 0.1]]))
+    one = robot_rows(rows.A[0][rows.used[0]], rows.b[0][rows.used[0]], ALPHA)
+    velocity, clipped = certify_planar(one, np.array([0.2, 0.1]))
+    assert velocity.shape == (2,) and clipped == changed[0] and clipped and not changed[1]
+    np.testing.assert_array_equal(velocity, batch[0])
+
+
+def test_a_robot_the_turn_cannot_move_keeps_its_turn_rate() -> None:
+    """At exactly Ds, facing the neighbour: no chord of the turn cone moves it; it keeps
+    its own turn rate and speed 0, and nothing was cut by the clip."""
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(
+        np.array([[0.0, 0.0], [DS, 0.0]])
+    )
+    motion = certify_motion_batch(
+        rows,
+        np.array([0.0, np.pi]),
+        np.array([0.2, 0.0]),
+        np.array([0.5, 0.0]),
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert motion.turned[0] and not motion.clipped[0]
+    assert (motion.v_mps[0], motion.omega_radps[0]) == (0.0, 0.5)
+
+
+@settings(max_examples=200, deadline=None, derandomize=True)
+@given(
+    seed=seeds,
+    scale=st.sampled_from([0.0, 1e-9, 1e-4, 1.0]),
+    dt=steps_s,
+)
+def test_arc_step_is_the_exact_arc(seed: int, scale: float, dt: float) -> None:
+    """The step the simulator takes (and the certificate's chord form) is the closed-form
+    arc, tiny turn rates included; headings wrap to [-pi, pi)."""
+    rng = np.random.default_rng(seed)
+    count = 8
+    positions = rng.uniform(-1.0, 1.0, (count, 2))
+    headings = rng.uniform(-np.pi, np.pi, count)
+    headings[0] = np.pi - 1e-3  # turning across the wrap
+    v = rng.uniform(-0.5, 0.5, count)
+    omega = scale * rng.uniform(-10.0, 10.0, count)
+    omega[0] = 8.0
+    moved, turned = arc_step(positions, headings, v, omega, dt)
+    expected, expected_heading = exact_arc(positions, headings, v, omega, dt)
+    np.testing.assert_allclose(moved, expected, rtol=0, atol=1e-15)
+    assert np.all((turned >= -np.pi) & (turned < np.pi))
+    np.testing.assert_allclose(turned, expected_heading, atol=1e-12)
 
 
 def test_a_saturated_turn_rate_is_certified_as_executed() -> None:
@@ -397,18 +589,34 @@ def test_a_saturated_turn_rate_is_certified_as_executed() -> None:
         omega_max_radps=8.0,
         execute=executed_by_wheels_batch,
     )
-    _, hi = speed_interval_batch(rows, chord_direction(headings, np.array([8.0, 0.0]), 0.033))
+    _, hi = speed_interval_batch(rows, chord_per_unit_speed(headings, np.array([8.0, 0.0]), 0.033))
     np.testing.assert_allclose(motion.omega_radps[0], 8.0, rtol=1e-12)
     np.testing.assert_allclose(motion.v_mps[0], hi[0], rtol=1e-9)
     assert motion.v_mps[0] > 0.0
 
 
 def test_a_passing_command_is_kept_bit_for_bit() -> None:
-    rows = CertificateRows(np.zeros((2, 0, 2)), np.zeros((2, 0)), np.zeros((2, 0), bool), ALPHA)
-    v, omega = np.array([0.15, -0.1]), np.array([1.3, -7.9])
-    v_t, omega_t, turned = chord_turn_batch(rows, np.array([0.3, 2.0]), v, omega, 0.033, 8.0)
+    """Any command inside its interval, at its ends too (robots 2 and 3 drive at exactly
+    the box along +x, forward and backward): not turned, not clipped, the same floats."""
+    rows = CertificateRows(np.zeros((4, 0, 2)), np.zeros((4, 0)), np.zeros((4, 0), bool), ALPHA)
+    headings = np.array([0.3, 2.0, 0.0, 0.0])
+    v, omega = np.array([0.15, -0.1, ALPHA, -ALPHA]), np.array([1.3, -7.9, 0.0, 0.0])
+    v_t, omega_t, turned = chord_turn_batch(rows, headings, v, omega, 0.033, 8.0)
     assert not turned.any()
     assert np.array_equal(v_t, v) and np.array_equal(omega_t, omega)
+    motion = certify_motion_batch(
+        rows,
+        headings,
+        v,
+        omega,
+        0.033,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v_, w_: (v_, w_),
+    )
+    assert not motion.turned.any() and not motion.clipped.any()
+    np.testing.assert_allclose(motion.v_mps, v, rtol=1e-11)
+    assert np.array_equal(motion.omega_radps, omega)
 
 
 def test_the_turn_bends_the_arc_instead_of_braking() -> None:
@@ -441,6 +649,142 @@ def test_the_turn_bends_the_arc_instead_of_braking() -> None:
     assert turn.turned[0] and turn.v_mps[0] > 0.19 and turn.omega_radps[0] > 0.0
 
 
+@pytest.mark.parametrize("side", [1.0, -1.0])
+@pytest.mark.parametrize(("dt", "off_axis_deg"), [(0.033, 85.0), (0.05, 80.0)])
+@pytest.mark.parametrize("frame", [0.0, 1.0])
+@pytest.mark.parametrize("reverse", [False, True])
+def test_the_turn_bends_either_way_within_the_turn_rate_limit(
+    side: float, dt: float, off_axis_deg: float, frame: float, reverse: bool
+) -> None:
+    """Moving along ``frame`` (forward, or backing up while facing the other way) with a
+    neighbour 1 mm outside Ds at 85 (80) degrees to its right (left): going straight
+    closes on it; the closest allowed chord turns about 5 (10) degrees away, inside the
+    7.6 (11.5) degrees a step of 8 rad/s allows, keeps nearly full speed, and ends on the
+    row's boundary (the closest chord, not a shorter one)."""
+    bearing = frame - side * np.radians(off_axis_deg)
+    neighbour = (DS + 0.001) * np.array([np.cos(bearing), np.sin(bearing)])
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(
+        np.array([[0.0, 0.0], neighbour])
+    )
+    heading = frame + np.pi if reverse else frame
+    speed = -0.2 if reverse else 0.2
+    motion = certify_motion_batch(
+        rows,
+        np.array([heading, bearing + np.pi]),
+        np.array([speed, 0.0]),
+        np.zeros(2),
+        dt,
+        turn=True,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert motion.turned[0] and not motion.clipped[0]
+    assert abs(motion.v_mps[0]) > 0.19 and np.sign(motion.v_mps[0]) == np.sign(speed)
+    turn = side * motion.omega_radps[0] * dt / 2.0  # the chord's angle, away from it
+    assert np.radians(90.0 - off_axis_deg - 0.5) < turn <= np.radians(90.0 - off_axis_deg)
+    chord = (
+        motion.v_mps[0] * chord_per_unit_speed(np.array([heading]), motion.omega_radps[:1], dt)[0]
+    )
+    (row,) = np.flatnonzero(rows.used[0])
+    assert abs(rows.A[0, row] @ chord - rows.b[0, row]) <= 1e-10
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        motion.turned = motion.turned  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    ("omega_max", "dt", "off_axis_deg"), [(8.0, 0.033, 80.0), (100.0, 0.05, 45.0)]
+)
+def test_the_turn_never_bends_beyond_the_turn_rate_limit(
+    omega_max: float, dt: float, off_axis_deg: float
+) -> None:
+    """Getting clear of a neighbour 80 degrees to the right would take a 10-degree bend;
+    a step of 8 rad/s allows 7.6: the turn stays within it. A fast turner (100 rad/s,
+    50 ms: past a quarter turn, where the cone is capped at 0.49 pi) bends the full 45
+    degrees a neighbour 45 degrees to its right asks for."""
+    bearing = -np.radians(off_axis_deg)
+    neighbour = (DS + 0.001) * np.array([np.cos(bearing), np.sin(bearing)])
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(
+        np.array([[0.0, 0.0], neighbour])
+    )
+    motion = certify_motion_batch(
+        rows,
+        np.array([0.0, bearing + np.pi]),
+        np.array([0.2, 0.0]),
+        np.zeros(2),
+        dt,
+        turn=True,
+        omega_max_radps=omega_max,
+        execute=lambda v, omega: (v, omega),
+    )
+    assert motion.turned[0]
+    turn = motion.omega_radps[0] * dt / 2.0
+    limit = min(0.5 * omega_max * dt, 0.49 * np.pi)
+    assert 0.0 < turn <= limit + 1e-12
+    if limit > np.radians(90.0 - off_axis_deg):
+        assert turn == pytest.approx(np.radians(90.0 - off_axis_deg), abs=np.radians(0.5))
+
+
+def test_the_certificate_never_calls_the_compiled_kernels(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Agents run without numba: the certificate's projections take the numpy path."""
+
+    def forbidden(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the certificate called a compiled kernel")
+
+    monkeypatch.setattr(_kernels, "project_batch", forbidden)
+    positions = np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(positions)
+    certify_planar_batch(rows, np.array([[0.2, 0.1], [-0.2, 0.0]]))
+    chord_turn_batch(rows, np.array([0.1, np.pi]), np.array([0.2, 0.2]), np.zeros(2), 0.033, 8.0)
+
+
+def test_the_arc_margin_bounds_how_far_an_arc_leaves_its_chord() -> None:
+    """|v omega| dt^2 / 8 (0.3 mm at 0.28 m/s, 8 rad/s, 33 ms), the sagitta to leading
+    order: measured on the exact arc, at the middle of the step."""
+    v, omega, dt = 0.28, 8.0, 0.033
+    assert arc_margin_m(v, omega, dt) == pytest.approx(v * omega * dt * dt / 8.0, rel=1e-15)
+    assert arc_margin_m(-v, omega, dt) == arc_margin_m(v, -omega, dt) > 0.0
+    start = np.zeros((1, 2))
+    end, _ = exact_arc(start, [0.0], [v], [omega], dt)
+    middle, _ = exact_arc(start, [0.0], [v], [omega], dt / 2.0)
+    chord = end[0] / np.linalg.norm(end[0])
+    off = abs(chord[0] * middle[0, 1] - chord[1] * middle[0, 0])  # distance to the chord
+    assert off <= arc_margin_m(v, omega, dt) <= off * 1.01
+
+
+def test_wheels_that_creep_when_turning_in_place_make_the_fallback_stop() -> None:
+    """Wheels that add 5 cm/s to every command (a bad calibration): at exactly Ds from a
+    neighbour ahead no forward speed passes, and turning in place creeps forward too,
+    so the robot stops: no speed, no turn."""
+    rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(
+        np.array([[0.0, 0.0], [DS, 0.0]])
+    )
+    motion = certify_motion_batch(
+        rows,
+        np.array([0.0, 0.5 * np.pi]),
+        np.array([0.3, 0.0]),
+        np.array([2.0, 0.0]),
+        0.033,
+        turn=False,
+        omega_max_radps=8.0,
+        execute=lambda v, omega: (v + 0.05, omega),
+    )
+    assert (motion.v_mps[0], motion.omega_radps[0]) == (0.0, 0.0)
+
+
+def test_the_planar_certificate_takes_the_closest_velocity_in_the_box() -> None:
+    """Beyond the box in one component: the closest velocity inside it keeps the other
+    component (not the whole velocity scaled down)."""
+    rows = CertificateRows(np.zeros((5, 0, 2)), np.zeros((5, 0)), np.zeros((5, 0), bool), ALPHA)
+    asked = np.array([[0.1, 0.3], [0.1, -0.3], [0.3, 0.1], [-0.3, 0.1], [0.1, -0.15]])
+    certified, changed = certify_planar_batch(rows, asked)
+    np.testing.assert_allclose(
+        certified,
+        [[0.1, ALPHA], [0.1, -ALPHA], [ALPHA, 0.1], [-ALPHA, 0.1], [0.1, -0.15]],
+        atol=1e-15,
+    )
+    np.testing.assert_array_equal(changed, [True, True, True, True, False])
+
+
 def test_saturating_trim_falls_back_to_turning_in_place_or_stopping() -> None:
     """With trim, cutting v can saturate the other wheel; what is executed still passes."""
     wheels = WheelCalibration(gain=0.8, trim=0.3, limit=0.3)
@@ -456,7 +800,7 @@ def test_saturating_trim_falls_back_to_turning_in_place_or_stopping() -> None:
         omega_max_radps=8.0,
         execute=lambda v, w: executed_by_wheels_batch(v, w, wheels),
     )
-    after, _ = arc_step(positions, np.array([0.0, np.pi]), motion.v_mps, motion.omega_radps, 0.05)
+    after, _ = exact_arc(positions, np.array([0.0, np.pi]), motion.v_mps, motion.omega_radps, 0.05)
     assert barriers(after)[0] >= -ROUNDING
 
 

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from cbfswarm import CbfSwarmError
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.agent.rows import RowTerms
+from cbfswarm.agent.shares import AgentShares, ShareConfig
 from cbfswarm.cbf import FilterParams, FilterStatus, no_bind_radius_m
 from tests.support.builders import (
     MAX_SPEED_MPS,
@@ -233,3 +234,18 @@ def test_bad_arguments_raise_project_errors(kwargs: dict, call: dict | None) -> 
 def test_batch_shape_mismatch_raises() -> None:
     with pytest.raises(ValueError, match="desired"):
         _filter(1.0).filter_batch(np.zeros((3, 2)), np.zeros((2, 2)))
+
+
+def test_a_neighbour_at_the_very_same_point_makes_the_robot_brake() -> None:
+    """Two robots at one point: the pair row has a zero normal and a negative bound, so
+    no velocity meets it. The 2-D projection skips zero rows; the filter must not
+    return the desired velocity as optimal (it did), but brake."""
+    local = _filter(1.0)
+    result = local.filter(np.zeros(2), np.array([0.1, 0.05]), np.zeros((1, 2)))
+    assert result.rows.impossible
+    assert result.status is FilterStatus.INFEASIBLE
+    np.testing.assert_array_equal(result.velocity, [0.0, 0.0])
+    shares = AgentShares("r0", local.params, ShareConfig("zero"), 0.033)
+    step = shares.step(0, np.zeros(2), np.array([0.1, 0.05]), {"r1": np.zeros(2)}, {})
+    assert step.status is FilterStatus.INFEASIBLE
+    np.testing.assert_array_equal(step.velocity, [0.0, 0.0])

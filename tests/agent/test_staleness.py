@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -59,6 +60,54 @@ def test_lost_or_unheard_neighbours_are_taken_alone_moving_until_they_must_have_
     assert trust.safety_distance_m[3] == pytest.approx(DS + v_max * 1.0)
     # Never announced an agent: may move any time.
     assert trust.neighbor_speed_mps[4] == pytest.approx(v_max)
+
+
+def test_the_default_thresholds_are_the_documented_ones() -> None:
+    """0.1 s to stale, 1 s to take the whole row, 1 s of coasting (docs/faults.md)."""
+    assert StalenessPolicy(DS, ALPHA) == POLICY
+
+
+def test_a_predicted_own_pose_counts_as_new_up_to_its_error() -> None:
+    trust = POLICY.assess([0.05, 0.95], own_age_s=0.5, own_error_m=0.01)
+    np.testing.assert_allclose(
+        trust.safety_distance_m, DS + 0.01 + math.sqrt(2) * ALPHA * np.array([0.05, 0.95])
+    )
+    # Only the neighbours' ages count toward stale and static (the own pose is new).
+    np.testing.assert_array_equal(trust.stale, [False, True])
+    np.testing.assert_array_equal(trust.uncooperative, [False, False])
+    assert POLICY.assess([0.05], own_age_s=0.06).stale[0]  # without a prediction it does
+
+
+def test_a_lost_neighbour_within_its_horizon_moves_for_its_poses_age_only() -> None:
+    v_max = math.sqrt(2) * ALPHA
+    trust = POLICY.assess([0.2, 0.0], cooperative=[False, False], lost_for_s=[0.5, 0.5])
+    np.testing.assert_allclose(trust.safety_distance_m, [DS + v_max * 0.2, DS])
+    np.testing.assert_allclose(trust.neighbor_speed_mps, [v_max, v_max])
+
+
+def test_the_thresholds_are_strict_and_the_policy_is_frozen() -> None:
+    """Exactly stale_after_s old is not stale yet; lost exactly motion_horizon_s ago is
+    stopped; equal stale and static thresholds are allowed."""
+    assert not POLICY.assess([0.1]).stale[0] and POLICY.assess([0.1001]).stale[0]
+    assert not POLICY.assess([1.0]).uncooperative[0] and POLICY.assess([1.001]).uncooperative[0]
+    lost = POLICY.assess([0.0, 0.0], cooperative=[False, False], lost_for_s=[1.0, 0.999])
+    np.testing.assert_allclose(lost.neighbor_speed_mps, [0.0, math.sqrt(2) * ALPHA])
+    StalenessPolicy(DS, ALPHA, stale_after_s=0.5, static_after_s=0.5)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        POLICY.stale_after_s = 1.0  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        lost.stale = lost.stale  # type: ignore[misc]
+
+
+def test_a_negative_age_counts_as_zero_and_an_alive_agent_is_never_lost() -> None:
+    """Clock skew can make a pose look newer than now: age 0. A lost_for given for an
+    agent whose token is declared again does not make it stopped."""
+    v_max = math.sqrt(2) * ALPHA
+    assert POLICY.assess([-0.5]).safety_distance_m[0] == DS
+    assert POLICY.assess([-0.5], own_age_s=0.15).stale[0]  # 0 + 0.15, not -0.35
+    trust = POLICY.assess([2.0], cooperative=[True], lost_for_s=[3.0])
+    assert trust.safety_distance_m[0] == pytest.approx(DS + v_max * 2.0)
+    assert trust.uncooperative[0] and trust.neighbor_speed_mps[0] == pytest.approx(v_max)
 
 
 def test_bad_thresholds_are_rejected() -> None:
