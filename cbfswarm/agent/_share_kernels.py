@@ -125,6 +125,14 @@ def message(usage, target, dual, relaxation):
 
 
 @_jit
+def penalty(rho, n0, n1):
+    """The ADMM penalty ``rho / ||a||^2`` of a row; 0 for a zero row (two robots at one
+    point: no direction to price, and the robot brakes on that row anyway)."""
+    norm_sq = n0 * n0 + n1 * n1
+    return rho / norm_sq if norm_sq > 0.0 else 0.0
+
+
+@_jit
 def side_share(rule, is_lo, bound, lo_lo, lo_hi, q_lo, q_hi, w_old, s_old):
     """One robot's share of a pair at a tick: the share rules, written once (the agent's
     :class:`~cbfswarm.agent.shares.AgentShares` calls it for its side of each pair, the
@@ -475,7 +483,7 @@ def _adaptive_step(
         row_normal[r, 0] = sign * normal[p, 0]
         row_normal[r, 1] = sign * normal[p, 1]
         row_target[r] = (s_lo[p] - w_lo[p]) if is_lo else (s_hi[p] - w_hi[p])
-        row_penalty[r] = rho / (normal[p, 0] * normal[p, 0] + normal[p, 1] * normal[p, 1])
+        row_penalty[r] = penalty(rho, normal[p, 0], normal[p, 1])
         row_share[r] = y_lo[p] if is_lo else y_hi[p]
         row_reach[r] = reach[p]
         row_pair[r] = p

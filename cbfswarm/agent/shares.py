@@ -490,7 +490,7 @@ class _Exchange:
         self.states.append(state)
         self.shares.append(share)
         self.targets.append(state.s - state.w)
-        self.penalties.append(self.rho / (row[0] * row[0] + row[1] * row[1]))
+        self.penalties.append(sk.penalty(self.rho, row[0], row[1]))
 
     def normals(self) -> FloatArray:
         return np.array(self.rows, dtype=np.float64).reshape(-1, 2)
