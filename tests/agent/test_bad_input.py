@@ -43,6 +43,11 @@ ROBOT = "r0"
 NEIGHBOR = "r1"
 ARENA_M = 5.0
 GOAL = (1.0, 0.0)
+SHARE_WAIT_S = 0.02
+"""How long the rig's agents wait for the neighbour's adaptive-responsibility message of
+the last tick. The neighbour is a liveliness token, not an agent: no such message ever
+comes, both agents fall back alike on every tick, and the default 1 s wait made each of
+the fuzz test's 60 examples a second longer, waiting for nothing."""
 FUZZ = settings(
     max_examples=60,
     deadline=None,
@@ -231,7 +236,13 @@ def rig() -> Iterator[Rig]:
             declared.append(tool.liveliness().declare_token(wire.alive_key(swarm, NEIGHBOR)))
         agents = [
             Agent(
-                AgentOptions(ROBOT, swarm, clock="lockstep", arena_half_size_m=ARENA_M),
+                AgentOptions(
+                    ROBOT,
+                    swarm,
+                    clock="lockstep",
+                    arena_half_size_m=ARENA_M,
+                    share_wait_s=SHARE_WAIT_S,
+                ),
                 config,
                 agent_session,
             )
