@@ -372,7 +372,11 @@ def test_a_motion_capture_recording_is_resampled_and_keeps_goal_changes(
                     publisher.put(wire.status_key("lab", robot), status.encode())
                 time.sleep(dt)
             wait_until(lambda: recorder.drops.total == 0, what="nothing dropped")
-            time.sleep(0.3)  # the last samples in flight
+            # The last samples in flight: until the recorder has written all 2 x 40 poses
+            # and statuses (the file's counts are checked below).
+            wait_until(
+                lambda: recorder._writer.messages >= 160, timeout_s=30, what="160 messages written"
+            )
         finally:
             recorder.stop()
     run = load_run(open_recording(path), SimConfig(dt_s=dt), lone_baseline=False)
