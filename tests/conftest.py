@@ -10,7 +10,8 @@ child process it started and left running is killed and fails the test.
 
 ``scripts/test`` runs the suite on every core (pytest-xdist, ``--dist loadgroup``):
 :func:`pytest_collection_modifyitems` keeps on one worker, one after another, the tests
-that share a fixture broader than a test and the namespace-bed tests.
+that share a fixture broader than a test, the namespace-bed tests, and the big realtime
+swarms (marked ``realtime_swarm``).
 """
 
 from __future__ import annotations
@@ -138,12 +139,17 @@ _SHARED_SCOPES = ("class", "module", "package", "session")
 
 def _groups_of(item: pytest.Item) -> list[str]:
     """What ties ``item`` to other tests: a fixture of this suite broader than a test
-    (built once per worker, so its users go to one worker) and the netbed marker."""
+    (built once per worker, so its users go to one worker) and the netbed and
+    realtime_swarm markers (one such test at a time per marker)."""
     found = []
     if item.get_closest_marker("netbed") is not None:
         # Eight-robot swarms in namespace beds (router, simulator, coordinator and eight
         # agents each): one bed at a time, as in a serial run.
         found.append("netbed")
+    if item.get_closest_marker("realtime_swarm") is not None:
+        # The other big swarms on the wall clock: never two of them side by side (two
+        # cores, 16 agents and a browser...), at most one beside one bed.
+        found.append("realtime_swarm")
     info = getattr(item, "_fixtureinfo", None)
     for name, definitions in (info.name2fixturedefs if info is not None else {}).items():
         definition = definitions[-1]

@@ -199,6 +199,7 @@ def test_lockstep_adaptive_swarm_with_lost_and_late_share_messages(tmp_path: Pat
     assert metrics["simulator"]["timeouts"] == 0
 
 
+@pytest.mark.realtime_swarm
 def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:
     out = tmp_path / "realtime"
     done = launch(

@@ -11,9 +11,13 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 from cbfswarm import wire
 from cbfswarm.wire.session import open_session
 from tests.support.launching import DS, assert_all_stopped, kill_everything, launch, launch_argv
+
+pytestmark = pytest.mark.realtime_swarm  # 16, 8 and 6 agents on the wall clock
 
 
 def test_a_lossy_late_link_keeps_the_swarm_safe_and_it_still_finishes(tmp_path: Path) -> None:

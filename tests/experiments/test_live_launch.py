@@ -15,6 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cbfswarm import wire
 from cbfswarm.sim.trajectory import Trajectory
@@ -27,6 +28,8 @@ from tests.support.launching import (
     launch_argv,
 )
 from tests.support.waiting import wait_until
+
+pytestmark = pytest.mark.realtime_swarm  # realtime launches, goto and client timeouts
 
 ROOT = Path(__file__).resolve().parents[2]
 CLIENT = ROOT / "docs" / "examples" / "client.py"

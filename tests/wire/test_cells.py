@@ -59,6 +59,7 @@ def test_cell_size_defaults_above_the_sensing_radius() -> None:
 SUMMARY = re.compile(r"(\d+) pose messages received \(([\d.]+) per s")
 
 
+@pytest.mark.realtime_swarm
 def test_a_swarm_on_cells_is_safe_and_each_agent_hears_one_cell(tmp_path: Path) -> None:
     """Realtime swarm whose agents hear only their own cell: it finishes without
     collisions, and what an agent receives per tick is its cell's

@@ -68,6 +68,7 @@ class _Ticks:
             return min(self.seen, key=lambda item: abs(item[0] - when_s))[1]
 
 
+@pytest.mark.realtime_swarm
 def test_the_live_view_shows_a_running_swarm_in_chromium(tmp_path: Path) -> None:
     out = tmp_path / "swarm"
     shot = tmp_path / "view16.png"
