@@ -94,8 +94,12 @@ def test_live_goals_last_for_the_run_and_the_launch_ends_at_them(tmp_path: Path)
     # goal; a later one stuck but the launch then waited for the scenario's goals (to
     # --max-steps, "all goals reached False"), trajectory.npz kept the old goals; goto
     # r99 blamed the endpoint; the 100 m goto arena let a 50 m goal through.
+    # A 2 m circle (not the default 1 m): r0 and r3 cross 4 m, so they are still on their
+    # way while this test's goto processes start and r2 reaches its live goal; with 2 m
+    # less to go, a loaded machine let the launch end at the last goal before `later`
+    # could be sent, or before `nobody` and `far` were answered.
     out = tmp_path / "live"
-    with launched(out, "--max-steps", "4000") as (launcher, endpoint, lines):
+    with launched(out, "--max-steps", "4000", "--radius", "2") as (launcher, endpoint, lines):
         early = goto(endpoint, "r1", "0.3", "0.3", "--timeout", "60", "--wait")
         assert early.returncode == 0, early.stderr
         assert "r1 accepted goal (0.30, 0.30)" in early.stdout
@@ -108,7 +112,7 @@ def test_live_goals_last_for_the_run_and_the_launch_ends_at_them(tmp_path: Path)
         assert "no robot 'r99' in swarm 'swarm': its robots are r0, r1, r2, r3" in nobody.stderr
         far = goto(endpoint, "r0", "50", "0", "--timeout", "30")
         assert far.returncode == 1
-        assert "outside the arena (+/-2" in far.stderr  # the circle's extent + 1 m
+        assert "outside the arena (+/-4" in far.stderr  # twice the circle's extent
         launcher.wait(timeout=300)
         assert launcher.returncode == 0, launcher.stderr.read() if launcher.stderr else ""
     assert_all_stopped(out)
