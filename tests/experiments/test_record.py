@@ -348,15 +348,30 @@ def test_a_motion_capture_recording_is_resampled_and_keeps_goal_changes(
     changed half-way; the report samples the poses every dt."""
     path = tmp_path / "mocap.mcap"
     dt = 0.05
-    with session_pair() as (publisher, subscriber, _):
+    with session_pair() as (relay, subscriber, _):
         recorder = SwarmRecorder(subscriber, path, "lab").start()
+        # Each robot's pose and status publishers, used once the recorder's subscriptions
+        # have reached them (the first step's four messages went to nobody before that
+        # on a loaded machine).
+        senders = {
+            robot: (
+                relay.declare_publisher(wire.pose_key("lab", robot)),
+                relay.declare_publisher(wire.status_key("lab", robot)),
+            )
+            for robot in ("db1", "db2")
+        }
         try:
+            wait_until(
+                lambda: all(p.matching_status.matching for ps in senders.values() for p in ps),
+                timeout_s=30,
+                what="the recorder's subscriptions known to the relay",
+            )
             for step in range(40):
                 goal_x = 1.0 if step < 20 else -1.0
                 for index, robot in enumerate(("db1", "db2")):
                     x, y = 0.01 * step, 0.5 * index
                     mocap = wire.Pose(robot, time.time(), "world", x, y, 0.0, "mocap")
-                    publisher.put(wire.pose_key("lab", robot), mocap.encode())
+                    senders[robot][0].put(mocap.encode())
                     status = wire.AgentStatus(
                         robot=robot,
                         stamp_s=time.time(),
@@ -369,7 +384,7 @@ def test_a_motion_capture_recording_is_resampled_and_keeps_goal_changes(
                         goal_x_m=goal_x,
                         goal_y_m=y,
                     )
-                    publisher.put(wire.status_key("lab", robot), status.encode())
+                    senders[robot][1].put(status.encode())
                 time.sleep(dt)
             wait_until(lambda: recorder.drops.total == 0, what="nothing dropped")
             # The last samples in flight: until the recorder has written all 2 x 40 poses
@@ -378,6 +393,9 @@ def test_a_motion_capture_recording_is_resampled_and_keeps_goal_changes(
                 lambda: recorder._writer.messages >= 160, timeout_s=30, what="160 messages written"
             )
         finally:
+            for pair in senders.values():
+                for sender in pair:
+                    sender.undeclare()
             recorder.stop()
     run = load_run(open_recording(path), SimConfig(dt_s=dt), lone_baseline=False)
     assert run.mode == "poses"
