@@ -11,7 +11,7 @@ child process it started and left running is killed and fails the test.
 ``scripts/test`` runs the suite on every core (pytest-xdist, ``--dist loadgroup``):
 :func:`pytest_collection_modifyitems` keeps on one worker, one after another, the tests
 that share a fixture broader than a test, the namespace-bed tests, and the big realtime
-swarms (marked ``realtime_swarm``).
+swarms (marked ``realtime_swarm``): :mod:`tests.support.parallel`.
 """
 
 from __future__ import annotations
@@ -19,14 +19,14 @@ from __future__ import annotations
 import os
 import signal
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 import zenoh
 
 from cbfswarm import wire
-from tests.support import messages, waiting
+from tests.support import messages, parallel, waiting
 from tests.support.netbed import make_bed
 from tests.support.zenoh import session_pair
 
@@ -134,64 +134,11 @@ def _no_child_outlives_its_test() -> Iterator[None]:
 # Parallel runs (pytest-xdist)
 # --------------------------------------------------------------------------------------
 
-_SHARED_SCOPES = ("class", "module", "package", "session")
-
-
-def _groups_of(item: pytest.Item) -> list[str]:
-    """What ties ``item`` to other tests: a fixture of this suite broader than a test
-    (built once per worker, so its users go to one worker) and the netbed and
-    realtime_swarm markers (one such test at a time per marker)."""
-    found = []
-    if item.get_closest_marker("netbed") is not None:
-        # Eight-robot swarms in namespace beds (router, simulator, coordinator and eight
-        # agents each): one bed at a time, as in a serial run.
-        found.append("netbed")
-    if item.get_closest_marker("realtime_swarm") is not None:
-        # The other big swarms on the wall clock: never two of them side by side (two
-        # cores, 16 agents and a browser...), at most one beside one bed.
-        found.append("realtime_swarm")
-    info = getattr(item, "_fixtureinfo", None)
-    for name, definitions in (info.name2fixturedefs if info is not None else {}).items():
-        definition = definitions[-1]
-        if definition.scope not in _SHARED_SCOPES:
-            continue
-        if not getattr(definition.func, "__module__", "").startswith("tests."):
-            continue  # pytest's and plugins' own (tmp_path_factory, event loops)
-        if definition.scope in ("class", "module"):
-            parent = item.getparent(pytest.Class if definition.scope == "class" else pytest.Module)
-            where = parent.nodeid if parent is not None else item.nodeid
-        else:
-            where = definition.baseid
-        found.append(f"{name}:{where}")  # no "@": xdist splits the group name off at it
-    return found
-
-
-def _merge(groups: Sequence[list[str]]) -> dict[str, str]:
-    """Every group name to one name per connected set (a test in two groups joins them:
-    xdist gives each test one group)."""
-    parent: dict[str, str] = {}
-
-    def root(name: str) -> str:
-        while parent.setdefault(name, name) != name:
-            name = parent[name]
-        return name
-
-    for names in groups:
-        for other in names[1:]:
-            a, b = root(names[0]), root(other)
-            if a != b:
-                parent[max(a, b)] = min(a, b)
-    return {name: root(name) for names in groups for name in names}
-
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Under ``--dist loadgroup``, an ``xdist_group`` for the tests that must share a
-    worker (see :func:`_groups_of`); the others go wherever a worker is free."""
-    if not config.pluginmanager.has_plugin("xdist"):
-        return
-    groups = [_groups_of(item) for item in items]
-    merged = _merge(groups)
-    for item, names in zip(items, groups, strict=True):
-        if names:
-            item.add_marker(pytest.mark.xdist_group(merged[names[0]]))
+    worker (:func:`tests.support.parallel.groups_of`); the others go wherever a worker
+    is free."""
+    if config.pluginmanager.has_plugin("xdist"):
+        parallel.assign_groups(items)
