@@ -7,6 +7,11 @@ A test module takes what it shares with others from here (fixtures) or from
 Every test also gets two guards (autouse): the signal handlers it found are restored
 afterwards (the CLI's ``main`` may change SIGINT's when it was started ignored), and a
 child process it started and left running is killed and fails the test.
+
+``scripts/test`` runs the suite on every core (pytest-xdist, ``--dist loadgroup``):
+:func:`pytest_collection_modifyitems` keeps on one worker, one after another, the tests
+that share a fixture broader than a test, the namespace-bed tests, and the big realtime
+swarms (marked ``realtime_swarm``): :mod:`tests.support.parallel`.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import pytest
 import zenoh
 
 from cbfswarm import wire
-from tests.support import messages, waiting
+from tests.support import messages, parallel, waiting
 from tests.support.netbed import make_bed
 from tests.support.zenoh import session_pair
 
@@ -123,3 +128,17 @@ def _no_child_outlives_its_test() -> Iterator[None]:
         except (ProcessLookupError, ChildProcessError):
             pass
     assert not left, f"child processes outlived the test (killed): {left}"
+
+
+# --------------------------------------------------------------------------------------
+# Parallel runs (pytest-xdist)
+# --------------------------------------------------------------------------------------
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Under ``--dist loadgroup``, an ``xdist_group`` for the tests that must share a
+    worker (:func:`tests.support.parallel.groups_of`); the others go wherever a worker
+    is free."""
+    if config.pluginmanager.has_plugin("xdist"):
+        parallel.assign_groups(items)
