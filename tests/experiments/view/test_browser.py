@@ -18,6 +18,7 @@ import pytest
 from PIL import Image
 
 from cbfswarm import wire
+from cbfswarm.coordinator.goals import GoalIssuer
 from cbfswarm.experiments.observe import STATUS_COLOURS
 from cbfswarm.sim.trajectory import Trajectory
 from cbfswarm.wire.session import open_session
@@ -63,29 +64,45 @@ class _Ticks:
         with self.lock:
             self.seen.append((time.time(), {p.robot: (p.x_m, p.y_m) for p in tick.poses}))
 
-    def nearest(self, when_s: float) -> dict[str, tuple[float, float]]:
+    def around(
+        self, when_s: float, *, before_s: float, after_s: float
+    ) -> list[dict[str, tuple[float, float]]]:
+        """The poses of the ticks received from ``before_s`` before to ``after_s`` after."""
         with self.lock:
-            return min(self.seen, key=lambda item: abs(item[0] - when_s))[1]
+            return [p for t, p in self.seen if when_s - before_s <= t <= when_s + after_s]
+
+    def last(self) -> dict[str, tuple[float, float]]:
+        with self.lock:
+            return self.seen[-1][1]
 
 
 @pytest.mark.realtime_swarm
 def test_the_live_view_shows_a_running_swarm_in_chromium(tmp_path: Path) -> None:
     out = tmp_path / "swarm"
     shot = tmp_path / "view16.png"
-    with running_swarm(out, SWARM_16) as (launcher, _):
+    # --hold: on a loaded machine Chromium may come up after the robots are home, so the
+    # swarm must stay up; the binding pairs are then made on demand by sending every
+    # robot across the circle once the page draws.
+    with running_swarm(out, SWARM_16, "--hold") as (launcher, _):
         endpoint = endpoint_of_running(out)
         ticks = _Ticks()
         session = open_session(listen=[], connect=[endpoint])
         view = ViewProcess([*CLI, "view", "--connect", endpoint, "--port", "0"])
         try:
             subscriber = session.declare_subscriber(wire.sim_tick_key("swarm"), ticks)
-            with chromium_page() as page:
+            with chromium_page() as page, GoalIssuer(session, "swarm", "test") as issuer:
                 page.goto(view.url)
                 page.wait_for_function(
                     "() => { const v = window.cbfswarmView;"
                     f" return v.frames >= 30 && v.drawn.length === {SWARM_16}"
-                    " && v.frame.pairs.length > 0 && v.chartPoints >= 20; }",
-                    timeout=60_000,
+                    " && v.chartPoints >= 20; }",
+                    timeout=120_000,
+                )
+                if not page.evaluate("() => window.cbfswarmView.frame.pairs.length > 0"):
+                    for robot, (x, y) in ticks.last().items():
+                        issuer.send(robot, -x, -y)
+                page.wait_for_function(
+                    "() => window.cbfswarmView.frame.pairs.length > 0", timeout=120_000
                 )
                 page.evaluate("() => { window.cbfswarmView.hold = true; }")  # one frame
                 page.screenshot(path=str(shot))
@@ -103,12 +120,16 @@ def test_the_live_view_shows_a_running_swarm_in_chromium(tmp_path: Path) -> None
     frame, drawn = state["frame"], state["drawn"]
     ids = [f"r{i}" for i in range(SWARM_16)]
     assert sorted(r["id"] for r in drawn) == sorted(ids)
-    # Where the simulator had the robots when the frame was made (robots move at most
-    # 0.2 * sqrt(2) m/s: the frame's poses are at most a tick or two old).
-    truth = ticks.nearest(frame["t"])
+    # Each robot is drawn at a pose the simulator gave it shortly before the frame (on
+    # a loaded machine the view may lag the test's own subscriber by a second or so,
+    # hence a window in time, and an exact match in place).
+    recent = ticks.around(frame["t"], before_s=3.0, after_s=1.0)
+    assert recent, "no simulator tick near the frame's time"
     for robot in frame["robots"]:
-        x, y = truth[robot["id"]]
-        assert np.hypot(robot["x"] - x, robot["y"] - y) < 0.1, (robot, x, y)
+        gap = min(
+            np.hypot(robot["x"] - p[robot["id"]][0], robot["y"] - p[robot["id"]][1]) for p in recent
+        )
+        assert gap < 1e-6, (robot, gap)
         assert robot["goal"] is not None and robot["token"] is not None
     # The screenshot shows each robot in its status colour where the page drew it.
     _check_drawn(shot, drawn)
