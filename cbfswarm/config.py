@@ -28,6 +28,8 @@ from cbfswarm.errors import InvalidParameterError
 
 __all__ = [
     "CERTIFICATES",
+    "DEFAULT_HOLD_STEPS",
+    "MIN_AUTO_HOLD_S",
     "CONTROLLERS",
     "DEADLOCK_RULES",
     "DYNAMICS",
@@ -66,6 +68,14 @@ DEADLOCK_RULES: tuple[DeadlockRule, ...] = ("none", "right_hand")
 CERTIFICATES: tuple[CertificateMode, ...] = ("turn", "clip", "none")
 RESPONSIBILITIES: tuple[Responsibility, ...] = ("auto", "half", "adaptive")
 SHARE_RANGES: tuple[ShareRange, ...] = ("auto", "zero", "anchor")
+
+DEFAULT_HOLD_STEPS = 4
+"""Realtime: a command may act this many control steps after its pose (the default hold):
+long enough for one late pose or command on a busy machine, short enough that a robot
+whose agent froze stops within a few centimetres."""
+MIN_AUTO_HOLD_S = 0.1
+"""The default hold is at least this long (s): pose-to-command latency of a loaded 2-core
+machine's swarm is tens of milliseconds."""
 
 
 def setting(
@@ -191,6 +201,12 @@ class SwarmConfig:
             :func:`cbfswarm.agent.shares.resolve_share_range`).
         speed_limit: ``box`` (``|u|_inf <= alpha``, the seed's) or ``disc``
             (``||u|| <= alpha``, a 32-gon inside the circle).
+        command_hold_s: Realtime: how long one command may act after the own pose it
+            was computed from (s); the simulator and the wheel drivers brake a robot
+            whose command is older (``WheelCommand.valid_until_s``), and the filter and
+            the certificate cover that whole window (:mod:`cbfswarm.agent.timing`).
+            ``None``: :data:`DEFAULT_HOLD_STEPS` control steps, at least
+            :data:`MIN_AUTO_HOLD_S`, at most ``1 / gamma``.
     """
 
     filter: FilterName = setting(
@@ -325,6 +341,17 @@ class SwarmConfig:
         choices=SPEED_LIMITS,
     )
 
+    command_hold_s: float | None = setting(
+        None,
+        "--command-hold",
+        "realtime: how long one command may act after the own pose it was computed from, "
+        "in s; the simulator and the wheel drivers brake a robot whose command is older, "
+        "and the filter and the certificate cover that window (gamma * hold <= 1)",
+        metavar="S",
+        shown_default=f"{DEFAULT_HOLD_STEPS} control steps, at least {MIN_AUTO_HOLD_S} s, "
+        "at most 1/gamma",
+    )
+
     def __post_init__(self) -> None:
         _choice("deadlock", self.deadlock, DEADLOCK_RULES)
         _choice("filter", self.filter, FILTERS)
@@ -346,11 +373,37 @@ class SwarmConfig:
         _validation.positive("omega_max_radps", self.omega_max_radps)
         if self.point_distance_m is not None:
             _validation.positive("point_distance_m", self.point_distance_m)
+        if self.command_hold_s is not None:
+            _validation.positive("command_hold_s", self.command_hold_s)
+            if self.gamma_per_s * self.command_hold_s > 1.0:
+                # A command held that long with gamma beyond 1/hold can cross h = 0
+                # (single integrators: h(t) >= (1 - gamma t) h(0) only for gamma t <= 1).
+                raise InvalidParameterError(
+                    "command_hold_s",
+                    self.command_hold_s,
+                    f"must be at most 1/gamma = {1.0 / self.gamma_per_s:g} s",
+                )
         self.mapper_config()
         if self.share_range == "anchor":
             problem = anchor_problem(self)
             if problem is not None:
                 raise InvalidParameterError("share_range", "anchor", f"{problem}; use zero or auto")
+
+    @property
+    def hold_s(self) -> float:
+        """How long one realtime command may act after the own pose it was computed from
+        (s): ``command_hold_s``, or :data:`DEFAULT_HOLD_STEPS` steps (at least
+        :data:`MIN_AUTO_HOLD_S`, at most ``1 / gamma``)."""
+        if self.command_hold_s is not None:
+            return self.command_hold_s
+        return min(max(DEFAULT_HOLD_STEPS * self.dt_s, MIN_AUTO_HOLD_S), 1.0 / self.gamma_per_s)
+
+    def window_s(self, clock: str) -> float:
+        """How long one command acts, as the filter and the certificate must cover it
+        (s): one step in lockstep (the simulator holds each command exactly ``dt``),
+        the hold time in realtime (a command acts until it expires, however late the
+        next one is)."""
+        return self.hold_s if clock == "realtime" else self.dt_s
 
     def filter_params(self) -> FilterParams:
         """The filters' parameters."""

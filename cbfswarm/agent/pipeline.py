@@ -109,6 +109,9 @@ class RobotController:
             Duckietown's default calibration, as the simulator's robots.
         exact_shares: Adaptive responsibility's data are exact (lockstep without
             faults: :func:`~cbfswarm.agent.shares.resolve_share_range`).
+        window_s: How long one command acts, which the certificate covers (s): ``dt``
+            (``None``) in lockstep, the hold time in realtime
+            (:meth:`~cbfswarm.config.SwarmConfig.window_s`).
     """
 
     def __init__(
@@ -118,9 +121,12 @@ class RobotController:
         compiled: bool | None = None,
         execute: Execute = default_execute,
         exact_shares: bool = True,
+        window_s: float | None = None,
     ) -> None:
         self.config = config
         self.robot = robot
+        self.window_s = config.dt_s if window_s is None else window_s
+        """How long one command acts (s): the certificate's horizon."""
         self.commander = make_commander(config)
         self.resolver = make_deadlock_resolver(config, [robot])
         self.filter = make_local_filter(config, compiled)
@@ -147,7 +153,7 @@ class RobotController:
                 0.0,
                 0.1,
                 1.0,
-                self.config.dt_s,
+                self.window_s,
                 turn=True,
                 omega_max_radps=self.config.omega_max_radps,
                 execute=self.execute,
@@ -222,7 +228,7 @@ class RobotController:
                     heading_rad,
                     float(v_a[0]),
                     float(omega_a[0]),
-                    self.config.dt_s,
+                    self.window_s,
                     turn=self.config.certificate == "turn",
                     omega_max_radps=self.config.omega_max_radps,
                     execute=self.execute,

@@ -119,6 +119,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "[default: the simulator's 30]",
     )
     group.add_argument(
+        "--ignore-expiry",
+        action="store_true",
+        help="the simulator applies each wheel command past its deadline (until the next one "
+        "or its 1 s watchdog), as before commands expired: for comparisons only, unsafe on an "
+        "overloaded machine",
+    )
+    group.add_argument(
         "--pose-source",
         choices=("frames", "cells", "poses"),
         default="frames",

@@ -64,6 +64,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         f"Duckiebot's own safety stop [default: {defaults.wheel_timeout_s:g}]",
     )
     group.add_argument(
+        "--ignore-expiry",
+        action="store_true",
+        help="realtime: apply each wheel command until the next one (or --wheel-timeout) even "
+        "past its valid_until deadline, as before commands expired: for comparisons only, "
+        "unsafe on an overloaded machine",
+    )
+    group.add_argument(
         "--start-timeout",
         type=options.positive_float,
         default=defaults.start_timeout_s,
@@ -117,6 +124,7 @@ def serve(args: argparse.Namespace, scenario: Any, config: Any, session: Any) ->
         wheel_timeout_s=args.wheel_timeout,
         lost_timeout_s=args.lost_timeout,
         hold=args.hold,
+        enforce_expiry=not args.ignore_expiry,
         faults=options.faults_from_args(args),
         cell_size_m=(
             (args.cell_size or default_cell_size_m(config.effective_sensing_radius_m()))

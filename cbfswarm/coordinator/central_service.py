@@ -225,6 +225,13 @@ class CentralService:
         self.report.solves += 1
         self.report.solve_times_s.append(result.solve_time_s)
         now = time.time()
+        # Realtime: the solve is as old as its oldest pose; an agent may act on it for
+        # the hold time from then, and brakes after (lockstep holds one tick exactly).
+        valid_until = (
+            min(poses[r].stamp_s for r in robots) + self.config.hold_s
+            if self.clock == "realtime"
+            else None
+        )
         for i, robot in enumerate(robots):
             if robot not in ticks or robot not in desired:
                 continue
@@ -238,6 +245,7 @@ class CentralService:
                 active_rows=int(result.active_rows[i]),
                 solve_time_s=result.solve_time_s,
                 share_rows=_share_rows(result, i) if shares else (),
+                valid_until_s=valid_until,
             )
             publishers[robot].put(answer.encode())
 

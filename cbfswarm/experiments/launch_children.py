@@ -179,6 +179,8 @@ def child_processes(
         value = getattr(args, name, None)
         if value is not None:
             simulator_flags += [flag, str(value)]
+    if getattr(args, "ignore_expiry", False):
+        simulator_flags.append("--ignore-expiry")
     hold = bool(getattr(args, "hold", False))
     arena_m = getattr(args, "arena", None) or arena_of(scenario)
     # The scenario's goals were decided now: a live goal sent from now on is newer.

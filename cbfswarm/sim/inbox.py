@@ -325,21 +325,31 @@ def held_segments(
     begin_s: float,
     end_s: float,
     dt_s: float,
+    expires_at: Callable[[WheelCommand], float] | None = None,
 ) -> list[Segment]:
     """One robot's step from ``begin_s`` to ``end_s`` (monotonic clock) as stretches of
     the command in force: ``in_force`` until the first arrival, each arrival from its
-    arrival time on, as a real robot's wheels act on a command as soon as it comes. The
-    wall-clock stretches are scaled to the step's simulated ``dt_s``."""
+    arrival time on, as a real robot's wheels act on a command as soon as it comes. With
+    ``expires_at`` (a command's deadline on the same clock, ``inf`` for none), a command
+    acts only until then and the robot brakes after (``None`` stretches). The wall-clock
+    stretches are scaled to the step's simulated ``dt_s``."""
     span = end_s - begin_s
-    segments: list[Segment] = []
-    at, current = begin_s, in_force
-    for arrived_s, command in arrivals:
-        moment = min(max(arrived_s, at), end_s)
-        if moment > at and span > 0:
-            segments.append((dt_s * (moment - at) / span, current))
-        at, current = moment, command
     if span <= 0:
+        current: WheelCommand | None = in_force if not arrivals else arrivals[-1][1]
         return [(dt_s, current)]
-    if end_s > at:
-        segments.append((dt_s * (end_s - at) / span, current))
+    moments: list[tuple[float, WheelCommand | None]] = [(begin_s, in_force)]
+    for arrived_s, arrived in arrivals:
+        moments.append((min(max(arrived_s, moments[-1][0]), end_s), arrived))
+    segments: list[Segment] = []
+    for k, (start, held) in enumerate(moments):
+        stop = moments[k + 1][0] if k + 1 < len(moments) else end_s
+        if stop <= start:
+            continue
+        cut = stop
+        if held is not None and expires_at is not None:
+            cut = min(max(expires_at(held), start), stop)
+        if cut > start:
+            segments.append((dt_s * (cut - start) / span, held))
+        if stop > cut:
+            segments.append((dt_s * (stop - cut) / span, None))
     return segments

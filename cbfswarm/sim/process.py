@@ -63,7 +63,7 @@ from cbfswarm.sim.runner import SimConfig
 from cbfswarm.sim.saturation import WheelLimits
 from cbfswarm.sim.scenarios import Scenario
 from cbfswarm.sim.trajectory import Trajectory
-from cbfswarm.sim.wheels import integrate_commands, integrate_held
+from cbfswarm.sim.wheels import deadlines, integrate_commands, integrate_held
 from cbfswarm.wire import (
     DEFAULT_SWARM,
     WheelCommand,
@@ -117,6 +117,11 @@ class SimulatorOptions:
             not 0.
         hold: Keep running after every robot reached its goal (and past ``max_steps``)
             until stopped: a swarm for integration work (``cbfswarm launch --hold``).
+        enforce_expiry: Realtime: a command acts only until its
+            ``WheelCommand.valid_until_s`` (then the robot brakes), as the wheel drivers
+            do; ``False`` applies it until the next one or ``wheel_timeout_s`` (the
+            behaviour before commands expired, kept for comparisons: unsafe when the
+            machine is overloaded).
     """
 
     swarm: str = DEFAULT_SWARM
@@ -129,6 +134,7 @@ class SimulatorOptions:
     cell_size_m: float | None = None
     lost_timeout_s: float = 30.0
     hold: bool = False
+    enforce_expiry: bool = True
 
     def __post_init__(self) -> None:
         validate_id("swarm", self.swarm)
@@ -170,6 +176,8 @@ class SimulatorReport:
             (no liveliness token for ``lost_timeout_s``) or ``start_timeout``.
         watchdog_stops: Realtime: robot-ticks braked because the robot's latest command
             was older than ``wheel_timeout_s`` (the driver-side watchdog).
+        expired_stops: Realtime: robot-ticks that ended braked because the command in
+            force had passed its ``valid_until_s`` (no newer command in time).
         faults: Fault-injection counters (offered, dropped, delayed, reordered, failed)
             when faults were injected, else ``None``.
         saturated_commands: Wheel commands beyond the robots' limits (cut to them).
@@ -190,6 +198,7 @@ class SimulatorReport:
     started: bool
     end_reason: str
     watchdog_stops: int = 0
+    expired_stops: int = 0
     faults: dict[str, int] | None = None
     saturated_commands: int = 0
     goal_changes: int = 0
@@ -232,6 +241,7 @@ class SimulatorProcess:
         for robot in scenario.robot_ids:
             wheels_key(swarm, robot)
         self._watchdog_stops = 0
+        self._expired_stops = 0
         self._limits = WheelLimits.from_config(config)
         self._goal_changes = 0
 
@@ -488,6 +498,8 @@ class SimulatorProcess:
                     or command.pose_stamp_s < stamp_s
                 ):
                     missed += 1
+            # Deadlines are on the pose stamps' clock (this process's wall clock).
+            expires_at = deadlines(now_wall - now) if self.options.enforce_expiry else None
             positions, headings = integrate_held(
                 positions,
                 headings,
@@ -498,7 +510,12 @@ class SimulatorProcess:
                 now,
                 self.config.dynamics,
                 self._limits,
+                expires_at,
             )
+            if expires_at is not None:
+                self._expired_stops += sum(
+                    c is not None and expires_at(c) < now for c in commands
+                )
             in_force = commands
             record.add_step(positions, headings, now - loop_start)
             last_step_at = now
@@ -573,6 +590,7 @@ class SimulatorProcess:
             started=started,
             end_reason=end,
             watchdog_stops=self._watchdog_stops,
+            expired_stops=self._expired_stops,
             faults=self._publisher.fault_stats(),
             saturated_commands=inbox.saturated,
             goal_changes=self._goal_changes,

@@ -9,6 +9,9 @@ wall-clock time in which each command acted from the moment it arrived (realtime
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -17,9 +20,21 @@ from cbfswarm.sim.saturation import WheelLimits
 from cbfswarm.sim.world import integrate_single_integrator, integrate_unicycle
 from cbfswarm.wire import WheelCommand
 
-__all__ = ["integrate_commands", "integrate_held"]
+__all__ = ["deadlines", "integrate_commands", "integrate_held"]
 
 FloatArray = NDArray[np.float64]
+
+
+def deadlines(wall_minus_monotonic_s: float) -> Callable[[WheelCommand], float]:
+    """A command's ``valid_until_s`` (wall clock, the pose stamps') on the monotonic
+    clock, ``inf`` without one: the ``expires_at`` of :func:`integrate_held`."""
+
+    def expires_at(command: WheelCommand) -> float:
+        if command.valid_until_s is None:
+            return math.inf
+        return command.valid_until_s - wall_minus_monotonic_s
+
+    return expires_at
 
 
 def integrate_commands(
@@ -57,18 +72,23 @@ def integrate_held(
     end_s: float,
     dynamics: str,
     limits: WheelLimits,
+    expires_at: Callable[[WheelCommand], float] | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """Realtime: the wall-clock time since the last step, in which each command acted
     from the moment it arrived (real wheels do not wait for a tick, nor stop when the
-    simulator is late), ``None`` (watchdog, agent gone) braking throughout; exact
-    over every stretch. Agents predict their own poses on that same clock."""
+    simulator is late) until it expired (``expires_at``: its deadline on the monotonic
+    clock; ``None``: commands never expire), ``None`` (watchdog, agent gone) braking
+    throughout; exact over every stretch. Agents predict their own poses on that same
+    clock."""
     dt = end_s - begin_s
     positions, headings = positions.copy(), headings.copy()
     for i, command in enumerate(latest):
         segments = (
             [(dt, None)]
             if command is None
-            else held_segments(in_force[i], arrivals.get(i, []), begin_s, end_s, dt)
+            else held_segments(
+                in_force[i], arrivals.get(i, []), begin_s, end_s, dt, expires_at
+            )
         )
         for duration, held in segments:
             if held is not None and duration > 0.0:

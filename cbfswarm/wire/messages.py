@@ -168,6 +168,10 @@ class WheelCommand(MessageBase):
         vy_mps: Planar velocity y, m/s, or ``None``.
         pose_stamp_s: ``Pose.stamp_s`` of the own pose the command was computed from, so
             the receiver can measure pose-to-command latency; ``None`` if unknown.
+        valid_until_s: The latest time the command may act, on the clock of the pose
+            stamps (``pose_stamp_s`` plus the agent's hold time): the simulator and the
+            wheel driver brake the robot from then on unless a newer command came;
+            ``None``: no deadline (the receiver's own watchdog applies).
     """
 
     robot: str = wire_field("r", ROBOT)
@@ -180,6 +184,7 @@ class WheelCommand(MessageBase):
     vx_mps: float | None = wire_field("vx", optional(SPEED), default=None)
     vy_mps: float | None = wire_field("vy", optional(SPEED), default=None)
     pose_stamp_s: float | None = wire_field("ps", optional(STAMP), default=None)
+    valid_until_s: float | None = wire_field("vu", optional(STAMP), default=None)
 
 
 @message("goal")
@@ -414,6 +419,9 @@ class SafeVelocity(MessageBase):
             (lockstep unicycles: what the agent certifies its wheels' motion against),
             flattened ``(a_x, a_y, b)`` triples meaning ``a_x w_x + a_y w_y <= b`` (a in
             m, b in m^2/s); empty when not sent.
+        valid_until_s: The latest time the agent may act on it, on the clock of the
+            pose stamps (the stamp of the oldest pose of the solve plus the hold time):
+            past it the agent brakes instead; ``None``: no deadline.
     """
 
     robot: str = wire_field("r", ROBOT)
@@ -425,6 +433,7 @@ class SafeVelocity(MessageBase):
     active_rows: int = wire_field("ac", int_check, default=0)
     solve_time_s: float = wire_field("st", DURATION, default=0.0)
     share_rows: tuple[float, ...] = wire_field("sr", _check_share_rows, default=(), to_wire=list)
+    valid_until_s: float | None = wire_field("vu", optional(STAMP), default=None)
 
 
 def _worst_pose_item_bytes() -> int:

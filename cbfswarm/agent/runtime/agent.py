@@ -48,6 +48,7 @@ from cbfswarm.agent.runtime.pose_sources import PoseSource, SourceLink, make_pos
 from cbfswarm.agent.runtime.share_link import ShareLink
 from cbfswarm.agent.runtime.status import StatusInputs, agent_status
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
+from cbfswarm.agent.timing import ClockWatch, CommandWindow
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
 from cbfswarm.errors import InvalidParameterError
@@ -113,14 +114,21 @@ class Agent:
         self.driver = driver or SimWheelDriver(
             session, self.swarm, self.robot, faults=options.faults
         )
+        realtime = options.clock == "realtime"
+        self.hold_s: float | None = config.hold_s if realtime else None
+        """Realtime: how long each command may act after its own pose (s)."""
+        horizon = options.motion_horizon_s
+        if horizon is None:
+            horizon = self.driver.motion_horizon_s(config.hold_s)
         self.staleness = StalenessPolicy(
             config.safety_distance_m,
             config.max_speed_mps,
             options.stale_after_s,
             options.static_after_s,
-            options.motion_horizon_s,
+            horizon,
             config.speed_limit,
         )
+        self.clock_watch = ClockWatch()
         # The anchored share range needs every command executed: lockstep, no faults.
         exact = options.clock == "lockstep" and not (options.faults and options.faults.active)
         # Certified against what this robot's own wheels execute (its driver's calibration).
@@ -130,6 +138,7 @@ class Agent:
             compiled=options.compiled_kernels,
             execute=self.driver.executed,
             exact_shares=exact,
+            window_s=config.window_s(options.clock),
         )
         self.motion = MotionLog()
         """The commands sent: the realtime step predicts its own pose with them."""
@@ -194,6 +203,7 @@ class Agent:
         self._trust: NeighborTrust | None = None
         self._woken: asyncio.Event | None = None
         self._stale_pose_logged_s = -math.inf
+        self._brake_logged_s = -math.inf
         self._next_status_s = -math.inf
         self._started = time.monotonic()
         self._last: StepCommand | None = None
@@ -339,6 +349,12 @@ class Agent:
         assert self.source is not None
         own = self.neighbors.get(self.robot)
         now, now_wall = time.monotonic(), time.time()
+        jump = self.clock_watch.jump_s(now, now_wall)
+        if jump is not None:
+            # Ages and deadlines computed across the jump are wrong: brake this step.
+            self.report.clock_jumps += 1
+            self._brake_for("clock_jump", f"wall clock jumped {jump:+.3f} s: braking")
+            return
         if own is not None and own.tick is not None and self.report.run_started_s is None:
             self.report.run_started_s = now
         own_age = None if own is None else own.age_s(now, now_wall)
@@ -475,8 +491,20 @@ class Agent:
             self.report.infeasible += 1
         single = self.config.dynamics == "single"
         planar = (float(command.safe[0]), float(command.safe[1])) if single else None
+        valid_until = self._deadline(own)
+        if valid_until is not None and valid_until <= time.time():
+            # Computed too late to act at all within its own pose's hold time.
+            self.report.overrun_steps += 1
+            self._brake_for(
+                "overrun",
+                f"step finished {time.time() - valid_until:.3f} s after its command's "
+                f"deadline (hold {self.hold_s} s after its own pose): braking",
+            )
+            return
         self.driver.send(
-            DriveCommand(command.v_mps, command.omega_radps, planar, tick, own.stamp_s)
+            DriveCommand(
+                command.v_mps, command.omega_radps, planar, tick, own.stamp_s, valid_until
+            )
         )
         self.motion.record(SentCommand(time.time(), command.v_mps, command.omega_radps, planar))
         self._tick = tick if tick is not None else self._tick + 1
@@ -488,6 +516,26 @@ class Agent:
         if self.options.clock == "lockstep" or period is None or now >= self._next_status_s:
             self._next_status_s = now + (period or 0.0)
             self._publish_status(own, neighbor_positions)
+
+    def _deadline(self, own: NeighborPose) -> float | None:
+        """Realtime: the command's ``valid_until_s`` (its own pose's stamp plus the hold
+        time, no later than the centralized answer's own deadline); lockstep: none."""
+        if self.hold_s is None:
+            return None
+        deadline = CommandWindow(own.stamp_s, self.hold_s).valid_until_s
+        if self.central is not None and self.central.valid_until_s is not None:
+            deadline = min(deadline, self.central.valid_until_s)
+        return deadline
+
+    def _brake_for(self, token: str, message: str) -> None:
+        """Stop the wheels, report ``token`` in the status and say why (rate-limited)."""
+        self._stop()
+        self._last = None
+        now = time.monotonic()
+        if now - self._brake_logged_s >= 1.0:
+            self._brake_logged_s = now
+            self._note_error(message)
+        self._publish_status(None, filter_status=token)
 
     async def _step_without_local_filter(
         self,
@@ -514,6 +562,7 @@ class Agent:
             )
         step_tick = self._tick + 1 if tick is None else tick
         answer = await self.central.ask(step_tick, float(desired[0]), float(desired[1]))
+        self.report.expired_answers = self.central.expired
         if answer is None:
             self.report.central_timeouts += 1
             self._note_error(f"no safe velocity for tick {step_tick}: braking")

@@ -65,6 +65,10 @@ class CentralClient:
         self.timeout_s = timeout_s
         self.last_tick = 0
         """The agent's last step (answers far ahead of it are dropped)."""
+        self.valid_until_s: float | None = None
+        """The deadline of the answer :meth:`ask` returned last (``None``: none)."""
+        self.expired = 0
+        """Realtime: answers not used because their ``valid_until_s`` had passed."""
         self._answers: dict[int, wire.SafeVelocity] = {}
         self._arrived: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -109,9 +113,17 @@ class CentralClient:
             robot=self.robot, stamp_s=time.time(), tick=tick, vx_mps=vx_mps, vy_mps=vy_mps
         )
         self._publisher.put(request.encode())
+        self.valid_until_s = None
         if not self.lockstep:
             recent = [k for k in self._answers if k >= tick - MAX_ANSWER_AGE_TICKS]
-            return self._answers[max(recent)] if recent else None
+            if not recent:
+                return None
+            answer = self._answers[max(recent)]
+            if answer.valid_until_s is not None and answer.valid_until_s <= time.time():
+                self.expired += 1  # solved on poses too old to act on: brake
+                return None
+            self.valid_until_s = answer.valid_until_s
+            return answer
         assert self._arrived is not None
         deadline = time.monotonic() + self.timeout_s
         while tick not in self._answers:

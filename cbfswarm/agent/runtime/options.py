@@ -42,7 +42,10 @@ class AgentOptions:
             the simulator's frame of the grid cell it is in, so what it receives does
             not grow with the swarm (:mod:`cbfswarm.wire.cells`).
         stale_after_s, static_after_s, motion_horizon_s: The stale-data rule's
-            thresholds (s), see :mod:`cbfswarm.agent.staleness`.
+            thresholds (s), see :mod:`cbfswarm.agent.staleness`; ``motion_horizon_s``
+            ``None``: the driver's (:meth:`~cbfswarm.agent.runtime.drivers.base.
+            WheelDriver.motion_horizon_s`: the hold time in the simulator, which
+            enforces command deadlines; a Duckiebot's own 1 s stop on hardware).
         liveliness_grace_s: A robot seen without a liveliness token for longer than this
             after its first pose is taken with full responsibility (s).
         own_pose_timeout_s: Realtime: with no pose of its own for longer than this, the
@@ -81,7 +84,7 @@ class AgentOptions:
     pose_source: Literal["poses", "frames", "cells"] = "poses"
     stale_after_s: float = 0.1
     static_after_s: float = 1.0
-    motion_horizon_s: float = 1.0
+    motion_horizon_s: float | None = None
     liveliness_grace_s: float = 1.0
     own_pose_timeout_s: float = 0.5
     own_error_m: float = 0.001
@@ -105,6 +108,13 @@ class AgentReport:
     goals_rejected: int = 0
     central_timeouts: int = 0
     """Steps braked because the centralized filter's answer did not come in time."""
+    overrun_steps: int = 0
+    """Realtime steps braked because the command would have expired before it was sent
+    (the step started or finished too late for its own pose's hold time)."""
+    clock_jumps: int = 0
+    """Realtime steps braked because the wall clock jumped against the monotonic one."""
+    expired_answers: int = 0
+    """Central filter: safe velocities dropped because their deadline had passed."""
     last_error: str | None = None
     solve_times_s: list[float] = field(default_factory=list)
     pose_messages: int = 0
@@ -152,6 +162,9 @@ class AgentReport:
             "goals_accepted": self.goals_accepted,
             "goals_rejected": self.goals_rejected,
             "central_timeouts": self.central_timeouts,
+            "overrun_steps": self.overrun_steps,
+            "clock_jumps": self.clock_jumps,
+            "expired_answers": self.expired_answers,
             "step_errors": self.step_errors,
             "stale_pose_steps": self.stale_pose_steps,
             "stale_neighbor_steps": self.stale_neighbor_steps,

@@ -51,7 +51,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from cbfswarm.agent.mapper import WheelCalibration
-from cbfswarm.agent.runtime.drivers.base import DriveCommand, WheelDriver
+from cbfswarm.agent.runtime.drivers.base import CommandWatchdog, DriveCommand, WheelDriver
 from cbfswarm.errors import (
     ConfigError,
     InvalidParameterError,
@@ -63,6 +63,7 @@ __all__ = [
     "CALIBRATION_DIR",
     "DEFAULT_SWITCHBOARD_PORT",
     "EXTRA_INSTALL",
+    "ROBOT_SIDE_STOP_S",
     "WHEELS_TOPIC",
     "DuckiebotConnection",
     "DuckiebotLinkReport",
@@ -76,6 +77,9 @@ log = logging.getLogger("cbfswarm.agent.runtime.drivers.duckiebot")
 EXTRA_INSTALL = "pip install 'cbfswarm[duckiebot]'"
 DEFAULT_SWITCHBOARD_PORT = 11911
 """DTPS port of a real Duckiebot's switchboard (``DEFAULT_ROBOT_SWITCHBOARD_PORT``)."""
+ROBOT_SIDE_STOP_S = 1.0
+"""A Duckiebot's own wheel driver stops the motors about this long after its last command
+(robot-side behaviour: what is left when the agent's whole process is frozen) (s)."""
 CALIBRATION_DIR = Path("/data/config/calibrations/kinematics")
 """Where a Duckiebot keeps its kinematics calibration (``<vehicle>.yaml``)."""
 WHEELS_TOPIC = ("actuator", "wheels", "base", "pwm_filtered")
@@ -351,7 +355,15 @@ class DuckiebotWheelDriver(WheelDriver):
         self._connected = False
         self._closed = threading.Event()
         self._last_warning_s = -math.inf
-        self._connect_at_start()
+        self.watchdog = CommandWatchdog(
+            lambda: self._publish(0.0, 0.0), name=f"duckiebot-watchdog-{self.vehicle}"
+        )
+        """Zeroes the wheels when a command passes its deadline (``expired`` counts it)."""
+        try:
+            self._connect_at_start()
+        except BaseException:
+            self.watchdog.close()
+            raise
         self._monitor = threading.Thread(
             target=self._watch, name=f"duckiebot-link-{self.vehicle}", daemon=True
         )
@@ -369,18 +381,27 @@ class DuckiebotWheelDriver(WheelDriver):
         return self.link.last_error
 
     def send(self, command: DriveCommand) -> None:
-        """Send ``command``'s ``(v, omega)`` as duty cycles of this robot's calibration."""
+        """Send ``command``'s ``(v, omega)`` as duty cycles of this robot's calibration;
+        the watchdog zeroes them at its ``valid_until_s`` unless a newer command came."""
         self._publish(*self.duty_cycles(command.v_mps, command.omega_radps))
+        self.watchdog.arm(command.valid_until_s)
 
     def stop(self) -> None:
         """Command zero duty cycles (non-blocking; the agent may call it every period)."""
+        self.watchdog.disarm()
         self._publish(0.0, 0.0)
+
+    def motion_horizon_s(self, hold_s: float) -> float:
+        """A frozen agent process freezes this driver's watchdog too: then the robot's own
+        wheel driver stops it, about :data:`ROBOT_SIDE_STOP_S` after its last command."""
+        return max(hold_s, ROBOT_SIDE_STOP_S)
 
     def close(self) -> None:
         """Brake (zeros, repeated), stop the SDK's motors, end the link monitor."""
         if self._closed.is_set():
             return
         self._closed.set()
+        self.watchdog.close()
         self._monitor.join(self.connection.probe_timeout_s + 1.0)
         with self._lock:
             motors, self._motors = self._motors, None

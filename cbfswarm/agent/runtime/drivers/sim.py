@@ -54,6 +54,7 @@ class SimWheelDriver(WheelDriver):
             vx_mps=None if planar is None else planar[0],
             vy_mps=None if planar is None else planar[1],
             pose_stamp_s=command.pose_stamp_s,
+            valid_until_s=command.valid_until_s,
         ).encode()
         if self._faults is None:
             self._publisher.put(payload)
