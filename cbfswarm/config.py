@@ -28,13 +28,13 @@ from cbfswarm.errors import InvalidParameterError
 
 __all__ = [
     "CERTIFICATES",
-    "DEFAULT_HOLD_STEPS",
-    "MIN_AUTO_HOLD_S",
     "CONTROLLERS",
     "DEADLOCK_RULES",
+    "DEFAULT_HOLD_STEPS",
     "DYNAMICS",
     "FILTERS",
     "MAPPERS",
+    "MIN_AUTO_HOLD_S",
     "RESPONSIBILITIES",
     "SHARE_RANGES",
     "CertificateMode",

@@ -165,12 +165,16 @@ class NeighborTable:
         newer one was already stored: each counts once however many poses it carries."""
         self.jumps = 0
         """Poses not stored because they failed the jump check."""
+        self.version = 0
+        """Grows with every pose stored and every liveliness change: equal versions, the
+        same table (a realtime agent does not answer the same data twice)."""
 
     # ------------------------------------------------------------- liveliness
     def set_alive(self, robot: str, alive: bool, now_s: float) -> None:
         """Record that ``robot``'s agent declared (``True``) or withdrew (``False``) its
         liveliness token (a withdrawal is what Zenoh reports on a crash or lease expiry)."""
         with self._lock:
+            self.version += 1
             if alive:
                 self._alive.add(robot)
                 self._lost_s.pop(robot, None)
@@ -233,6 +237,7 @@ class NeighborTable:
                     continue
                 self._poses[pose.robot] = NeighborPose.of(pose, received_s)
                 self._first_seen_s.setdefault(pose.robot, received_s)
+                self.version += 1
             self.out_of_order += older
             self.out_of_order_messages += int(older > 0)
             self.jumps += len(jumped)

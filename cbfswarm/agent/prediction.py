@@ -9,18 +9,19 @@ integrates them exactly, arc by arc, from the pose's stamp to the moment the nex
 command takes effect. The heading matters most: the certified chord points along
 ``theta + omega dt / 2``, and 8 rad/s over 50 ms of staleness is 0.4 rad.
 
-The model: a command is in force from the moment it is sent until the next one (the
-wheels, and the realtime simulator, act on a command as soon as it arrives; on loopback
-that is within a millisecond). What it does not know, the command's transport delay,
-slip, a dropped command, is the prediction error that the stale-data rule's own term
-(``own_error_m``) must cover; :meth:`MotionLog.residual` measures it on every new pose.
+The model: a command is in force from the moment it is sent until the next one or its
+deadline, whichever comes first (the wheels, and the realtime simulator, act on a command
+as soon as it arrives, on loopback within a millisecond, and stop at its deadline). What
+it does not know, the command's transport delay, slip, a dropped command, is the
+prediction error that the stale-data rule's own term (``own_error_m``) must cover;
+:meth:`MotionLog.residual` measures it on every new pose.
 """
 
 from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,12 +46,15 @@ class SentCommand:
         sent_s: When it was sent (wall clock, ``time.time()``, the poses' clock) (s).
         v_mps, omega_radps: Unicycle command (what the wheels execute).
         velocity_mps: Planar velocity (vx, vy) of a single integrator, else ``None``.
+        valid_until_s: Its deadline (wall clock): the wheels stop then unless a newer
+            command came (:mod:`cbfswarm.agent.timing`); ``None``: none.
     """
 
     sent_s: float
     v_mps: float
     omega_radps: float
     velocity_mps: tuple[float, float] | None = None
+    valid_until_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -88,9 +92,7 @@ class MotionLog:
     def record(self, command: SentCommand) -> None:
         """Note a command that was just sent (stops included: zero commands)."""
         if self._sent and command.sent_s < self._sent[-1].sent_s:
-            command = SentCommand(
-                self._sent[-1].sent_s, command.v_mps, command.omega_radps, command.velocity_mps
-            )
+            command = replace(command, sent_s=self._sent[-1].sent_s)
         self._sent.append(command)
         while len(self._sent) > 1 and self._sent[1].sent_s < command.sent_s - self.horizon_s:
             self._sent.popleft()
@@ -164,4 +166,19 @@ class MotionLog:
             current = command
         if end_s > at:
             segments.append((at, end_s, current))
-        return segments
+        return [piece for segment in segments for piece in _until_expiry(*segment)]
+
+
+_STOPPED = SentCommand(-math.inf, 0.0, 0.0, (0.0, 0.0))
+
+
+def _until_expiry(
+    begin_s: float, end_s: float, command: SentCommand
+) -> list[tuple[float, float, SentCommand]]:
+    """A stretch of ``command`` cut at its deadline: stopped after it, as the wheels are."""
+    deadline = command.valid_until_s
+    if deadline is None or deadline >= end_s:
+        return [(begin_s, end_s, command)]
+    if deadline <= begin_s:
+        return [(begin_s, end_s, _STOPPED)]
+    return [(begin_s, deadline, command), (deadline, end_s, _STOPPED)]

@@ -5,8 +5,11 @@ collects the agents' telemetry, writes the same outputs as ``cbfswarm sim``, and
 every process it started: at the end, on Ctrl-C, and when any child fails.
 
 The run ends when every robot is at its *current* goal (the simulator follows live goal
-changes), or, with ``--hold``, only when stopped (Ctrl-C / SIGTERM); a ``--timeout``
-also stops it with its outputs written. The agents' arena is twice the scenario's
+changes), or, with ``--hold``, only when stopped (Ctrl-C / SIGTERM). However it ends
+(done, Ctrl-C, SIGTERM, ``--timeout``, a child failing) the outputs of the run so far are
+written (``metrics.json``'s ``stopped`` says why a run was cut short); the exit status
+says how it ended (0 done or a held swarm stopped, 1 timeout or failure, 130 Ctrl-C, 143
+SIGTERM). The agents' arena is twice the scenario's
 extent (at least its extent plus :data:`ARENA_MARGIN_M`) unless ``--arena`` says
 otherwise. Once the simulator's ``cbfswarm/<swarm>/sim/ready`` token appears, a line says
 the swarm is ready.
@@ -162,10 +165,12 @@ def _launch(
         timed_out = True
     finally:
         write_pids(out, children)  # also when interrupted while starting them
-        # Stopped on purpose (--hold, --timeout): the simulator writes its outputs first.
-        graceful = (hold and interrupted) or timed_out
-        written = (
-            graceful and stop_simulator(children) and written_since(out / "trajectory.npz", began_s)
+        # However the run stops (Ctrl-C, SIGTERM, --timeout, a child failing), the
+        # simulator writes what it has first; the launcher writes the rest from it.
+        if interrupted or timed_out or failure is not None:
+            stop_simulator(children)
+        written = written_since(out / "trajectory.npz", began_s) and written_since(
+            out / "sim_report.json", began_s
         )
         stop_all(children)
         if recorder is not None:
@@ -179,25 +184,37 @@ def _launch(
             session.close()
         if previous_sigterm is not None:
             signal.signal(signal.SIGTERM, previous_sigterm)
-    if interrupted and not (hold and written):
-        what = "terminated" if terminated else "interrupted"
-        print(f"cbfswarm launch: {what}; every process stopped", file=sys.stderr)
+    what = "terminated" if terminated else "interrupted"
+    stopped = (
+        what
+        if interrupted and not hold
+        else "timeout"
+        if timed_out
+        else "child_failed"
+        if failure is not None
+        else None
+    )
+    code = 0
+    if written:
+        code = write_results(
+            args, out, children, telemetry, scenario, config, started, network, stopped
+        )
+    kept = f"outputs so far written to {out}" if written else "no outputs (the swarm never ran)"
+    if interrupted and not hold:
+        print(f"cbfswarm launch: {what}; {kept}; every process stopped", file=sys.stderr)
         return 128 + signal.SIGTERM if terminated else 130
-    if timed_out and not written:
-        failure = f"timed out after {args.timeout} s, before the swarm started: no outputs"
-    if failure is not None:
-        print(f"cbfswarm launch: {failure}; every process stopped", file=sys.stderr)
-        return 1
-    code = write_results(args, out, children, telemetry, scenario, config, started, network)
     if timed_out:
         print(
-            f"cbfswarm launch: timed out after {args.timeout} s; outputs written to {out}; "
-            "every process stopped",
+            f"cbfswarm launch: timed out after {args.timeout} s; {kept}; every process stopped",
             file=sys.stderr,
         )
         return 1
+    if failure is not None:
+        print(f"cbfswarm launch: {failure}; {kept}; every process stopped", file=sys.stderr)
+        return 1
     if interrupted:
-        print(f"cbfswarm launch: held swarm stopped; outputs written to {out}", file=sys.stderr)
+        print(f"cbfswarm launch: held swarm stopped; {kept}", file=sys.stderr)
+        return code if written else 1
     return code
 
 

@@ -155,8 +155,12 @@ def write_results(
     config: SimConfig,
     started: float,
     network: Network,
+    stopped: str | None = None,
 ) -> int:
-    """metrics.json, plots and the summary from what the simulator wrote."""
+    """metrics.json, plots and the summary from what the simulator wrote; ``stopped``:
+    why the run was cut short (``interrupted``, ``terminated``, ``timeout``,
+    ``child_failed``), recorded as ``metrics.json``'s ``stopped`` (null: it ran to its
+    end)."""
     remote = bool(getattr(args, "remote_agents", False))
     trajectory = Trajectory.load(out / "trajectory.npz")
     sim_report = json.loads((out / "sim_report.json").read_text())
@@ -178,6 +182,7 @@ def write_results(
     result = {
         **metrics.to_dict(),
         "clock": args.clock,
+        "stopped": stopped,
         "wall_time_s": time.monotonic() - started,
         "network": {
             "kind": network.kind,
@@ -206,6 +211,8 @@ def write_results(
         trajectory, result, out, plots=not args.no_plots, gif=not args.no_gif, quiet=args.quiet
     )
     if not args.quiet:
+        if stopped is not None:
+            print(f"stopped early        {stopped}: the figures below are of the run so far")
         print_summary(result, out)
         print(
             f"simulator            {sim_report.get('ticks')} ticks at "

@@ -86,9 +86,7 @@ def integrate_held(
         segments = (
             [(dt, None)]
             if command is None
-            else held_segments(
-                in_force[i], arrivals.get(i, []), begin_s, end_s, dt, expires_at
-            )
+            else held_segments(in_force[i], arrivals.get(i, []), begin_s, end_s, dt, expires_at)
         )
         for duration, held in segments:
             if held is not None and duration > 0.0:

@@ -236,6 +236,9 @@ def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:
     assert launcher.returncode == 1
     assert "agent-r1" in stderr and "every process stopped" in stderr
     assert_all_stopped(out)
+    # Issue 22: a child failing still leaves the outputs of the run so far.
+    assert "outputs so far written to" in stderr, stderr
+    assert json.loads((out / "metrics.json").read_text())["stopped"] == "child_failed"
 
 
 def test_an_interrupt_while_a_child_starts_still_records_the_child(

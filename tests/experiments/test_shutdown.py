@@ -258,13 +258,20 @@ def test_sigterm_on_the_launcher_stops_everything(tmp_path: Path) -> None:
     out = tmp_path / "terminate"
     pids: dict[str, int] = {}
     try:
-        with running_swarm(out, agents=2) as (launcher, pids):
+        with running_swarm(out, agents=2, plots=True) as (launcher, pids):
             launcher.send_signal(signal.SIGTERM)
             _, stderr = launcher.communicate(timeout=60)
         assert launcher.returncode == 143, stderr
-        assert "terminated; every process stopped" in stderr, stderr
+        assert "terminated; outputs so far written to" in stderr, stderr
+        assert "every process stopped" in stderr, stderr
         assert_all_stopped(out)
         assert len(pids) == 4
+        # Issue 22: a run stopped by SIGTERM still writes its outputs, marked as such.
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["stopped"] == "terminated"
+        assert metrics["steps"] > 0 and metrics["simulator"]["end_reason"] == "stopped"
+        for name in ("trajectory.npz", "trajectories.png", "min_distance.png"):
+            assert (out / name).stat().st_size > 0, name
     finally:
         for pid in pids.values():  # orphans of a launcher that did not stop them
             if alive(pid):

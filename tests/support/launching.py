@@ -109,14 +109,15 @@ def endpoint_of(launcher: subprocess.Popen[str], timeout_s: float = 60.0) -> str
 
 @contextmanager
 def running_swarm(
-    out: Path, agents: int, *flags: str
+    out: Path, agents: int, *flags: str, plots: bool = False
 ) -> Iterator[tuple[subprocess.Popen[str], dict[str, int]]]:
     """A realtime launcher in the background, once every agent is up and moving (each
     has reported a status with a goal); the launcher and everything it started are
-    killed afterwards if the test left them running."""
+    killed afterwards if the test left them running. ``plots``: let it draw its plots
+    (no GIF) when it writes its outputs."""
     argv = launch_argv(
         out,
-        "--no-plots",
+        *(("--no-gif",) if plots else ("--no-plots",)),
         "--agents",
         str(agents),
         "--clock",

@@ -41,19 +41,22 @@ from cbfswarm.agent.rows import RobotRows
 from cbfswarm.agent.runtime.central_client import CentralClient
 from cbfswarm.agent.runtime.drivers.base import DriveCommand, WheelDriver
 from cbfswarm.agent.runtime.drivers.sim import SimWheelDriver
+from cbfswarm.agent.runtime.gate import StepGate
 from cbfswarm.agent.runtime.goals import GoalIntake
 from cbfswarm.agent.runtime.intake import PoseIntake
-from cbfswarm.agent.runtime.options import MAX_EVENTS, AgentOptions, AgentReport
+from cbfswarm.agent.runtime.options import (
+    AgentOptions,
+    AgentReport,
+    cell_size_of,
+    receiver_limits,
+)
 from cbfswarm.agent.runtime.pose_sources import PoseSource, SourceLink, make_pose_source
 from cbfswarm.agent.runtime.share_link import ShareLink
 from cbfswarm.agent.runtime.status import StatusInputs, agent_status
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
-from cbfswarm.agent.timing import ClockWatch, CommandWindow
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
-from cbfswarm.errors import InvalidParameterError
-from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, default_cell_size_m
-from cbfswarm.wire.receive import Limits, Receiver
+from cbfswarm.wire.receive import Receiver
 
 __all__ = ["Agent", "AgentOptions", "AgentReport"]
 
@@ -67,19 +70,6 @@ JUMP_SPEED_FACTOR = 2.0
 """The jump check allows a robot this many times the fastest it can drive: its speed
 limit's corner speed (sqrt(2) alpha for the box), times Algorithm 1's forward gain when
 that is larger than 1."""
-
-
-def receiver_limits(options: AgentOptions, config: SwarmConfig) -> Limits:
-    """An agent's per-field range rules: stamps within the clock-skew bound, goals within
-    its arena, robots' positions within the arena plus its sensing radius (a robot just
-    outside can still be in range of one inside), speeds within alpha."""
-    sensing = config.effective_sensing_radius_m()
-    arena = options.arena_half_size_m
-    return Limits(
-        arena_half_size_m=arena,
-        position_margin_m=sensing if math.isfinite(sensing) else arena,
-        max_speed_mps=config.max_speed_mps,
-    )
 
 
 class Agent:
@@ -98,25 +88,12 @@ class Agent:
         self.session = session
         self.robot = wire.validate_id("robot", options.robot)
         self.swarm = wire.validate_id("swarm", options.swarm)
-        sensing = config.effective_sensing_radius_m()
-        cell_size_m = options.cell_size_m or (
-            default_cell_size_m(sensing) if math.isfinite(sensing) else math.inf
-        )
-        if options.pose_source == "cells" and (
-            options.clock != "realtime" or sensing + CELL_SWITCH_MARGIN_M > cell_size_m
-        ):
-            raise InvalidParameterError(
-                "pose_source",
-                "cells",
-                f"needs the realtime clock and a finite sensing radius ({sensing} m) at most "
-                f"the cell size ({cell_size_m} m) - {CELL_SWITCH_MARGIN_M} m",
-            )
+        cell_size_m = cell_size_of(options, config)
         self.driver = driver or SimWheelDriver(
             session, self.swarm, self.robot, faults=options.faults
         )
-        realtime = options.clock == "realtime"
-        self.hold_s: float | None = config.hold_s if realtime else None
-        """Realtime: how long each command may act after its own pose (s)."""
+        self.gate = StepGate(config.hold_s if options.clock == "realtime" else None)
+        """Realtime: each command's deadline, and when to brake instead (issue 22)."""
         horizon = options.motion_horizon_s
         if horizon is None:
             horizon = self.driver.motion_horizon_s(config.hold_s)
@@ -128,7 +105,6 @@ class Agent:
             horizon,
             config.speed_limit,
         )
-        self.clock_watch = ClockWatch()
         # The anchored share range needs every command executed: lockstep, no faults.
         exact = options.clock == "lockstep" and not (options.faults and options.faults.active)
         # Certified against what this robot's own wheels execute (its driver's calibration).
@@ -202,7 +178,6 @@ class Agent:
         )
         self._trust: NeighborTrust | None = None
         self._woken: asyncio.Event | None = None
-        self._stale_pose_logged_s = -math.inf
         self._brake_logged_s = -math.inf
         self._next_status_s = -math.inf
         self._started = time.monotonic()
@@ -349,17 +324,24 @@ class Agent:
         assert self.source is not None
         own = self.neighbors.get(self.robot)
         now, now_wall = time.monotonic(), time.time()
-        jump = self.clock_watch.jump_s(now, now_wall)
-        if jump is not None:
+        jumped = self.gate.clock_jump(now, now_wall)
+        if jumped is not None:
             # Ages and deadlines computed across the jump are wrong: brake this step.
             self.report.clock_jumps += 1
-            self._brake_for("clock_jump", f"wall clock jumped {jump:+.3f} s: braking")
+            self._brake_for("clock_jump", jumped)
             return
         if own is not None and own.tick is not None and self.report.run_started_s is None:
             self.report.run_started_s = now
         own_age = None if own is None else own.age_s(now, now_wall)
         if own is None or own_age is None or own_age > self.options.own_pose_timeout_s:
             self._brake_without_pose(own_age)
+            self.gate.forget()
+            return
+        # Nothing new since the last command (a stalled simulator, a slow link): answering
+        # again would only repeat it, with the same deadline; on an overloaded machine the
+        # repeats were most of what queued up in front of the simulator.
+        if self.gate.repeats(own.stamp_s, self.neighbors.version):
+            self.report.repeat_steps_skipped += 1
             return
         # Where its command will act from: the stamped pose carried forward by the
         # commands it sent since (its neighbours' poses stay stale, and inflated).
@@ -414,6 +396,7 @@ class Agent:
         except Exception as error:
             self.report.step_errors += 1
             self._last = None
+            self.gate.forget()  # try the same data again next period
             with contextlib.suppress(Exception):
                 self._stop()
             self._note_error(f"step failed, braking: {type(error).__name__}: {error}")
@@ -423,25 +406,20 @@ class Agent:
 
     def _brake_without_pose(self, own_age_s: float | None) -> None:
         """Own pose missing or too old: stop the wheels and say so (rate-limited log)."""
-        self._stop()
-        self._last = None
         self._trust = None
         if own_age_s is None:
             # Never localized yet: idle, not a fault.
+            self._stop()
+            self._last = None
             self._publish_status(None)
             return
-        self.report.stale_pose_steps += 1
-        episodes = self.report.stale_pose_episodes
-        if (not episodes or episodes[-1][1] is not None) and len(episodes) < MAX_EVENTS:
-            episodes.append([time.time(), None])
-        now = time.monotonic()
-        if now - self._stale_pose_logged_s >= 1.0:
-            self._stale_pose_logged_s = now
-            self._note_error(
-                f"own pose is {own_age_s:.2f} s old (limit {self.options.own_pose_timeout_s}"
-                " s): braking"
-            )
-        self._publish_status(None, filter_status="stale_pose", pose_age_s=own_age_s)
+        self.report.stale_pose_began(time.time())
+        limit = self.options.own_pose_timeout_s
+        self._brake_for(
+            "stale_pose",
+            f"own pose is {own_age_s:.2f} s old (limit {limit} s): braking",
+            pose_age_s=own_age_s,
+        )
 
     async def _step(
         self,
@@ -462,9 +440,7 @@ class Agent:
         if goal is None:
             goal = position  # no goal yet: hold position
         self._trust = trust
-        episodes = self.report.stale_pose_episodes
-        if episodes and episodes[-1][1] is None:
-            episodes[-1][1] = time.time()  # a fresh own pose again: the braking ended
+        self.report.stale_pose_ended(time.time())  # a fresh own pose again
         if trust is not None:
             self.report.stale_neighbor_steps += bool(trust.stale.any())
             self.report.uncooperative_steps += bool(trust.uncooperative.any())
@@ -491,22 +467,21 @@ class Agent:
             self.report.infeasible += 1
         single = self.config.dynamics == "single"
         planar = (float(command.safe[0]), float(command.safe[1])) if single else None
-        valid_until = self._deadline(own)
-        if valid_until is not None and valid_until <= time.time():
+        valid_until = self.gate.deadline(
+            own.stamp_s, None if self.central is None else self.central.valid_until_s
+        )
+        overrun = self.gate.overrun(valid_until, time.time())
+        if overrun is not None:
             # Computed too late to act at all within its own pose's hold time.
             self.report.overrun_steps += 1
-            self._brake_for(
-                "overrun",
-                f"step finished {time.time() - valid_until:.3f} s after its command's "
-                f"deadline (hold {self.hold_s} s after its own pose): braking",
-            )
+            self._brake_for("overrun", overrun)
             return
         self.driver.send(
-            DriveCommand(
-                command.v_mps, command.omega_radps, planar, tick, own.stamp_s, valid_until
-            )
+            DriveCommand(command.v_mps, command.omega_radps, planar, tick, own.stamp_s, valid_until)
         )
-        self.motion.record(SentCommand(time.time(), command.v_mps, command.omega_radps, planar))
+        self.motion.record(
+            SentCommand(time.time(), command.v_mps, command.omega_radps, planar, valid_until)
+        )
         self._tick = tick if tick is not None else self._tick + 1
         if self.central is not None:
             self.central.last_tick = self._tick
@@ -517,25 +492,17 @@ class Agent:
             self._next_status_s = now + (period or 0.0)
             self._publish_status(own, neighbor_positions)
 
-    def _deadline(self, own: NeighborPose) -> float | None:
-        """Realtime: the command's ``valid_until_s`` (its own pose's stamp plus the hold
-        time, no later than the centralized answer's own deadline); lockstep: none."""
-        if self.hold_s is None:
-            return None
-        deadline = CommandWindow(own.stamp_s, self.hold_s).valid_until_s
-        if self.central is not None and self.central.valid_until_s is not None:
-            deadline = min(deadline, self.central.valid_until_s)
-        return deadline
-
-    def _brake_for(self, token: str, message: str) -> None:
+    def _brake_for(self, token: str, message: str, pose_age_s: float | None = None) -> None:
         """Stop the wheels, report ``token`` in the status and say why (rate-limited)."""
         self._stop()
         self._last = None
+        with self._lock:
+            self.report.last_error = message
         now = time.monotonic()
         if now - self._brake_logged_s >= 1.0:
             self._brake_logged_s = now
-            self._note_error(message)
-        self._publish_status(None, filter_status=token)
+            log.warning("%s: %s", self.robot, message)
+        self._publish_status(None, filter_status=token, pose_age_s=pose_age_s)
 
     async def _step_without_local_filter(
         self,
@@ -545,10 +512,8 @@ class Agent:
         tick: int | None,
         own_rows: RobotRows,
     ) -> StepCommand:
-        """Filter ``none`` (desired passes) or ``central`` (ask the coordinator's QP),
-        certified against this robot's rows: in lockstep its shares of the very solve it
-        gets (unicycles); in realtime, where the coordinator solved on poses of mixed
-        ages ticks ago, its own half rows from its own view (both robot models)."""
+        """Filter ``none`` (desired passes) or ``central`` (the coordinator's QP,
+        :meth:`CentralClient.step`)."""
         desired, perturbed = self.controller.desired(position, goal)
         if self.central is None:
             return self.controller.finish(
@@ -561,14 +526,14 @@ class Agent:
                 perturbed=perturbed,
             )
         step_tick = self._tick + 1 if tick is None else tick
-        answer = await self.central.ask(step_tick, float(desired[0]), float(desired[1]))
+        command, answered = await self.central.step(
+            self.controller, step_tick, desired, heading_rad, perturbed, own_rows
+        )
         self.report.expired_answers = self.central.expired
-        if answer is None:
+        if not answered:
             self.report.central_timeouts += 1
             self._note_error(f"no safe velocity for tick {step_tick}: braking")
-        return self.central.finish(
-            self.controller, answer, desired, heading_rad, perturbed, own_rows
-        )
+        return command
 
     def _publish_status(
         self,

@@ -143,6 +143,21 @@ class CentralClient:
                     declared.undeclare()
         self._subscriber = self._publisher = None
 
+    async def step(
+        self,
+        controller: RobotController,
+        tick: int,
+        desired: NDArray[np.float64],
+        heading_rad: float,
+        perturbed: bool,
+        own_rows: RobotRows,
+    ) -> tuple[StepCommand, bool]:
+        """Ask for ``tick``'s safe velocity and :meth:`finish` the step with it; and
+        whether an answer came (without one the robot brakes)."""
+        answer = await self.ask(tick, float(desired[0]), float(desired[1]))
+        command = self.finish(controller, answer, desired, heading_rad, perturbed, own_rows)
+        return command, answer is not None
+
     def finish(
         self,
         controller: RobotController,

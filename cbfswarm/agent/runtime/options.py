@@ -9,10 +9,13 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from cbfswarm import wire
+from cbfswarm.config import SwarmConfig
+from cbfswarm.errors import InvalidParameterError
+from cbfswarm.wire.cells import CELL_SWITCH_MARGIN_M, default_cell_size_m
 from cbfswarm.wire.faults import FaultConfig
-from cbfswarm.wire.receive import DropLog
+from cbfswarm.wire.receive import DropLog, Limits
 
-__all__ = ["MAX_EVENTS", "AgentOptions", "AgentReport", "Clock"]
+__all__ = ["MAX_EVENTS", "AgentOptions", "AgentReport", "Clock", "cell_size_of", "receiver_limits"]
 
 log = logging.getLogger("cbfswarm.agent")
 
@@ -111,6 +114,9 @@ class AgentReport:
     overrun_steps: int = 0
     """Realtime steps braked because the command would have expired before it was sent
     (the step started or finished too late for its own pose's hold time)."""
+    repeat_steps_skipped: int = 0
+    """Realtime periods with no new pose since the last command: nothing was sent (the
+    last command's deadline stands)."""
     clock_jumps: int = 0
     """Realtime steps braked because the wall clock jumped against the monotonic one."""
     expired_answers: int = 0
@@ -147,6 +153,18 @@ class AgentReport:
     drops: DropLog = field(default_factory=lambda: DropLog(log), repr=False, compare=False)
     """Dropped bad messages per kind (``drops.counts``), logged at most once a second."""
 
+    def stale_pose_began(self, now_wall_s: float) -> None:
+        """A step braked for a stale own pose: counted, and an episode opened if none is."""
+        self.stale_pose_steps += 1
+        episodes = self.stale_pose_episodes
+        if (not episodes or episodes[-1][1] is not None) and len(episodes) < MAX_EVENTS:
+            episodes.append([now_wall_s, None])
+
+    def stale_pose_ended(self, now_wall_s: float) -> None:
+        """A step ran on a fresh own pose: an open stale-pose episode ends."""
+        if self.stale_pose_episodes and self.stale_pose_episodes[-1][1] is None:
+            self.stale_pose_episodes[-1][1] = now_wall_s
+
     @property
     def decode_errors(self) -> int:
         """Messages dropped as bad input: rejected by the decoder or by the receiver's
@@ -164,6 +182,7 @@ class AgentReport:
             "central_timeouts": self.central_timeouts,
             "overrun_steps": self.overrun_steps,
             "clock_jumps": self.clock_jumps,
+            "repeat_steps_skipped": self.repeat_steps_skipped,
             "expired_answers": self.expired_answers,
             "step_errors": self.step_errors,
             "stale_pose_steps": self.stale_pose_steps,
@@ -186,3 +205,35 @@ class AgentReport:
             return math.nan, math.nan
         window = max(self.last_pose_message_s - self.run_started_s, 1e-9)
         return self.pose_messages / window, self.pose_bytes / window
+
+
+def receiver_limits(options: AgentOptions, config: SwarmConfig) -> Limits:
+    """An agent's per-field range rules: stamps within the clock-skew bound, goals within
+    its arena, robots' positions within the arena plus its sensing radius (a robot just
+    outside can still be in range of one inside), speeds within alpha."""
+    sensing = config.effective_sensing_radius_m()
+    arena = options.arena_half_size_m
+    return Limits(
+        arena_half_size_m=arena,
+        position_margin_m=sensing if math.isfinite(sensing) else arena,
+        max_speed_mps=config.max_speed_mps,
+    )
+
+
+def cell_size_of(options: AgentOptions, config: SwarmConfig) -> float:
+    """The grid cell size an agent's ``cells`` pose source uses (m; ``inf`` without a
+    finite sensing radius); refused where cells cannot work."""
+    sensing = config.effective_sensing_radius_m()
+    cell_size_m = options.cell_size_m or (
+        default_cell_size_m(sensing) if math.isfinite(sensing) else math.inf
+    )
+    if options.pose_source == "cells" and (
+        options.clock != "realtime" or sensing + CELL_SWITCH_MARGIN_M > cell_size_m
+    ):
+        raise InvalidParameterError(
+            "pose_source",
+            "cells",
+            f"needs the realtime clock and a finite sensing radius ({sensing} m) at most "
+            f"the cell size ({cell_size_m} m) - {CELL_SWITCH_MARGIN_M} m",
+        )
+    return cell_size_m

@@ -182,3 +182,66 @@ async def test_central_mode_brakes_and_counts_without_an_answer() -> None:
             await asyncio.wait_for(task, 5.0)
             for sub in subs:
                 sub.undeclare()
+
+
+class _JumpOnce:
+    """A clock watch that reports one jump, then none (the agent's reaction is tested
+    here; ClockWatch itself in tests/agent/test_timing.py)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def jump_s(self, now_monotonic_s: float, now_wall_s: float) -> float | None:
+        self.calls += 1
+        return 0.5 if self.calls == 1 else None
+
+
+@pytest.mark.asyncio
+async def test_realtime_commands_expire_and_a_late_step_brakes_instead() -> None:
+    """Issue 22: each realtime command carries its deadline (own pose stamp + hold); a
+    pose already older than the hold time gives no command but a brake (``overrun``),
+    and a wall-clock jump brakes for that step (``clock_jump``)."""
+    config = SimConfig(gamma_per_s=1.0, dt_s=0.05, command_hold_s=0.2)
+    with session_pair() as (agent_session, sim, _):
+        wheels = Inbox(wire.WheelCommand.decode)
+        acks = Inbox(wire.GoalAck.decode)
+        statuses = Inbox(wire.AgentStatus.decode)
+        subs = [
+            sim.declare_subscriber(wire.wheels_key(SWARM, "r0"), wheels),
+            sim.declare_subscriber(wire.goal_ack_key(SWARM, "r0"), acks),
+            sim.declare_subscriber(wire.status_key(SWARM, "r0"), statuses),
+        ]
+        agent = Agent(AgentOptions("r0", SWARM, clock="realtime"), config, agent_session)
+        jumps = _JumpOnce()
+        agent.gate.clock_watch = jumps  # type: ignore[assignment]
+        stop = asyncio.Event()
+        task = asyncio.create_task(agent.run(stop))
+        try:
+            goal = wire.Goal(
+                robot="r0", x_m=0.0, y_m=1.0, heading_rad=None, stamp_s=3.0, issuer="test"
+            )
+            await until(
+                lambda: put_until_acked(sim, wire.goal_key(SWARM, goal.robot), goal.encode(), acks)
+            )
+            await asyncio.to_thread(statuses.wait_for, lambda s: s.filter_status == "clock_jump")
+            assert agent.report.clock_jumps == 1
+            old = time.time() - 0.3  # older than the hold, younger than the pose timeout
+            sim.put(wire.pose_key(SWARM, "r0"), pose("r0", 0.0, 0.0, tick=7, stamp=old).encode())
+            status = await asyncio.to_thread(
+                statuses.wait_for, lambda s: s.filter_status == "overrun"
+            )
+            assert "deadline" in (status.last_error or "")
+            assert agent.report.overrun_steps >= 1
+            assert not any(c.tick == 7 for c in wheels.items)  # no command from it
+            brake = wheels.items[-1]
+            assert (brake.vx_mps, brake.vy_mps, brake.v_mps) == (0.0, 0.0, 0.0)
+            stamp = time.time()
+            sim.put(wire.pose_key(SWARM, "r0"), pose("r0", 0.0, 0.0, tick=8, stamp=stamp).encode())
+            command = await asyncio.to_thread(wheels.wait_for, lambda c: c.tick == 8)
+            assert command.valid_until_s == pytest.approx(stamp + 0.2, abs=1e-9)
+            assert command.vy_mps == pytest.approx(0.2)
+        finally:
+            stop.set()
+            await asyncio.wait_for(task, 5.0)
+            for sub in subs:
+                sub.undeclare()

@@ -140,9 +140,7 @@ class CommandWatchdog:
         """A command went out that may act until ``valid_until_s`` (wall clock; ``None``:
         no deadline, the watchdog is disarmed)."""
         deadline = (
-            math.inf
-            if valid_until_s is None
-            else time.monotonic() + (valid_until_s - time.time())
+            math.inf if valid_until_s is None else time.monotonic() + (valid_until_s - time.time())
         )
         with self._cond:
             self._deadline = deadline

@@ -23,8 +23,10 @@ from cbfswarm import wire
 from cbfswarm.agent.mapper import WheelCalibration, unicycle_to_wheels
 from cbfswarm.agent.pipeline import RobotController
 from cbfswarm.agent.runtime import Agent, AgentOptions
+from cbfswarm.agent.runtime.drivers.base import CommandWatchdog, DriveCommand
 from cbfswarm.agent.runtime.drivers.duckiebot import (
     EXTRA_INSTALL,
+    ROBOT_SIDE_STOP_S,
     DuckiebotConnection,
     DuckiebotWheelDriver,
     kinematics_calibration_path,
@@ -36,7 +38,7 @@ from cbfswarm.sim.runner import SimConfig
 from cbfswarm.wire.session import free_tcp_port, open_session
 from tests.support.dtps_robot import DtpsRobot, PwmSample
 from tests.support.messages import pose
-from tests.support.waiting import until
+from tests.support.waiting import until, wait_until
 from tests.support.zenoh import Inbox, session_pair
 
 VEHICLE = "duckie7"
@@ -215,6 +217,60 @@ def test_stop_sends_zeros_and_close_brakes(driver: DuckiebotWheelDriver, robot: 
     # three of an agent's periods that nothing arrives.
     time.sleep(0.3)
     assert (robot.samples[-1].left, robot.samples[-1].right) == (0.0, 0.0)
+
+
+def test_the_watchdog_brakes_a_command_past_its_deadline(
+    driver: DuckiebotWheelDriver, robot: DtpsRobot
+) -> None:
+    """Issue 22: a stream of commands, each valid 0.3 s, drives on; when the stream stops
+    (the agent froze, its loop stalled) the wheels get zeros at the last deadline, not
+    at the robot's own 1 s stop."""
+    moving = unicycle_to_wheels(0.1, 0.5, CALIBRATION)
+    first = len(robot.samples)
+    for _ in range(8):
+        last_deadline = time.time() + 0.3
+        driver.send(DriveCommand(0.1, 0.5, valid_until_s=last_deadline))
+        time.sleep(0.1)
+    samples = robot.wait_for(lambda s: len(s) > first and last_is(0.0, 0.0)(s), 5.0)
+    streamed = samples[first:-1]
+    assert streamed and all((s.left, s.right) == (moving.left, moving.right) for s in streamed)
+    zero = samples[-1]
+    # Not before the deadline; within a loaded machine's scheduling slack after it.
+    assert last_deadline - 0.02 <= zero.t_s <= last_deadline + 0.7, (zero.t_s, last_deadline)
+    assert driver.watchdog.expired == 1
+    # A command without a deadline (stop, lockstep) disarms it: nothing more is sent.
+    before = len(robot.samples)
+    driver.stop()
+    robot.wait_for(lambda s: len(s) > before and last_is(0.0, 0.0)(s), 5.0)
+    count = len(robot.samples)
+    time.sleep(0.5)
+    assert len(robot.samples) == count and driver.watchdog.expired == 1
+
+
+def test_the_watchdog_alone_calls_its_brake_once_per_expired_command() -> None:
+    braked: list[float] = []
+    watchdog = CommandWatchdog(lambda: braked.append(time.time()))
+    try:
+        watchdog.arm(time.time() + 0.2)
+        moved_to = time.time() + 0.4
+        watchdog.arm(moved_to)  # a newer command: the deadline moves
+        wait_until(lambda: bool(braked), 5.0, "the watchdog braked")
+        assert braked[0] >= moved_to - 0.02
+        time.sleep(0.3)
+        assert len(braked) == 1 and watchdog.expired == 1
+        watchdog.arm(time.time() + 0.1)
+        watchdog.disarm()  # stopped meanwhile: nothing expires
+        time.sleep(0.3)
+        assert len(braked) == 1
+    finally:
+        watchdog.close()
+
+
+def test_a_duckiebot_counts_on_its_own_stop_for_a_frozen_agent(
+    driver: DuckiebotWheelDriver,
+) -> None:
+    assert driver.motion_horizon_s(0.1) == ROBOT_SIDE_STOP_S
+    assert driver.motion_horizon_s(2.0) == 2.0
 
 
 # --------------------------------------------------------------------------- unreachable
