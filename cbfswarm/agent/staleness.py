@@ -48,11 +48,13 @@ own, recent, view of the other; the inflation absorbs the difference between the
 views (each is at most ``v_max * age`` off). This is a sketch for continuous time, not a
 proof for the discrete, delayed closed loop (for one step with fresh rows it is exact:
 the executed-motion certificate's chain on ``ĥ``); the property tests and the
-multi-process fault tests measure the margin it leaves. Known gap: a
-*frozen* agent (process stopped, session up until its lease expires) still counts as
-alive until Zenoh withdraws its token; meanwhile its robot coasts on its last command
-for at most the driver watchdog's 1 s, which nothing here covers (use a lease <= 1 s
-where that matters: ``--lease-ms``).
+multi-process fault tests measure the margin it leaves. The realtime argument with
+commands that expire is :mod:`cbfswarm.agent.timing`. Known gap: a *frozen* agent
+(process stopped, session up until its lease expires) still counts as alive until Zenoh
+withdraws its token; its robot stops at its last command's deadline where that is
+enforced outside the agent (the simulator), but a Duckiebot whose whole agent process is
+frozen coasts until its own stop (about 1 s), which nothing here covers (use a lease <=
+1 s where that matters: ``--lease-ms``).
 
 If robot i finds itself inside an inflated disc, or cannot out-run a neighbour that may
 move, the row's bound is floored (:data:`cbfswarm.agent.rows.ESCAPE_FRACTION`):
@@ -116,8 +118,9 @@ class StalenessPolicy:
             grows continuously with the age.
         static_after_s: Data older than this makes this robot take the neighbour's whole
             row (s).
-        motion_horizon_s: How long a robot whose agent is gone may still be moving (its
-            driver's watchdog; a Duckiebot stops about 1 s after its last command) (s).
+        motion_horizon_s: How long a robot whose agent is gone may still be moving (s):
+            its last command's hold time where the deadline is enforced outside the
+            agent (the simulator), a Duckiebot's own stop (about 1 s) on hardware.
         speed_limit: ``box`` or ``disc``: the limit every executed motion keeps, whose
             corner gives the fastest a robot moves (:attr:`top_speed_mps`).
     """
