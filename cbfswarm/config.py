@@ -25,6 +25,7 @@ from typing import Any, Literal
 from cbfswarm import _validation
 from cbfswarm.cbf import SPEED_LIMITS, ClassK, FilterParams, SpeedLimitKind, no_bind_radius_m
 from cbfswarm.errors import InvalidParameterError
+from cbfswarm.wire.checks import MAX_HOLD_S
 
 __all__ = [
     "CERTIFICATES",
@@ -69,13 +70,15 @@ CERTIFICATES: tuple[CertificateMode, ...] = ("turn", "clip", "none")
 RESPONSIBILITIES: tuple[Responsibility, ...] = ("auto", "half", "adaptive")
 SHARE_RANGES: tuple[ShareRange, ...] = ("auto", "zero", "anchor")
 
-DEFAULT_HOLD_STEPS = 4
+DEFAULT_HOLD_STEPS = 10
 """Realtime: a command may act this many control steps after its pose (the default hold):
-long enough for one late pose or command on a busy machine, short enough that a robot
+long enough for the pose-to-command latency of a busy machine, short enough that a robot
 whose agent froze stops within a few centimetres."""
-MIN_AUTO_HOLD_S = 0.1
-"""The default hold is at least this long (s): pose-to-command latency of a loaded 2-core
-machine's swarm is tens of milliseconds."""
+MIN_AUTO_HOLD_S = 0.25
+"""The default hold is at least this long (s): with three busy processes beside 32 agents
+on 2 cores the pose-to-command latency reached p99 0.19 s; at a 0.1 s hold 58 % of the
+robot-ticks braked on an expired command and no robot arrived in 2 minutes
+(``python -m benchmarks.overload``)."""
 
 
 def setting(
@@ -375,6 +378,10 @@ class SwarmConfig:
             _validation.positive("point_distance_m", self.point_distance_m)
         if self.command_hold_s is not None:
             _validation.positive("command_hold_s", self.command_hold_s)
+            if self.command_hold_s > MAX_HOLD_S:
+                raise InvalidParameterError(
+                    "command_hold_s", self.command_hold_s, f"must be at most {MAX_HOLD_S:g} s"
+                )
             if self.gamma_per_s * self.command_hold_s > 1.0:
                 # A command held that long with gamma beyond 1/hold can cross h = 0
                 # (single integrators: h(t) >= (1 - gamma t) h(0) only for gamma t <= 1).
@@ -396,7 +403,8 @@ class SwarmConfig:
         :data:`MIN_AUTO_HOLD_S`, at most ``1 / gamma``)."""
         if self.command_hold_s is not None:
             return self.command_hold_s
-        return min(max(DEFAULT_HOLD_STEPS * self.dt_s, MIN_AUTO_HOLD_S), 1.0 / self.gamma_per_s)
+        auto = max(DEFAULT_HOLD_STEPS * self.dt_s, MIN_AUTO_HOLD_S)
+        return min(auto, 1.0 / self.gamma_per_s, MAX_HOLD_S)
 
     def window_s(self, clock: str) -> float:
         """How long one command acts, as the filter and the certificate must cover it

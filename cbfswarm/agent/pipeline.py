@@ -109,9 +109,10 @@ class RobotController:
             Duckietown's default calibration, as the simulator's robots.
         exact_shares: Adaptive responsibility's data are exact (lockstep without
             faults: :func:`~cbfswarm.agent.shares.resolve_share_range`).
-        window_s: How long one command acts, which the certificate covers (s): ``dt``
-            (``None``) in lockstep, the hold time in realtime
-            (:meth:`~cbfswarm.config.SwarmConfig.window_s`).
+        window_s: How long one command may act (s): ``dt`` (``None``) in lockstep, the
+            hold time in realtime (:meth:`~cbfswarm.config.SwarmConfig.window_s`). A
+            unicycle's command is certified over one step (turn and clip) and, when the
+            window is longer, clipped over the window too.
     """
 
     def __init__(
@@ -153,7 +154,7 @@ class RobotController:
                 0.0,
                 0.1,
                 1.0,
-                self.window_s,
+                self.config.dt_s,
                 turn=True,
                 omega_max_radps=self.config.omega_max_radps,
                 execute=self.execute,
@@ -223,18 +224,35 @@ class RobotController:
             if self.config.certified and self.config.filter != "none":
                 if rows is None:
                     raise ValueError("a certified unicycle step needs the robot's rows")
+                certificate = rows.certificate()
                 command = certify_motion(
-                    rows.certificate(),
+                    certificate,
                     heading_rad,
                     float(v_a[0]),
                     float(omega_a[0]),
-                    self.window_s,
+                    self.config.dt_s,
                     turn=self.config.certificate == "turn",
                     omega_max_radps=self.config.omega_max_radps,
                     execute=self.execute,
                 )
                 v, omega = command.v_mps, command.omega_radps
                 turned, clipped = command.turned, command.clipped
+                if self.window_s > self.config.dt_s:
+                    # Realtime: the command may act for its whole hold time. Clipping v
+                    # toward 0 along that longer chord keeps the one-step chord valid
+                    # (both speed intervals contain 0 and the one-step v).
+                    held = certify_motion(
+                        certificate,
+                        heading_rad,
+                        v,
+                        omega,
+                        self.window_s,
+                        turn=False,
+                        omega_max_radps=self.config.omega_max_radps,
+                        execute=self.execute,
+                    )
+                    v, omega = held.v_mps, held.omega_radps
+                    clipped = clipped or held.clipped
             else:
                 v_e, omega_e = self.execute(v_a, omega_a)
                 v, omega = float(v_e[0]), float(omega_e[0])

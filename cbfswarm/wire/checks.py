@@ -22,6 +22,7 @@ from cbfswarm.wire.keys import ID_PATTERN, RESERVED_ROBOT_IDS, ShortRepr, id_mat
 __all__ = [
     "ANGLE",
     "BARRIER",
+    "DEADLINE",
     "DEFAULT_ARENA_HALF_SIZE_M",
     "DISTANCE",
     "DURATION",
@@ -34,6 +35,7 @@ __all__ = [
     "MAX_ABS_SPEED_MPS",
     "MAX_ABS_TURN_RATE_RADPS",
     "MAX_FUTURE_STAMP_S",
+    "MAX_HOLD_S",
     "MAX_INT",
     "MAX_STAMP_S",
     "MAX_TEXT_LEN",
@@ -90,6 +92,9 @@ project; a receiver also holds speeds to its own configured limit."""
 MAX_ABS_TURN_RATE_RADPS = 100.0
 """Largest accepted ``|yaw rate|`` (rad/s)."""
 
+MAX_HOLD_S = 10.0
+"""The longest a command may be valid after its pose (s): a deadline farther ahead of a
+receiver's clock than this plus the clock-skew bound is dropped (``far_deadline``)."""
 MAX_FUTURE_STAMP_S = 0.25
 """Receiver rule (the clock-skew bound): a message stamped more than this many seconds
 ahead of the receiver's wall clock is dropped (clocks of one swarm must agree to better
@@ -133,7 +138,8 @@ class CheckInfo:
         constraint: The rule: an interval such as ``[0, 1e10]``, a string kind (``id``,
             ``token``, ``text``), ``one of `a`, `b```, or empty.
         role: Which receiver limit applies on top (:class:`cbfswarm.wire.receive.Limits`):
-            ``stamp`` (clock-skew bound), ``position`` (pose within the arena and the
+            ``stamp`` (clock-skew bound), ``deadline`` (the hold bound plus the clock
+            skew), ``position`` (pose within the arena and the
             sensing margin), ``goal`` (goal within the arena), ``speed`` (the configured
             speed limit), or ``None``.
     """
@@ -318,6 +324,10 @@ GOAL_POSITION = float_check(-MAX_ABS_POSITION_M, MAX_ABS_POSITION_M, role="goal"
 """A goal's position (m); agents hold it to their arena."""
 STAMP = float_check(0.0, MAX_STAMP_S, role="stamp")
 """A time stamp (s); receivers drop stamps beyond their clock-skew bound."""
+DEADLINE = float_check(0.0, MAX_STAMP_S, role="deadline")
+"""A deadline (s, the stamps' clock): it may lie ahead by up to :data:`MAX_HOLD_S` plus
+the clock-skew bound; receivers drop one farther ahead (a command that would act for
+ever)."""
 DURATION = float_check(0.0, MAX_STAMP_S)
 """A duration or simulated time (s)."""
 ANGLE = float_check(-MAX_ABS_ANGLE_RAD, MAX_ABS_ANGLE_RAD)

@@ -22,6 +22,7 @@ from cbfswarm.errors import DecodeError
 from cbfswarm.wire.checks import (
     ANGLE,
     BARRIER,
+    DEADLINE,
     DISTANCE,
     DURATION,
     DUTY,
@@ -184,7 +185,7 @@ class WheelCommand(MessageBase):
     vx_mps: float | None = wire_field("vx", optional(SPEED), default=None)
     vy_mps: float | None = wire_field("vy", optional(SPEED), default=None)
     pose_stamp_s: float | None = wire_field("ps", optional(STAMP), default=None)
-    valid_until_s: float | None = wire_field("vu", optional(STAMP), default=None)
+    valid_until_s: float | None = wire_field("vu", optional(DEADLINE), default=None)
 
 
 @message("goal")
@@ -433,7 +434,7 @@ class SafeVelocity(MessageBase):
     active_rows: int = wire_field("ac", int_check, default=0)
     solve_time_s: float = wire_field("st", DURATION, default=0.0)
     share_rows: tuple[float, ...] = wire_field("sr", _check_share_rows, default=(), to_wire=list)
-    valid_until_s: float | None = wire_field("vu", optional(STAMP), default=None)
+    valid_until_s: float | None = wire_field("vu", optional(DEADLINE), default=None)
 
 
 def _worst_pose_item_bytes() -> int:

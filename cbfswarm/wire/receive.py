@@ -23,7 +23,7 @@ from collections.abc import Callable, Collection
 from typing import Any, Protocol, TypeAlias, TypeVar
 
 from cbfswarm.errors import DecodeError
-from cbfswarm.wire.checks import MAX_FUTURE_STAMP_S, describe
+from cbfswarm.wire.checks import MAX_FUTURE_STAMP_S, MAX_HOLD_S, describe
 from cbfswarm.wire.keys import parse_robot_key
 from cbfswarm.wire.messages import SimTick, sim_tick_payload_limit
 from cbfswarm.wire.schema import MessageBase
@@ -121,6 +121,13 @@ class Limits:
                     "future_stamp",
                     f"= {value:.3f} s is {value - now_s:.3g} s ahead of this clock (clock-skew "
                     f"bound {self.max_future_stamp_s:g} s)",
+                )
+        elif role == "deadline":
+            if value > now_s + self.max_future_stamp_s + MAX_HOLD_S:
+                return (
+                    "far_deadline",
+                    f"= {value:.3f} s is {value - now_s:.3g} s ahead of this clock (at most "
+                    f"{MAX_HOLD_S:g} s of hold + {self.max_future_stamp_s:g} s of clock skew)",
                 )
         elif role in ("position", "goal") and self.arena_half_size_m is not None:
             margin = self.position_margin_m if role == "position" else 0.0

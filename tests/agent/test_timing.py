@@ -30,12 +30,13 @@ def test_the_clock_watch_reports_jumps_of_the_wall_clock_only() -> None:
 
 
 def test_the_hold_time_defaults_to_a_few_steps_within_one_over_gamma() -> None:
-    assert SwarmConfig(dt_s=0.033).hold_s == pytest.approx(0.132)
+    assert SwarmConfig(dt_s=0.033).hold_s == pytest.approx(0.33)
     assert SwarmConfig(dt_s=0.01).hold_s == MIN_AUTO_HOLD_S
-    assert SwarmConfig(dt_s=0.1, gamma_per_s=5.0).hold_s == pytest.approx(0.2)
+    assert SwarmConfig(dt_s=0.1, gamma_per_s=2.0).hold_s == pytest.approx(0.5)
+    assert SwarmConfig(dt_s=0.033, gamma_per_s=5.0).hold_s == pytest.approx(0.2)
     assert SwarmConfig(command_hold_s=0.3).hold_s == 0.3
     assert SwarmConfig(dt_s=0.05).window_s("lockstep") == 0.05
-    assert SwarmConfig(dt_s=0.05).window_s("realtime") == pytest.approx(0.2)
+    assert SwarmConfig(dt_s=0.05).window_s("realtime") == pytest.approx(0.5)
 
 
 def test_a_hold_beyond_one_over_gamma_is_refused() -> None:

@@ -86,6 +86,15 @@ def test_limits_apply_per_role_nested_poses_included() -> None:
     assert found is not None and found.text.startswith("pose of 'b': field 'y'")
     # Statuses and wheel commands carry speeds too, but nobody acts on a status's.
     assert Limits().problem(wire.WheelCommand("r1", now, 0, 0, 5.0, 0, None), now) is None
+    # Deadlines may lie ahead by a hold (issue 22), not for ever.
+    hold = wire.MAX_HOLD_S + wire.MAX_FUTURE_STAMP_S
+    valid = wire.WheelCommand("r1", now, 0, 0, 0.1, 0, None, valid_until_s=now + hold)
+    assert limits.problem(valid, now) is None
+    far = wire.WheelCommand("r1", now, 0, 0, 0.1, 0, None, valid_until_s=now + hold + 0.01)
+    problem = limits.problem(far, now)
+    assert problem is not None and problem.category == "far_deadline"
+    answer = wire.SafeVelocity("r1", now, 3, 0.1, 0.0, "optimal", valid_until_s=now + 1e6)
+    assert limits.problem(answer, now) is not None
 
 
 def test_receivers_limits_use_the_wall_clock_by_default() -> None:
