@@ -25,7 +25,6 @@ from typing import Any, Literal
 from cbfswarm import _validation
 from cbfswarm.cbf import SPEED_LIMITS, ClassK, FilterParams, SpeedLimitKind, no_bind_radius_m
 from cbfswarm.errors import InvalidParameterError
-from cbfswarm.wire.checks import MAX_HOLD_S
 
 __all__ = [
     "CERTIFICATES",
@@ -195,7 +194,9 @@ class SwarmConfig:
             :mod:`cbfswarm.agent.deadlock`) or ``none`` (the plain formulation).
         responsibility: Local filter: ``adaptive`` (each pair splits its row by one
             ADMM iteration per tick, one scalar per neighbour per tick, see
-            :mod:`cbfswarm.agent.shares`) or ``half`` (the seed's fixed 1/2 : 1/2).
+            :mod:`cbfswarm.agent.shares`; realtime agents by agreed splits,
+            :mod:`cbfswarm.agent.splits`), ``half`` (the seed's fixed 1/2 : 1/2) or
+            ``auto`` (adaptive).
         share_range: Adaptive responsibility: the range each share may take. ``zero``
             (``[0, b]``: each robot can stop), ``anchor`` (a robot that was retreating may
             go on retreating, so its neighbour may take more than b; needs exact shared
@@ -320,12 +321,11 @@ class SwarmConfig:
     responsibility: Responsibility = setting(
         "auto",
         "--responsibility",
-        "local filter: how a pair splits its row: adaptive (one ADMM iteration per tick, one "
-        "scalar per neighbour per tick; near the centralized optimum; needs each message "
-        "within a tick), half (1/2 each, no messages) or auto (adaptive in-process and in "
-        "lockstep, half for realtime agents: a link that delays messages beyond a tick makes "
-        "every pair fall back to the share's lower end); unicycles always split half (their "
-        "executed-motion certificate is proven on half rows)",
+        "local filter: how a pair splits its row: adaptive (in-process and lockstep: one ADMM "
+        "iteration per tick, one scalar per neighbour per tick, near the centralized optimum; "
+        "realtime agents: splits agreed with each neighbour and kept whatever the link loses "
+        "or delays), half (1/2 each, no messages) or auto (adaptive); unicycles always split "
+        "half (their executed-motion certificate is proven on half rows)",
         choices=RESPONSIBILITIES,
     )
     share_range: ShareRange = setting(
@@ -378,10 +378,6 @@ class SwarmConfig:
             _validation.positive("point_distance_m", self.point_distance_m)
         if self.command_hold_s is not None:
             _validation.positive("command_hold_s", self.command_hold_s)
-            if self.command_hold_s > MAX_HOLD_S:
-                raise InvalidParameterError(
-                    "command_hold_s", self.command_hold_s, f"must be at most {MAX_HOLD_S:g} s"
-                )
             if self.gamma_per_s * self.command_hold_s > 1.0:
                 # A command held that long with gamma beyond 1/hold can cross h = 0
                 # (single integrators: h(t) >= (1 - gamma t) h(0) only for gamma t <= 1).
@@ -404,7 +400,7 @@ class SwarmConfig:
         if self.command_hold_s is not None:
             return self.command_hold_s
         auto = max(DEFAULT_HOLD_STEPS * self.dt_s, MIN_AUTO_HOLD_S)
-        return min(auto, 1.0 / self.gamma_per_s, MAX_HOLD_S)
+        return min(auto, 1.0 / self.gamma_per_s)
 
     def window_s(self, clock: str) -> float:
         """How long one command acts, as the filter and the certificate must cover it
@@ -428,13 +424,27 @@ class SwarmConfig:
         return MapperConfig(self.theta_max_rad, self.gain_v, self.gain_theta_per_s)
 
     def for_clock(self, clock: str) -> SwarmConfig:
-        """This configuration as an agent on ``clock`` runs it: ``responsibility`` auto
-        is half in realtime. Measured (issue 13 merge): 16 realtime agents over a link
-        delaying every message 100 ms (3 ticks) fell back on 92 % of pair-ticks and did
-        not finish; lockstep waits for each tick's messages."""
-        if self.responsibility == "auto" and clock == "realtime":
+        """This configuration as an agent on ``clock`` runs its step: in realtime,
+        ``responsibility`` adaptive and auto take half rows, whose fractions the agreed
+        splits then set per neighbour (:meth:`agrees_splits`,
+        :mod:`cbfswarm.agent.splits`). Measured (issue 13 merge): the lockstep exchange
+        over a link delaying every message 100 ms (3 ticks) fell back on 92 % of
+        pair-ticks; it needs every message within a tick."""
+        if self.responsibility in ("auto", "adaptive") and clock == "realtime":
             return replace(self, responsibility="half")
         return self
+
+    def agrees_splits(self, clock: str) -> bool:
+        """Whether a realtime agent splits its rows by agreement with each neighbour
+        (:mod:`cbfswarm.agent.splits`): the local filter, ``responsibility`` adaptive or
+        auto, single integrators (unicycles split half: their executed-motion
+        certificate is proven on half rows), the realtime clock."""
+        return (
+            clock == "realtime"
+            and self.filter == "local"
+            and self.responsibility in ("adaptive", "auto")
+            and self.dynamics == "single"
+        )
 
     @property
     def shares_adaptively(self) -> bool:

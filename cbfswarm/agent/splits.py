@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.agent.shares import ShareCounters
 from cbfswarm.cbf import FilterParams
 
 __all__ = [
@@ -95,6 +96,8 @@ class SplitCounters:
     """New epochs proposed (as lo)."""
     rejected: int = 0
     """Entries dropped: a fraction outside ``[F, 1 - F]`` or a non-finite value."""
+    sent: int = 0
+    """Entries sent (one per neighbour per step)."""
 
 
 class SplitBook:
@@ -119,6 +122,12 @@ class SplitBook:
         self._usage: dict[str, float] = {}  # lo: hi's latest usage
         self._followed: dict[str, tuple[float, float]] = {}  # hi: (epoch, lo's fraction)
         self._last_epoch = -math.inf
+
+    def share_counters(self) -> ShareCounters:
+        """The counters as the status reports shares: entries sent, neighbour-steps at
+        the floor (no agreement: the "fallbacks"), entries dropped."""
+        c = self.counters
+        return ShareCounters(messages_sent=c.sent, fallbacks=c.floor, stale=c.rejected)
 
     def is_lo(self, neighbor: str) -> bool:
         """Whether this robot proposes the pair's split (its id sorts first)."""
@@ -219,6 +228,7 @@ class SplitBook:
                 self._last_epoch = epoch
                 self.counters.proposals += 1
             entries.append(SplitEntry(neighbor, latest, proposed[latest]))
+        self.counters.sent += len(entries)
         return entries
 
     def _wanted(

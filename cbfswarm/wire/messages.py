@@ -28,6 +28,7 @@ from cbfswarm.wire.checks import (
     DUTY,
     GOAL_POSITION,
     ISSUER,
+    MAX_STAMP_S,
     MAX_TEXT_LEN,
     POSITION,
     ROBOT,
@@ -39,6 +40,7 @@ from cbfswarm.wire.checks import (
     bool_check,
     choice,
     float_check,
+    format_number,
     int_check,
     optional,
     register_check,
@@ -557,9 +559,21 @@ def _check_claims(value: object) -> tuple[float, ...]:
     return claims
 
 
+def _check_epochs(value: object) -> tuple[float, ...]:
+    if not isinstance(value, tuple | list):
+        raise FieldError(f"must be an array of numbers, got {type_name(value)}")
+    if len(value) > MAX_SHARE_CLAIMS:
+        raise FieldError(f"at most {MAX_SHARE_CLAIMS} epochs, got {len(value)}")
+    return tuple(EPOCH(v) for v in value)
+
+
+EPOCH = float_check(0.0, MAX_STAMP_S)
 SHARE_CLAIM = float_check(-MAX_SHARE_CLAIM_M2PS, MAX_SHARE_CLAIM_M2PS)
 register_check(
     _check_neighbours, CheckInfo("array of str", f"at most {MAX_SHARE_CLAIMS} distinct ids")
+)
+register_check(
+    _check_epochs, CheckInfo("array of float", f"[0, {format_number(MAX_STAMP_S)}] each")
 )
 register_check(
     _check_claims,
@@ -583,6 +597,10 @@ class ShareClaims(MessageBase):
         stamp_s: Time of publication, seconds (>= 0).
         neighbors: Ids of the neighbours addressed (distinct, not ``robot``).
         claims: One ``q`` per neighbour, finite, ``|q| <=`` :data:`MAX_SHARE_CLAIM_M2PS`.
+        epochs: Realtime agreed splits (:mod:`cbfswarm.agent.splits`): one epoch per
+            neighbour (s, the proposing robot's clock), ``claims`` then holding the
+            fraction proposed (to a neighbour whose id sorts after ``robot``) or the
+            usage ``-2 dᵀû`` (m^2/s, to one whose id sorts before); empty in lockstep.
     """
 
     robot: str = wire_field("r", ROBOT)
@@ -590,11 +608,12 @@ class ShareClaims(MessageBase):
     stamp_s: float = wire_field("s", STAMP)
     neighbors: tuple[str, ...] = wire_field("n", _check_neighbours, default=())
     claims: tuple[float, ...] = wire_field("q", _check_claims, default=())
+    epochs: tuple[float, ...] = wire_field("e", _check_epochs, default=(), to_wire=list)
 
     def __post_init__(self) -> None:
         MessageBase.__post_init__(self)
         try:
-            _check_share_entries(self.robot, self.neighbors, self.claims)
+            _check_share_entries(self.robot, self.neighbors, self.claims, self.epochs)
         except FieldError as error:
             raise invalid_parameter("claims", self.claims, error.reason) from None
 
@@ -602,7 +621,7 @@ class ShareClaims(MessageBase):
     def from_wire(cls, data: dict[Any, Any], n_header: int) -> ShareClaims:
         # (the slotted dataclass is a new class: zero-argument super() would not find it)
         message = super(ShareClaims, cls).from_wire(data, n_header)  # noqa: UP008
-        _check_share_entries(message.robot, message.neighbors, message.claims)
+        _check_share_entries(message.robot, message.neighbors, message.claims, message.epochs)
         return message
 
     def claim_for(self, robot: str) -> float | None:
@@ -613,9 +632,16 @@ class ShareClaims(MessageBase):
             return None
 
 
-def _check_share_entries(robot: str, neighbors: tuple[str, ...], claims: tuple[float, ...]) -> None:
+def _check_share_entries(
+    robot: str,
+    neighbors: tuple[str, ...],
+    claims: tuple[float, ...],
+    epochs: tuple[float, ...] = (),
+) -> None:
     if len(neighbors) != len(claims):
         raise FieldError(f"{len(neighbors)} neighbours but {len(claims)} claims")
+    if epochs and len(epochs) != len(neighbors):
+        raise FieldError(f"{len(neighbors)} neighbours but {len(epochs)} epochs")
     if robot in neighbors:
         raise FieldError(f"robot {robot!r} addresses itself")
 

@@ -810,7 +810,16 @@ def test_decode_for_reply_of_random_bytes_raises_only_decode_error(payload: byte
 # ShareClaims (adaptive responsibility)
 # --------------------------------------------------------------------------------------
 
-_SHARES = {"v": 1, "t": "shares", "r": "db01", "k": 7, "s": 1.0, "n": ["db02"], "q": [0.25]}
+_SHARES = {
+    "v": 1,
+    "t": "shares",
+    "r": "db01",
+    "k": 7,
+    "s": 1.0,
+    "n": ["db02"],
+    "q": [0.25],
+    "e": [],
+}
 
 
 @pytest.mark.parametrize(

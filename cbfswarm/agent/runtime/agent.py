@@ -16,6 +16,10 @@ Two clocks:
 
 Zenoh callbacks only decode, validate and hand data over (under a lock or through the
 event loop); every decision is taken on the asyncio loop.
+
+Over 600 lines on purpose: this is the composition root of an agent process (its parts
+live in the modules above); what is left here is the order of a step and the brakes
+around it (stale pose, overrun, clock jump, a failing step), which read best together.
 """
 
 from __future__ import annotations
@@ -53,9 +57,11 @@ from cbfswarm.agent.runtime.options import (
 from cbfswarm.agent.runtime.pose_sources import PoseSource, SourceLink, make_pose_source
 from cbfswarm.agent.runtime.share_link import ShareLink
 from cbfswarm.agent.runtime.status import StatusInputs, agent_status
+from cbfswarm.agent.splits import SplitBook
 from cbfswarm.agent.staleness import NeighborTrust, StalenessPolicy
 from cbfswarm.cbf import FilterStatus
 from cbfswarm.config import SwarmConfig
+from cbfswarm.errors import InvalidParameterError
 from cbfswarm.wire.receive import Receiver
 
 __all__ = ["Agent", "AgentOptions", "AgentReport"]
@@ -83,6 +89,7 @@ class Agent:
         driver: WheelDriver | None = None,
     ) -> None:
         self.options = options
+        agreed = config.agrees_splits(options.clock)
         config = config.for_clock(options.clock)
         self.config = config
         self.session = session
@@ -92,6 +99,11 @@ class Agent:
         self.driver = driver or SimWheelDriver(
             session, self.swarm, self.robot, faults=options.faults
         )
+        if config.hold_s > wire.MAX_HOLD_S:
+            # Receivers drop deadlines farther ahead (a command that would act for ever).
+            raise InvalidParameterError(
+                "command_hold_s", config.hold_s, f"must be at most {wire.MAX_HOLD_S:g} s"
+            )
         self.gate = StepGate(config.hold_s if options.clock == "realtime" else None)
         """Realtime: each command's deadline, and when to brake instead (issue 22)."""
         horizon = options.motion_horizon_s
@@ -171,9 +183,11 @@ class Agent:
             if config.filter == "central"
             else None
         )
+        # Realtime adaptive responsibility: splits agreed with each neighbour (a book).
+        book = SplitBook(self.robot, config.filter_params()) if agreed else None
         self.shares = (
-            ShareLink(session, self.swarm, self.robot, self.receiver, options.share_faults)
-            if self.controller.shares is not None
+            ShareLink(session, self.swarm, self.robot, self.receiver, options.share_faults, book)
+            if self.controller.shares is not None or agreed
             else None
         )
         self._trust: NeighborTrust | None = None
@@ -445,7 +459,14 @@ class Agent:
             self.report.stale_neighbor_steps += bool(trust.stale.any())
             self.report.uncooperative_steps += bool(trust.uncooperative.any())
         terms = None if trust is None else trust.terms
-        if self.shares is not None and tick is not None:
+        if self.shares is not None and self.shares.book is not None and trust is not None:
+            command = self.shares.step_agreed(
+                self.controller,
+                (position, heading, goal),
+                (neighbor_ids, neighbor_positions, trust, neighbor_headings),
+                self._tick + 1 if tick is None else tick,
+            )
+        elif self.shares is not None and tick is not None:
             command = await self.shares.step(
                 self.controller,
                 tick,
@@ -571,7 +592,7 @@ class Agent:
             last_error=last_error,
             uptime_s=time.monotonic() - self._started,
             deadlock_events=self.controller.deadlock_events,
-            shares=None if self.controller.shares is None else self.controller.shares.counters,
+            shares=None if self.shares is None else self.shares.counters(self.controller),
         )
         self._status_publisher.put(status.encode())
 
@@ -588,12 +609,9 @@ class Agent:
             for declared in reversed(self._declared):
                 with contextlib.suppress(Exception):
                     declared.undeclare()
-            if self.source is not None:
-                self.source.close()
-            if self.central is not None:
-                self.central.close()
-            if self.shares is not None:
-                self.shares.close()
+            for part in (self.source, self.central, self.shares):
+                if part is not None:
+                    part.close()
             if self._status_publisher is not None:
                 with contextlib.suppress(Exception):
                     self._status_publisher.undeclare()

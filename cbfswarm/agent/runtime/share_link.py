@@ -23,11 +23,14 @@ import time
 from collections.abc import Iterable
 from typing import Any
 
+import numpy as np
 import zenoh
 from numpy.typing import NDArray
 
 from cbfswarm import wire
 from cbfswarm.agent.pipeline import RobotController, StepCommand
+from cbfswarm.agent.shares import ShareCounters
+from cbfswarm.agent.splits import SplitBook
 from cbfswarm.agent.staleness import NeighborTrust
 from cbfswarm.wire.faults import FaultConfig, FaultInjector
 from cbfswarm.wire.messages import MAX_SHARE_CLAIM_M2PS
@@ -37,6 +40,8 @@ __all__ = ["KEPT_TICKS", "ShareLink"]
 
 KEPT_TICKS = 4
 """Ticks of messages kept per sender (the newest and the ones before it)."""
+MAX_PENDING_SPLITS = 4096
+"""Agreed-split entries held between two steps at most (a flood keeps the newest)."""
 
 FloatArray = NDArray[Any]
 
@@ -50,6 +55,9 @@ class ShareLink:
         robot: This robot's id.
         receiver: The agent's receiver (decodes, checks and counts).
         faults: Faults injected into the messages this agent publishes (testing).
+        book: Realtime: the splits agreed with each neighbour
+            (:mod:`cbfswarm.agent.splits`, :meth:`step_agreed`); ``None``: the lockstep
+            exchange (:meth:`step`).
     """
 
     def __init__(
@@ -59,14 +67,17 @@ class ShareLink:
         robot: str,
         receiver: Receiver,
         faults: FaultConfig | None = None,
+        book: SplitBook | None = None,
     ) -> None:
         self.session = session
+        self.book = book
         self.swarm = swarm
         self.robot = robot
         self.receiver = receiver
         self._faults = FaultInjector(faults) if faults is not None and faults.active else None
         self._lock = threading.Lock()
         self._latest: dict[str, dict[int, float]] = {}
+        self._split_entries: list[tuple[str, float, float]] = []  # (sender, epoch, value)
         self._declared: list[Any] = []
         self._publisher: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -99,6 +110,14 @@ class ShareLink:
             return
         q = message.claim_for(self.robot)
         if q is None:
+            return
+        if message.epochs:
+            # Realtime agreed splits: the book takes them on the agent's loop.
+            epoch = message.epochs[message.neighbors.index(self.robot)]
+            with self._lock:
+                self._split_entries.append((message.robot, epoch, q))
+                del self._split_entries[:-MAX_PENDING_SPLITS]
+                self.received += 1
             return
         with self._lock:
             held = self._latest.setdefault(message.robot, {})
@@ -180,16 +199,80 @@ class ShareLink:
         self.publish(tick, shared.claims)
         return command
 
-    def publish(self, tick: int, claims: Iterable[tuple[str, float]]) -> None:
-        """Send this tick's messages (one scalar per exchange neighbour; a value out of
-        the wire's range is left out: its neighbour then falls back)."""
-        entries = [(r, q) for r, q in claims if math.isfinite(q) and abs(q) <= MAX_SHARE_CLAIM_M2PS]
+    def take_splits(self) -> list[tuple[str, float, float]]:
+        """Realtime: the agreed-split entries received since the last call, addressed to
+        this robot: (sender, epoch, value), in arrival order."""
+        with self._lock:
+            entries, self._split_entries = self._split_entries, []
+        return entries
+
+    def counters(self, controller: RobotController) -> ShareCounters:
+        """What the exchange counted, for the status (the book's, or the lockstep
+        exchange's)."""
+        if self.book is not None:
+            return self.book.share_counters()
+        assert controller.shares is not None
+        return controller.shares.counters
+
+    def step_agreed(
+        self,
+        controller: RobotController,
+        own: tuple[FloatArray, float, FloatArray],
+        neighbors: tuple[tuple[str, ...], FloatArray, NeighborTrust, FloatArray | None],
+        tick: int,
+    ) -> StepCommand:
+        """A realtime step with agreed splits (:mod:`cbfswarm.agent.splits`): take what
+        arrived, step with each cooperating neighbour's agreed fraction of its row, then
+        publish this step's proposals and acknowledgements."""
+        book = self.book
+        assert book is not None, "agreed splits need a book"
+        for sender, epoch, value in self.take_splits():
+            book.receive(sender, epoch, value)
+        position, heading, goal = own
+        ids, positions, trust, headings = neighbors
+        cooperating = np.flatnonzero(~np.asarray(trust.uncooperative, dtype=bool))
+        for k in np.flatnonzero(trust.uncooperative):
+            book.forget(ids[k])  # taken alone; agree again once it cooperates
+        terms = trust.terms
+        shares = terms.responsibility.copy()
+        shares[cooperating] = book.fractions([ids[k] for k in cooperating])
+        command = controller.step(
+            position, heading, goal, positions, terms.with_responsibility(shares), headings
+        )
+        entries = book.outgoing(
+            time.time(),
+            position,
+            command.desired,
+            [ids[k] for k in cooperating],
+            positions[cooperating],
+            trust.safety_distance_m[cooperating],
+        )
+        self.publish(tick, [(e.neighbor, e.value) for e in entries], [e.epoch_s for e in entries])
+        return command
+
+    def publish(
+        self,
+        tick: int,
+        claims: Iterable[tuple[str, float]],
+        epochs: Iterable[float] | None = None,
+    ) -> None:
+        """Send this tick's messages (one scalar per exchange neighbour, with its epoch
+        for agreed splits; a value out of the wire's range is left out: its neighbour
+        then falls back, or keeps its agreement)."""
+        pairs = list(claims)
+        stamps = list(epochs) if epochs is not None else [None] * len(pairs)
+        entries = [
+            (r, q, e)
+            for (r, q), e in zip(pairs, stamps, strict=True)
+            if math.isfinite(q) and abs(q) <= MAX_SHARE_CLAIM_M2PS
+        ]
         payload = wire.ShareClaims(
             robot=self.robot,
             tick=tick,
             stamp_s=time.time(),
-            neighbors=tuple(robot for robot, _ in entries),
-            claims=tuple(q for _, q in entries),
+            neighbors=tuple(robot for robot, _, _ in entries),
+            claims=tuple(q for _, q, _ in entries),
+            epochs=() if epochs is None else tuple(float(e) for _, _, e in entries),  # type: ignore[arg-type]
         ).encode()
         publisher = self._publisher
         if publisher is None:
