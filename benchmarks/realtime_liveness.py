@@ -58,8 +58,8 @@ def scenario_file(case: SuiteCase, path: Path) -> Path:
     for start, goal in zip(scenario.start_positions, scenario.goals, strict=True):
         lines += [
             "[[robot]]",
-            f"start = [{start[0]!r}, {start[1]!r}]",
-            f"goal = [{goal[0]!r}, {goal[1]!r}]",
+            f"start = [{float(start[0])!r}, {float(start[1])!r}]",
+            f"goal = [{float(goal[0])!r}, {float(goal[1])!r}]",
             "",
         ]
     path.write_text("\n".join(lines))

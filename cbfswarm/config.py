@@ -196,7 +196,7 @@ class SwarmConfig:
             ADMM iteration per tick, one scalar per neighbour per tick, see
             :mod:`cbfswarm.agent.shares`; realtime agents by agreed splits,
             :mod:`cbfswarm.agent.splits`), ``half`` (the seed's fixed 1/2 : 1/2) or
-            ``auto`` (adaptive).
+            ``auto`` (adaptive, but half for realtime agents: :meth:`agrees_splits`).
         share_range: Adaptive responsibility: the range each share may take. ``zero``
             (``[0, b]``: each robot can stop), ``anchor`` (a robot that was retreating may
             go on retreating, so its neighbour may take more than b; needs exact shared
@@ -324,8 +324,10 @@ class SwarmConfig:
         "local filter: how a pair splits its row: adaptive (in-process and lockstep: one ADMM "
         "iteration per tick, one scalar per neighbour per tick, near the centralized optimum; "
         "realtime agents: splits agreed with each neighbour and kept whatever the link loses "
-        "or delays), half (1/2 each, no messages) or auto (adaptive); unicycles always split "
-        "half (their executed-motion certificate is proven on half rows)",
+        "or delays), half (1/2 each, no messages) or auto (adaptive in-process and in "
+        "lockstep, half for realtime agents: agreed splits measured no faster there, at twice "
+        "the latency); unicycles always split half (their executed-motion certificate is "
+        "proven on half rows)",
         choices=RESPONSIBILITIES,
     )
     share_range: ShareRange = setting(
@@ -436,13 +438,16 @@ class SwarmConfig:
 
     def agrees_splits(self, clock: str) -> bool:
         """Whether a realtime agent splits its rows by agreement with each neighbour
-        (:mod:`cbfswarm.agent.splits`): the local filter, ``responsibility`` adaptive or
-        auto, single integrators (unicycles split half: their executed-motion
-        certificate is proven on half rows), the realtime clock."""
+        (:mod:`cbfswarm.agent.splits`): the local filter, ``responsibility`` adaptive,
+        single integrators (unicycles split half: their executed-motion certificate is
+        proven on half rows), the realtime clock. ``auto`` stays half in realtime:
+        measured on the 16-robot grid permutation (pitch 1.5 Ds), agreed splits had 12 of
+        16 at goal after 60 s against half's 13, at over twice the pose-to-command
+        latency (every agent decodes every neighbour's message each step)."""
         return (
             clock == "realtime"
             and self.filter == "local"
-            and self.responsibility in ("adaptive", "auto")
+            and self.responsibility == "adaptive"
             and self.dynamics == "single"
         )
 

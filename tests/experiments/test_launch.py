@@ -200,6 +200,44 @@ def test_lockstep_adaptive_swarm_with_lost_and_late_share_messages(tmp_path: Pat
 
 
 @pytest.mark.realtime_swarm
+def test_realtime_agreed_splits_survive_lost_and_late_share_messages(tmp_path: Path) -> None:
+    """Issue 22: realtime agents with adaptive responsibility split their rows by
+    agreement; 30 % of the share messages lost and the rest up to 200 ms late: the
+    agreements stand most of the time (neighbour-steps at the floor are the minority),
+    every robot arrives and no pair gets closer than Ds."""
+    out = tmp_path / "agreed"
+    done = launch(
+        out,
+        "--agents",
+        "8",
+        "--scenario",
+        "circle",
+        "--clock",
+        "realtime",
+        "--responsibility",
+        "adaptive",
+        "--no-plots",
+        "--max-steps",
+        "6000",
+        "--share-drop",
+        "0.3",
+        "--share-jitter-ms",
+        "200",
+        "--fault-seed",
+        "4",
+    )
+    assert done.returncode == 0, done.stderr
+    assert_all_stopped(out)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["reached_all"]
+    assert metrics["min_pair_distance_m"] >= DS - 1e-4
+    # share_messages: entries sent (one per cooperating neighbour per step);
+    # share_fallbacks: neighbour-steps without an agreement (the floor).
+    assert metrics["share_messages"] > 0
+    assert metrics["share_fallbacks"] < 0.5 * metrics["share_messages"], metrics
+
+
+@pytest.mark.realtime_swarm
 def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:
     out = tmp_path / "realtime"
     done = launch(
