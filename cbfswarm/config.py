@@ -69,15 +69,15 @@ CERTIFICATES: tuple[CertificateMode, ...] = ("turn", "clip", "none")
 RESPONSIBILITIES: tuple[Responsibility, ...] = ("auto", "half", "adaptive")
 SHARE_RANGES: tuple[ShareRange, ...] = ("auto", "zero", "anchor")
 
-DEFAULT_HOLD_STEPS = 10
-"""Realtime: a command may act this many control steps after its pose (the default hold):
-long enough for the pose-to-command latency of a busy machine, short enough that a robot
-whose agent froze stops within a few centimetres."""
-MIN_AUTO_HOLD_S = 0.25
-"""The default hold is at least this long (s): with three busy processes beside 32 agents
-on 2 cores the pose-to-command latency reached p99 0.19 s; at a 0.1 s hold 58 % of the
-robot-ticks braked on an expired command and no robot arrived in 2 minutes
-(``python -m benchmarks.overload``)."""
+DEFAULT_HOLD_STEPS = 4
+"""Realtime unicycles: a command may act this many control steps after its pose (the
+default hold): its arc then stays within a few millimetres of the chord certified."""
+MIN_AUTO_HOLD_S = 0.1
+"""The unicycles' default hold is at least this long (s): the pose-to-command latency of
+a loaded 2-core machine's swarm is tens of milliseconds."""
+MAX_AUTO_HOLD_S = 2.0
+"""The single integrators' default hold (``1 / gamma``) is at most this long (s): a
+frozen agent's robot stops within it whatever gamma."""
 
 
 def setting(
@@ -209,8 +209,7 @@ class SwarmConfig:
             was computed from (s); the simulator and the wheel drivers brake a robot
             whose command is older (``WheelCommand.valid_until_s``), and the filter and
             the certificate cover that whole window (:mod:`cbfswarm.agent.timing`).
-            ``None``: :data:`DEFAULT_HOLD_STEPS` control steps, at least
-            :data:`MIN_AUTO_HOLD_S`, at most ``1 / gamma``.
+            ``None``: :attr:`hold_s` picks it (``1 / gamma`` for single integrators).
     """
 
     filter: FilterName = setting(
@@ -353,8 +352,9 @@ class SwarmConfig:
         "in s; the simulator and the wheel drivers brake a robot whose command is older, "
         "and the filter and the certificate cover that window (gamma * hold <= 1)",
         metavar="S",
-        shown_default=f"{DEFAULT_HOLD_STEPS} control steps, at least {MIN_AUTO_HOLD_S} s, "
-        "at most 1/gamma",
+        shown_default=f"1/gamma for single integrators (at most {MAX_AUTO_HOLD_S:g} s); for "
+        f"unicycles {DEFAULT_HOLD_STEPS} control steps, at least {MIN_AUTO_HOLD_S:g} s, at most "
+        "1/gamma",
     )
 
     def __post_init__(self) -> None:
@@ -397,10 +397,16 @@ class SwarmConfig:
     @property
     def hold_s(self) -> float:
         """How long one realtime command may act after the own pose it was computed from
-        (s): ``command_hold_s``, or :data:`DEFAULT_HOLD_STEPS` steps (at least
-        :data:`MIN_AUTO_HOLD_S`, at most ``1 / gamma``)."""
+        (s): ``command_hold_s``; else, for single integrators, ``1 / gamma`` (the longest
+        the guarantee allows: over a 20 % lossy, 100 ms link the pose-to-command latency
+        is 0.65 s in the median, and a shorter hold leaves no command time to act), at
+        most :data:`MAX_AUTO_HOLD_S`; for unicycles :data:`DEFAULT_HOLD_STEPS` steps, at
+        least :data:`MIN_AUTO_HOLD_S`, at most ``1 / gamma`` (an arc leaves its chord
+        by ``|v omega| H^2 / 8``: 5 mm at 0.132 s)."""
         if self.command_hold_s is not None:
             return self.command_hold_s
+        if self.dynamics == "single":
+            return min(1.0 / self.gamma_per_s, MAX_AUTO_HOLD_S)
         auto = max(DEFAULT_HOLD_STEPS * self.dt_s, MIN_AUTO_HOLD_S)
         return min(auto, 1.0 / self.gamma_per_s)
 

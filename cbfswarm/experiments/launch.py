@@ -213,8 +213,10 @@ def _launch(
         print(f"cbfswarm launch: {failure}; {kept}; every process stopped", file=sys.stderr)
         return 1
     if interrupted:
-        print(f"cbfswarm launch: held swarm stopped; {kept}", file=sys.stderr)
-        return code if written else 1
+        if not written:
+            print(f"cbfswarm launch: held swarm stopped; {kept}", file=sys.stderr)
+            return 1
+        print(f"cbfswarm launch: held swarm stopped; outputs written to {out}", file=sys.stderr)
     return code
 
 

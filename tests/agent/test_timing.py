@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from cbfswarm.agent.timing import CLOCK_JUMP_S, ClockWatch, CommandWindow
-from cbfswarm.config import MIN_AUTO_HOLD_S, SwarmConfig
+from cbfswarm.config import MAX_AUTO_HOLD_S, MIN_AUTO_HOLD_S, SwarmConfig
 from cbfswarm.errors import InvalidParameterError
 
 
@@ -29,14 +29,19 @@ def test_the_clock_watch_reports_jumps_of_the_wall_clock_only() -> None:
     assert watch.jump_s(11.2, 1000.1) is None  # the new offset is the reference
 
 
-def test_the_hold_time_defaults_to_a_few_steps_within_one_over_gamma() -> None:
-    assert SwarmConfig(dt_s=0.033).hold_s == pytest.approx(0.33)
-    assert SwarmConfig(dt_s=0.01).hold_s == MIN_AUTO_HOLD_S
-    assert SwarmConfig(dt_s=0.1, gamma_per_s=2.0).hold_s == pytest.approx(0.5)
-    assert SwarmConfig(dt_s=0.033, gamma_per_s=5.0).hold_s == pytest.approx(0.2)
+def test_the_hold_time_defaults_to_one_over_gamma_or_a_few_unicycle_steps() -> None:
+    assert SwarmConfig().hold_s == 1.0
+    assert SwarmConfig(gamma_per_s=3.0).hold_s == pytest.approx(1 / 3)
+    assert SwarmConfig(gamma_per_s=0.1).hold_s == MAX_AUTO_HOLD_S
     assert SwarmConfig(command_hold_s=0.3).hold_s == 0.3
+    unicycle = SwarmConfig(dynamics="unicycle", dt_s=0.033)
+    assert unicycle.hold_s == pytest.approx(0.132)
+    assert SwarmConfig(dynamics="unicycle", dt_s=0.01).hold_s == MIN_AUTO_HOLD_S
+    assert SwarmConfig(dynamics="unicycle", dt_s=0.05, gamma_per_s=6.0).hold_s == pytest.approx(
+        1 / 6
+    )
     assert SwarmConfig(dt_s=0.05).window_s("lockstep") == 0.05
-    assert SwarmConfig(dt_s=0.05).window_s("realtime") == pytest.approx(0.5)
+    assert SwarmConfig(dt_s=0.05).window_s("realtime") == 1.0
 
 
 def test_a_hold_beyond_one_over_gamma_is_refused() -> None:

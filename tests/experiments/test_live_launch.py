@@ -138,7 +138,7 @@ def test_a_timeout_stops_the_launch_with_its_outputs(tmp_path: Path) -> None:
     )
     finished = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert finished.returncode == 1
-    assert "timed out after 25.0 s; outputs written to" in finished.stderr
+    assert "timed out after 25.0 s; outputs so far written to" in finished.stderr
     assert_all_stopped(out)
     for name in ("metrics.json", "trajectory.npz", "trajectories.png", "min_distance.png"):
         assert (out / name).exists(), name
