@@ -62,8 +62,9 @@ STATUS_COLOURS = {
 BRAKING_TOKENS = frozenset({"infeasible", "solver_failed", "no_answer", "error"})
 """Filter outcomes after which the robot brakes (zero velocity)."""
 
-STALE_TOKENS = frozenset({"stale_pose", "awaiting_cell"})
-"""Filter outcomes that mean the agent's own data is too old (it brakes)."""
+STALE_TOKENS = frozenset({"stale_pose", "awaiting_cell", "overrun", "clock_jump"})
+"""Filter outcomes that mean the agent's own data is too old, or its timing cannot be
+trusted (a step past its command's deadline, a wall-clock jump): it brakes."""
 
 MODIFIED_TOLERANCE_MPS = 1e-9
 """The filter changed the desired velocity when they differ by more than this (m/s);

@@ -295,8 +295,8 @@ class AgentStatus(MessageBase):
         tick: Control-loop iteration (the sim tick in lockstep mode), >= 0.
         filter_status: Outcome of the last step, a token (``[A-Za-z0-9_./-]{1,64}``):
             ``"optimal"``, ``"infeasible"``, ``"solver_failed"``, ``"no_answer"``,
-            ``"idle"``, ``"stale_pose"``, ``"awaiting_cell"`` or ``"error"`` (see
-            docs/protocol.md).
+            ``"idle"``, ``"stale_pose"``, ``"awaiting_cell"``, ``"overrun"``,
+            ``"clock_jump"`` or ``"error"`` (see docs/protocol.md).
         active_constraints: Number of CBF constraints active at the last solution.
         solve_time_s: Duration of the last QP solve, seconds (>= 0).
         neighbors_seen: Number of neighbors with a fresh pose.
