@@ -69,12 +69,12 @@ CERTIFICATES: tuple[CertificateMode, ...] = ("turn", "clip", "none")
 RESPONSIBILITIES: tuple[Responsibility, ...] = ("auto", "half", "adaptive")
 SHARE_RANGES: tuple[ShareRange, ...] = ("auto", "zero", "anchor")
 
-DEFAULT_HOLD_STEPS = 4
+DEFAULT_HOLD_STEPS = 10
 """Realtime unicycles: a command may act this many control steps after its pose (the
-default hold): its arc then stays within a few millimetres of the chord certified."""
-MIN_AUTO_HOLD_S = 0.1
-"""The unicycles' default hold is at least this long (s): the pose-to-command latency of
-a loaded 2-core machine's swarm is tens of milliseconds."""
+default hold): long enough for a 100 ms link each way (pose and command: the unicycle
+jitter test's 0.2-0.25 s), short enough that its arc stays near the chord certified."""
+MIN_AUTO_HOLD_S = 0.3
+"""The unicycles' default hold is at least this long (s)."""
 MAX_AUTO_HOLD_S = 2.0
 """The single integrators' default hold (``1 / gamma``) is at most this long (s): a
 frozen agent's robot stops within it whatever gamma."""
@@ -402,7 +402,8 @@ class SwarmConfig:
         is 0.65 s in the median, and a shorter hold leaves no command time to act), at
         most :data:`MAX_AUTO_HOLD_S`; for unicycles :data:`DEFAULT_HOLD_STEPS` steps, at
         least :data:`MIN_AUTO_HOLD_S`, at most ``1 / gamma`` (an arc leaves its chord
-        by ``|v omega| H^2 / 8``: 5 mm at 0.132 s)."""
+        by up to ``|v omega| H^2 / 8``, 3 cm at 0.33 s at full speed and turn rate: the
+        unicycle's gap, see :mod:`cbfswarm.agent.timing`)."""
         if self.command_hold_s is not None:
             return self.command_hold_s
         if self.dynamics == "single":

@@ -35,10 +35,10 @@ def test_the_hold_time_defaults_to_one_over_gamma_or_a_few_unicycle_steps() -> N
     assert SwarmConfig(gamma_per_s=0.1).hold_s == MAX_AUTO_HOLD_S
     assert SwarmConfig(command_hold_s=0.3).hold_s == 0.3
     unicycle = SwarmConfig(dynamics="unicycle", dt_s=0.033)
-    assert unicycle.hold_s == pytest.approx(0.132)
+    assert unicycle.hold_s == pytest.approx(0.33)
     assert SwarmConfig(dynamics="unicycle", dt_s=0.01).hold_s == MIN_AUTO_HOLD_S
-    assert SwarmConfig(dynamics="unicycle", dt_s=0.05, gamma_per_s=6.0).hold_s == pytest.approx(
-        1 / 6
+    assert SwarmConfig(dynamics="unicycle", dt_s=0.05, gamma_per_s=3.0).hold_s == pytest.approx(
+        1 / 3
     )
     assert SwarmConfig(dt_s=0.05).window_s("lockstep") == 0.05
     assert SwarmConfig(dt_s=0.05).window_s("realtime") == 1.0
