@@ -44,7 +44,7 @@ Unicycles keep half shares (their executed-motion certificate is proven on half 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -248,7 +248,3 @@ class SplitBook:
             return 0.5 if latest is None else proposed[latest]
         wanted = (bound + own_usage - other_usage) / (2.0 * bound)
         return float(min(max(wanted, self.floor), 1.0 - self.floor))
-
-    def neighbors_known(self) -> Iterable[str]:
-        """Neighbours with any state here (for tests and the status)."""
-        return set(self._proposed) | set(self._followed) | set(self._usage)
