@@ -14,6 +14,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -26,7 +27,13 @@ from cbfswarm import wire
 from cbfswarm.sim.scenarios import head_on
 from cbfswarm.wire.session import free_tcp_port, open_session
 from tests.support.agents import FakeAgents
-from tests.support.launching import CLI, alive, assert_all_stopped, running_swarm
+from tests.support.launching import (
+    CLI,
+    alive,
+    assert_all_stopped,
+    endpoint_of_running,
+    running_swarm,
+)
 from tests.support.waiting import wait_until
 from tests.support.zenoh import Inbox
 
@@ -259,6 +266,22 @@ def test_sigterm_on_the_launcher_stops_everything(tmp_path: Path) -> None:
     pids: dict[str, int] = {}
     try:
         with running_swarm(out, agents=2, plots=True) as (launcher, pids):
+            # The agents move before tick 0 (startup poses): wait for ticks to be stepped.
+            ticked = threading.Event()
+            session = open_session(listen=[], connect=[endpoint_of_running(out)])
+            try:
+                subscriber = session.declare_subscriber(
+                    wire.sim_tick_key("swarm"),
+                    lambda sample: (
+                        ticked.set()
+                        if wire.SimTick.decode(sample.payload.to_bytes()).tick >= 10
+                        else None
+                    ),
+                )
+                assert ticked.wait(60), "no simulator tick 10"
+                subscriber.undeclare()
+            finally:
+                session.close()
             launcher.send_signal(signal.SIGTERM)
             _, stderr = launcher.communicate(timeout=60)
         assert launcher.returncode == 143, stderr
