@@ -1,6 +1,9 @@
 """Realtime timing faults against a real multi-process swarm (issue 22): frozen agents,
-a frozen simulator, a frozen coordinator and a CPU-starved machine cannot drive robots
-together, because no command acts past its deadline (``WheelCommand.valid_until_s``).
+a frozen simulator and a frozen coordinator cannot drive robots together, because no
+command acts past its deadline (``WheelCommand.valid_until_s``). CPU overload is
+measured in ``benchmarks/overload.py`` rather than here: busy processes beside the
+suite starve its other worker's tests (two realtime shutdown tests missed their
+deadlines in CI while they ran).
 
 The runs use gamma = 3/s: a command held one second at the filter's allowed approach
 rate then crosses h = 0 (``h(t) >= (1 - gamma t) h(0)`` only for ``gamma t <= 1``), so
@@ -13,7 +16,6 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -118,27 +120,6 @@ def test_a_frozen_coordinator_leaves_central_agents_safe(tmp_path: Path) -> None
     with running_swarm(out, 8, *FLAGS, "--filter", "central") as (launcher, pids):
         _freeze_when_close(out, [pids["coordinator"]], 2.0)
         stderr = _finish(launcher)
-    assert launcher.returncode == 0, stderr
-    assert_all_stopped(out)
-    assert _min_distance(out) >= DS - BELOW_M
-
-
-HOG = "while True:\n    pass\n"
-
-
-def test_three_cpu_hogs_beside_a_swarm_cannot_drive_it_together(tmp_path: Path) -> None:
-    """A starved machine (three busy processes beside 16 agents at 50 Hz on two cores):
-    late commands expire instead of acting on the world they were computed for."""
-    out = tmp_path / "hogs"
-    hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(3)]
-    try:
-        flags = ("--scenario", "circle", "--radius", "0.8", "--gamma", "3", "--dt", "0.02")
-        with running_swarm(out, 16, *flags) as (launcher, _):
-            stderr = _finish(launcher)
-    finally:
-        for hog in hogs:
-            hog.kill()
-            hog.wait()
     assert launcher.returncode == 0, stderr
     assert_all_stopped(out)
     assert _min_distance(out) >= DS - BELOW_M
