@@ -68,9 +68,7 @@ def safety(out: Path) -> dict[str, Any]:
     """Closest pair and steps below Ds (from trajectory.npz) and the simulator's timing."""
     trajectory = Trajectory.load(out / "trajectory.npz")
     positions = trajectory.positions
-    count = positions.shape[1]
-    i, j = np.triu_indices(count, 1)
-    gaps = np.linalg.norm(positions[:, i] - positions[:, j], axis=-1).min(axis=1)
+    gaps = trajectory.min_pair_distance_per_step()
     ds = trajectory.safety_distance_m
     ticks = np.diff(trajectory.times_s)
     report = json.loads((out / "sim_report.json").read_text())

@@ -109,11 +109,9 @@ def run(case: SuiteCase, condition: str, root: Path) -> dict[str, Any]:
     done = subprocess.run(argv, capture_output=True, text=True, timeout=900)
     try:
         metrics = json.loads((out / "metrics.json").read_text())
-        positions = Trajectory.load(out / "trajectory.npz").positions
+        gaps = Trajectory.load(out / "trajectory.npz").min_pair_distance_per_step()
     except (OSError, ValueError) as error:
         return {"error": f"{type(error).__name__}: {error}", "stderr": done.stderr[-500:]}
-    i, j = np.triu_indices(positions.shape[1], 1)
-    gaps = np.linalg.norm(positions[:, i] - positions[:, j], axis=-1).min(axis=1)
     return {
         "finished": bool(metrics["reached_all"]),
         "makespan_s": metrics["reach_time_s"],

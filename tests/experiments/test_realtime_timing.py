@@ -82,9 +82,7 @@ def _freeze_when_close(out: Path, targets: list[int], seconds: float) -> None:
 
 
 def _min_distance(out: Path) -> float:
-    positions = Trajectory.load(out / "trajectory.npz").positions
-    i, j = np.triu_indices(positions.shape[1], 1)
-    return float(np.linalg.norm(positions[:, i] - positions[:, j], axis=-1).min())
+    return float(Trajectory.load(out / "trajectory.npz").min_pair_distance_per_step().min())
 
 
 def _finish(launcher: subprocess.Popen[str]) -> str:
