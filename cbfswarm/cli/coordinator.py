@@ -119,9 +119,11 @@ def _coordinate_with_central_filter(
     from cbfswarm.coordinator.central_service import CentralService
 
     service = CentralService(session, args.swarm, scenario.robot_ids, config, args.clock)
+    service.warm_up()
     stop = threading.Event()
     serving = threading.Thread(target=service.run, args=(stop,), name="central-filter", daemon=True)
     serving.start()
+    code = 0
     try:
         code = coordinate(args, scenario, session)
         while serving.is_alive():
@@ -131,7 +133,29 @@ def _coordinate_with_central_filter(
         return 0
     finally:
         stop.set()
-        serving.join(5.0)
+        _join_or_exit(serving, code)
+
+
+SERVICE_STOP_S = 30.0
+"""How long a stopped solver thread may take to finish its solve and undeclare."""
+
+
+def _join_or_exit(serving: threading.Thread, code: int) -> None:
+    """Wait for the solver thread to end. The interpreter must not finalize while it
+    runs native code (a solve, a compile): that aborted the process ("FATAL: exception
+    not rethrown", seen once under load). If it never ends, leave at once instead."""
+    import os
+
+    serving.join(SERVICE_STOP_S)
+    if serving.is_alive():
+        print(
+            f"coordinator: the centralized filter did not stop within {SERVICE_STOP_S:g} s; "
+            "exiting without waiting for it",
+            file=sys.stderr,
+            flush=True,
+        )
+        sys.stdout.flush()
+        os._exit(code)
 
 
 def coordinate(args: argparse.Namespace, scenario: Scenario | None, session: Any) -> int:

@@ -123,6 +123,15 @@ class CentralService:
         with self._cond:
             self._poses[pose.robot] = pose
 
+    def warm_up(self) -> None:
+        """Solve once on a made-up two-robot state, so that the first real solve does
+        not pay for first calls (compiled kernels, lazy imports): on a loaded machine that
+        took seconds, and a stop arriving meanwhile found the solver thread still busy."""
+        positions = np.array([[0.0, 0.0], [1.0, 0.0]])
+        wanted = np.array([[0.1, 0.0], [-0.1, 0.0]])
+        for shares in (False, True):
+            filter_swarm(self.filter, self.config, positions, np.zeros(2), wanted, shares)
+
     def run(self, stop: threading.Event) -> CentralServiceReport:
         """Serve until ``stop`` is set."""
         swarm = self.swarm
