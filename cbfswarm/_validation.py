@@ -60,12 +60,15 @@ def finite_array(name: str, value: ArrayLike, shape: tuple[int | None, ...]) -> 
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
         raise InvalidStateError(name, "must be an array of numbers") from None
-    if array.ndim != len(shape) or any(
-        want is not None and got != want for got, want in zip(array.shape, shape, strict=True)
+    got = array.shape
+    if len(got) != len(shape) or any(
+        want is not None and n != want for n, want in zip(got, shape, strict=True)
     ):
         expected = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
         raise InvalidStateError(name, f"expected shape {expected}", tuple(array.shape))
-    if not np.all(np.isfinite(array)):
+    # The method, not np.all: on the agent's hot path (ten calls a step) the wrapper
+    # cost more than the check.
+    if not np.isfinite(array).all():
         raise InvalidStateError(name, "contains NaN or inf", tuple(array.shape))
     return array
 

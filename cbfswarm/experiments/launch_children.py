@@ -257,10 +257,20 @@ def child_processes(
     }
     if not getattr(args, "remote_agents", False):
         children += [
-            ChildProcess(f"agent-{robot}", [*python, *argv], logs / f"agent-{robot}.log")
+            ChildProcess(
+                f"agent-{robot}",
+                # Its counters at exit (CPU per step among them), for metrics.json.
+                [*python, *argv, "--report", str(agent_report_path(out, robot))],
+                logs / f"agent-{robot}.log",
+            )
             for robot, argv in commands.items()
         ]
     return children, commands
+
+
+def agent_report_path(out: Path, robot: str) -> Path:
+    """Where a launched agent writes its ``--report`` (its counters at exit)."""
+    return out / "logs" / f"agent-{robot}.report.json"
 
 
 def stop_simulator(children: list[ChildProcess]) -> bool:

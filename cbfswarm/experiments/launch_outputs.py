@@ -19,7 +19,7 @@ import numpy as np
 import zenoh
 
 from cbfswarm import wire
-from cbfswarm.experiments.launch_children import ChildProcess
+from cbfswarm.experiments.launch_children import ChildProcess, agent_report_path
 from cbfswarm.experiments.launch_network import Network
 from cbfswarm.experiments.observe import status_totals
 from cbfswarm.experiments.reporting import print_summary, write_run_outputs
@@ -199,6 +199,7 @@ def write_results(
         "agent_decode_errors": sum(s.decode_errors for s in telemetry.latest.values()),
         **share_totals,
         "agent_restarts": {c.name: c.restarts for c in children if c.restarts},
+        "agent_cpu": agent_cpu(out, scenario.robot_ids) if not remote else None,
         # Each agent keeps its deadlock rule's state to itself; only detections are
         # reported (in its status), so episode figures are unknown here.
         "deadlock_episodes": None,
@@ -232,7 +233,38 @@ def write_results(
         )
         if agents_rss:
             print(f"agent RSS            max {result['agent_max_rss_mib']:.1f} MiB")
+        cpu = result["agent_cpu"]
+        if cpu and cpu["cpu_ms_per_step_median"] is not None:
+            print(
+                f"agent CPU per step   median {cpu['cpu_ms_per_step_median']:.2f} ms, "
+                f"p99 {cpu['cpu_ms_per_step_p99']:.2f} ms (whole process), "
+                f"{cpu['threads_max']} threads"
+            )
     return 0
+
+
+def agent_cpu(out: Path, robots: tuple[str, ...]) -> dict[str, Any] | None:
+    """What the agents' ``--report`` files say of their CPU: per step (ms; the median of
+    their medians and the largest p99), in all (s), and their largest thread count;
+    ``None`` when no agent wrote one."""
+    reports = []
+    for robot in robots:
+        try:
+            reports.append(json.loads(agent_report_path(out, robot).read_text()))
+        except (OSError, ValueError):
+            continue  # killed before it could write (a crash, SIGKILL)
+    if not reports:
+        return None
+    medians = [r["cpu_ms_per_step_median"] for r in reports if r.get("cpu_ms_per_step_median")]
+    p99s = [r["cpu_ms_per_step_p99"] for r in reports if r.get("cpu_ms_per_step_p99")]
+    return {
+        "reports": len(reports),
+        "cpu_ms_per_step_median": float(np.median(medians)) if medians else None,
+        "cpu_ms_per_step_p99": max(p99s) if p99s else None,
+        "cpu_s_mean": float(np.mean([r["cpu_s"] for r in reports])),
+        "steps_mean": float(np.mean([r["steps"] for r in reports])),
+        "threads_max": max(r["threads"] for r in reports),
+    }
 
 
 def make_recorder(

@@ -264,6 +264,11 @@ def test_realtime_swarm_is_safe_and_arrives(tmp_path: Path) -> None:
     for name in ("trajectories.png", "min_distance.png", "trajectory.npz"):
         assert (out / name).stat().st_size > 0
     assert metrics["simulator"]["latency_p99_s"] is not None
+    # Every agent wrote its report at exit; the launch gathers their CPU figures.
+    cpu = metrics["agent_cpu"]
+    assert cpu["reports"] == 8 and cpu["steps_mean"] > 100
+    assert 0 < cpu["cpu_ms_per_step_median"] <= cpu["cpu_ms_per_step_p99"]
+    assert cpu["threads_max"] >= 2
 
 
 def test_a_crashing_agent_stops_the_whole_swarm(tmp_path: Path) -> None:

@@ -194,6 +194,9 @@ class Agent:
         self._woken: asyncio.Event | None = None
         self._brake_logged_s = -math.inf
         self._next_status_s = -math.inf
+        self._next_idle_s = -math.inf
+        self._localized = False
+        """Whether its own pose has arrived once (read on Zenoh threads: a plain bool)."""
         self._started = time.monotonic()
         self._last: StepCommand | None = None
         self._tick = 0
@@ -215,7 +218,9 @@ class Agent:
 
     def _wake(self) -> None:
         """A new pose or frame is in (Zenoh thread): wake a pose-triggered loop."""
-        if self._trigger == "pose" and self._loop is not None and self._woken is not None:
+        # A timer-triggered loop waits on it only until its first pose.
+        wanted = self._trigger == "pose" or not self._localized
+        if wanted and self._loop is not None and self._woken is not None:
             self._loop.call_soon_threadsafe(self._woken.set)
 
     # ---------------------------------------------------------------- main loop
@@ -316,12 +321,31 @@ class Agent:
                 if self._trigger == "pose":
                     # Step on the next pose; without one for a period, step anyway so
                     # that the own-pose watchdog can brake.
+                    # Never localized: nothing to brake for, the heartbeat is enough
+                    # (its first pose wakes the loop like any other).
+                    self._localized = self._localized or self.neighbors.get(self.robot) is not None
                     waiter = asyncio.ensure_future(woken.wait())
                     await asyncio.wait(
-                        {waiter, stopping}, timeout=period, return_when=asyncio.FIRST_COMPLETED
+                        {waiter, stopping},
+                        timeout=period if self._localized else IDLE_STATUS_PERIOD_S,
+                        return_when=asyncio.FIRST_COMPLETED,
                     )
                     waiter.cancel()
                     woken.clear()
+                elif not self._localized:
+                    # Never localized: wait for its first pose (it wakes this loop), with
+                    # the heartbeat as the timeout; the timer starts over from then.
+                    woken.clear()
+                    if self.neighbors.get(self.robot) is None:
+                        waiter = asyncio.ensure_future(woken.wait())
+                        await asyncio.wait(
+                            {waiter, stopping},
+                            timeout=IDLE_STATUS_PERIOD_S,
+                            return_when=asyncio.FIRST_COMPLETED,
+                        )
+                        waiter.cancel()
+                    self._localized = self.neighbors.get(self.robot) is not None
+                    start, k = time.monotonic(), 0
                 else:
                     k += 1
                     await asyncio.wait(
@@ -405,8 +429,11 @@ class Agent:
     async def _guarded(self, step: Coroutine[Any, Any, None]) -> None:
         """Run one step; an unexpected exception brakes the robot and is reported, and
         the loop goes on: nothing escapes the control loop."""
+        skipped = self.report.repeat_steps_skipped
         try:
             await step
+            if self.report.repeat_steps_skipped == skipped:
+                self.report.note_step_cpu()  # a wake-up that only skipped is no step
         except Exception as error:
             self.report.step_errors += 1
             self._last = None
@@ -422,7 +449,12 @@ class Agent:
         """Own pose missing or too old: stop the wheels and say so (rate-limited log)."""
         self._trust = None
         if own_age_s is None:
-            # Never localized yet: idle, not a fault.
+            # Never localized yet: idle, not a fault. Zero wheels and a status at the
+            # heartbeat rate, not every period: an idle agent cost 2.5 % of a core.
+            now = time.monotonic()
+            if now < self._next_idle_s:
+                return
+            self._next_idle_s = now + IDLE_STATUS_PERIOD_S
             self._stop()
             self._last = None
             self._publish_status(None)

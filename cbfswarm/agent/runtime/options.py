@@ -5,6 +5,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -152,6 +155,41 @@ class AgentReport:
     ``None`` while it lasts (the first :data:`MAX_EVENTS`)."""
     drops: DropLog = field(default_factory=lambda: DropLog(log), repr=False, compare=False)
     """Dropped bad messages per kind (``drops.counts``), logged at most once a second."""
+    step_cpu_s: list[float] = field(default_factory=list, repr=False)
+    """CPU time of the whole process (every thread: Zenoh's receive and send, the
+    callbacks, the loop) between one step's end and the next's, the first
+    :data:`MAX_CPU_SAMPLES`: what a step costs the machine, robust to other load."""
+    threads_max: int = 0
+    """The most threads this process had (sampled every :data:`THREAD_SAMPLE_STEPS`
+    steps; Zenoh's native threads count)."""
+    _cpu_mark_s: float | None = field(default=None, repr=False, compare=False)
+
+    def note_step_cpu(self) -> None:
+        """A step ended: sample the process CPU it took since the last one ended."""
+        now = time.process_time()
+        if self._cpu_mark_s is not None and len(self.step_cpu_s) < MAX_CPU_SAMPLES:
+            self.step_cpu_s.append(now - self._cpu_mark_s)
+            if len(self.step_cpu_s) % THREAD_SAMPLE_STEPS == 1:
+                self.threads_max = max(self.threads_max, thread_count())
+        self._cpu_mark_s = now
+
+    def cpu_figures(self) -> dict[str, Any]:
+        """CPU per step (ms: median, p99, samples), the process's CPU so far (s) and its
+        thread count now."""
+        samples = sorted(self.step_cpu_s)
+
+        def quantile(q: float) -> float | None:
+            if not samples:
+                return None
+            return 1e3 * samples[min(len(samples) - 1, int(q * len(samples)))]
+
+        return {
+            "cpu_ms_per_step_median": quantile(0.5),
+            "cpu_ms_per_step_p99": quantile(0.99),
+            "cpu_samples": len(samples),
+            "cpu_s": time.process_time(),
+            "threads": max(self.threads_max, thread_count()),
+        }
 
     def stale_pose_began(self, now_wall_s: float) -> None:
         """A step braked for a stale own pose: counted, and an episode opened if none is."""
@@ -197,6 +235,7 @@ class AgentReport:
             "pose_messages_per_s": None if math.isnan(messages_per_s) else messages_per_s,
             "pose_bytes_per_s": None if math.isnan(bytes_per_s) else bytes_per_s,
             "last_error": self.last_error,
+            **self.cpu_figures(),
         }
 
     def pose_message_rate_per_s(self) -> tuple[float, float]:
@@ -205,6 +244,19 @@ class AgentReport:
             return math.nan, math.nan
         window = max(self.last_pose_message_s - self.run_started_s, 1e-9)
         return self.pose_messages / window, self.pose_bytes / window
+
+
+MAX_CPU_SAMPLES = 100_000
+THREAD_SAMPLE_STEPS = 200
+
+
+def thread_count() -> int:
+    """Every thread of this process: Zenoh's native ones too, which Python does not see
+    (``/proc``; Python's own count where there is none)."""
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:
+        return threading.active_count()
 
 
 def receiver_limits(options: AgentOptions, config: SwarmConfig) -> Limits:

@@ -200,7 +200,8 @@ class Cells(PoseSource):
         )
 
     def _on_own_pose(self, sample: zenoh.Sample) -> None:
-        self.link.take_pose(sample)
+        if self.link.take_pose(sample) is not None:
+            self.link.wake()  # located: the loop may subscribe to its cell at once
 
     def _on_cell(self, cell: tuple[int, int], sample: zenoh.Sample) -> None:
         frame = self.link.take_frame(sample)

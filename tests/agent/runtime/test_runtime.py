@@ -189,9 +189,14 @@ class _JumpOnce:
     here; ClockWatch itself in tests/agent/test_timing.py)."""
 
     def __init__(self) -> None:
+        self.armed = False
+        """Set once the test listens for sure (a goal was acknowledged): a jump at the
+        very first step, before the status subscription reached the agent, went unseen."""
         self.calls = 0
 
     def jump_s(self, now_monotonic_s: float, now_wall_s: float) -> float | None:
+        if not self.armed:
+            return None
         self.calls += 1
         return 0.5 if self.calls == 1 else None
 
@@ -223,6 +228,8 @@ async def test_realtime_commands_expire_and_a_late_step_brakes_instead() -> None
             await until(
                 lambda: put_until_acked(sim, wire.goal_key(SWARM, goal.robot), goal.encode(), acks)
             )
+            await asyncio.to_thread(statuses.wait_for, lambda s: True)
+            jumps.armed = True
             await asyncio.to_thread(statuses.wait_for, lambda s: s.filter_status == "clock_jump")
             assert agent.report.clock_jumps == 1
             old = time.time() - 0.3  # older than the hold, younger than the pose timeout
