@@ -9,6 +9,10 @@ from typing import Any
 
 from cbfswarm.cli import options
 
+DEFAULT_STATUS_RATE_HZ = 10.0
+"""Realtime statuses per second (each costs every listener a decode: at 50 Hz and 32
+agents, 1,600 a second for the launcher alone); lockstep reports every tick."""
+
 HELP = "run one robot's agent: poses -> commander -> CBF filter -> mapper -> wheels"
 DESCRIPTION = (
     "One robot's agent process. Subscribes to the swarm's poses and its own goal, runs P "
@@ -60,10 +64,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--status-rate",
-        type=options.positive_float,
-        default=None,
+        type=options.non_negative_float,
+        default=DEFAULT_STATUS_RATE_HZ,
         metavar="HZ",
-        help="realtime: publish status at most this often [default: after every step]",
+        help="realtime: publish status at most this often; brakes are reported at once "
+        f"whatever the rate; 0: after every step [default: {DEFAULT_STATUS_RATE_HZ:g}]",
     )
     parser.add_argument(
         "--compiled-kernels",
@@ -277,7 +282,7 @@ def run(args: argparse.Namespace) -> int:
         faults=options.faults_from_args(args),
         cell_size_m=args.cell_size,
         trigger=args.trigger,
-        status_period_s=None if not args.status_rate else 1.0 / args.status_rate,
+        status_period_s=None if args.status_rate == 0 else 1.0 / args.status_rate,
         compiled_kernels=args.compiled_kernels,
         share_faults=options.share_faults_from_args(args),
         share_wait_s=args.share_wait,

@@ -142,10 +142,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     group.add_argument(
         "--status-rate",
-        type=options.positive_float,
+        type=options.non_negative_float,
         default=None,
         metavar="HZ",
-        help="agents' realtime status rate [default: after every step]",
+        help="agents' realtime status rate; 0: after every step [default: the agents' default, 10]",
     )
     group.add_argument(
         "--restart-agents",

@@ -106,7 +106,13 @@ class SimulatorProcess:
         self.session = session
         swarm = options.swarm
         self._publisher = StatePublisher(
-            session, swarm, scenario.robot_ids, config.dt_s, options.cell_size_m, options.faults
+            session,
+            swarm,
+            scenario.robot_ids,
+            config.dt_s,
+            options.cell_size_m,
+            options.faults,
+            lockstep=options.clock == "lockstep",
         )
         # Key builders validate the ids (raise InvalidParameterError for a bad one).
         for robot in scenario.robot_ids:

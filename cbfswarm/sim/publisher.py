@@ -36,6 +36,9 @@ class StatePublisher:
         dt_s: Simulation step (a tick's simulated time is ``tick * dt_s``).
         cell_size_m: Also publish one frame per grid cell of this size; ``None``: none.
         faults: Faults injected into everything published; ``None`` for none.
+        lockstep: Whether every tick must reach every agent (the tick publisher then
+            blocks when a subscriber's queue is full); realtime frames are dropped
+            instead, as a newer one supersedes them and the world's clock must not wait.
     """
 
     def __init__(
@@ -46,7 +49,9 @@ class StatePublisher:
         dt_s: float,
         cell_size_m: float | None,
         faults: FaultConfig | None,
+        lockstep: bool = True,
     ) -> None:
+        self.lockstep = lockstep
         self.session = session
         self.swarm = swarm
         self.robot_ids = robot_ids
@@ -63,11 +68,14 @@ class StatePublisher:
         """Declare the tick publisher and one pose publisher per robot, each appended to
         ``publishers`` as soon as it exists (the caller undeclares them)."""
         # Lockstep cannot afford a lost tick: block rather than drop when the queue
-        # is full (Zenoh's default for put is to drop).
+        # is full (Zenoh's default for put is to drop). Realtime: drop; a starved
+        # subscriber blocked the world's loop, and its signal handler with it.
         self._tick_publisher = self.session.declare_publisher(
             self._tick_key,
             express=True,
-            congestion_control=zenoh.CongestionControl.BLOCK,
+            congestion_control=(
+                zenoh.CongestionControl.BLOCK if self.lockstep else zenoh.CongestionControl.DROP
+            ),
         )
         publishers.append(self._tick_publisher)
         start = len(publishers)
