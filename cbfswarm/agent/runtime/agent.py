@@ -320,9 +320,8 @@ class Agent:
             while not stop.is_set():
                 if self._trigger == "pose":
                     # Step on the next pose; without one for a period, step anyway so
-                    # that the own-pose watchdog can brake.
-                    # Never localized: nothing to brake for, the heartbeat is enough
-                    # (its first pose wakes the loop like any other).
+                    # that the own-pose watchdog can brake. Never localized: nothing to
+                    # brake for, the heartbeat is enough (its first pose wakes the loop).
                     self._localized = self._localized or self.neighbors.get(self.robot) is not None
                     waiter = asyncio.ensure_future(woken.wait())
                     await asyncio.wait(
