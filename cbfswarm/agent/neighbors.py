@@ -166,8 +166,8 @@ class NeighborTable:
         self.jumps = 0
         """Poses not stored because they failed the jump check."""
         self.version = 0
-        """Grows with every pose stored and every liveliness change: equal versions, the
-        same table (a realtime agent does not answer the same data twice)."""
+        """Counts the poses stored and the liveliness changes: equal versions, the same
+        table (a realtime agent does not answer the same data twice)."""
 
     # ------------------------------------------------------------- liveliness
     def set_alive(self, robot: str, alive: bool, now_s: float) -> None:

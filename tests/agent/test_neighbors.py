@@ -39,6 +39,24 @@ def test_out_of_order_pose_is_dropped_and_counted() -> None:
     np.testing.assert_array_equal(table.get("a").position_in_world, [1.0, 0.0])  # type: ignore[union-attr]
 
 
+def test_the_version_counts_the_poses_stored_and_nothing_else() -> None:
+    """A realtime agent skips a step whose own pose and table version it has answered
+    already (issue 22): a neighbour's new pose must change the version, a dropped one must
+    not (killed the mutants ``version += 0`` and ``+= 2`` that survived scripts/mutants)."""
+    table = NeighborTable(jump_speed_mps=1.0)
+    assert table.version == 0
+    table.update(pose("a", 0.0, 0.0, 1.0), received_s=1.0)
+    table.update(pose("b", 1.0, 0.0, 1.0), received_s=1.0)
+    assert table.version == 2
+    table.update(pose("b", 1.1, 0.0, 2.0), received_s=2.0)  # b moved: a new table
+    assert table.version == 3
+    table.update(pose("b", 1.0, 0.0, 1.5), received_s=2.1)  # older than the stored one
+    table.update(pose("a", 50.0, 0.0, 2.0), received_s=2.0)  # fails the jump check
+    assert table.version == 3
+    table.set_alive("b", False, 3.0)  # a liveliness change is a new table too
+    assert table.version == 4
+
+
 def test_within_selects_by_radius_excludes_self_and_sorts() -> None:
     table = NeighborTable()
     for robot, x in [("c", 0.5), ("me", 0.0), ("a", 0.2), ("far", 3.0)]:
