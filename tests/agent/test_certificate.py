@@ -519,12 +519,14 @@ def test_a_planar_velocity_too_slow_to_get_out_is_made_faster() -> None:
 
 def test_one_robots_planar_certificate_is_its_batch_of_one() -> None:
     rows = LocalFilter(FilterParams(DS, 1.0, ALPHA)).certificate_rows_batch(
-        np.array([[0.0, 0.0], [DS + 0.001, 0.0]])
+        np.array([[0.0, 0.0], [DS + 0.001, 0.0], [0.0, DS + 0.001]])
     )
-    batch, changed = certify_planar_batch(rows, np.array([[0.2, 0.1], [0.0, 0.1]]))
+    wanted = np.array([[0.2, 0.1], [0.0, 0.1], [0.0, 0.0]])
+    batch, changed = certify_planar_batch(rows, wanted)
     one = robot_rows(rows.A[0][rows.used[0]], rows.b[0][rows.used[0]], ALPHA)
-    velocity, clipped = certify_planar(one, np.array([0.2, 0.1]))
-    assert velocity.shape == (2,) and clipped == changed[0] and clipped and not changed[1]
+    assert one.A.shape == (1, 2, 2)  # both neighbours' rows, not one
+    velocity, clipped = certify_planar(one, wanted[0])
+    assert velocity.shape == (2,) and clipped == changed[0] and clipped and not changed[2]
     np.testing.assert_array_equal(velocity, batch[0])
 
 
