@@ -136,6 +136,31 @@ def test_an_agents_executed_qp_is_the_exact_projection(seed: int, rows: int, bat
         assert step.blocked == int(np.sum(holds | (A @ target > b)))
 
 
+@settings(max_examples=120, deadline=None, derandomize=True)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    rows=st.integers(2, 8),
+    scale=st.sampled_from([0.05, 0.2, 0.5, 1.0]),
+)
+def test_the_kernels_projection_matches_quadprog_at_every_scale(
+    seed: int, rows: int, scale: float
+) -> None:
+    """The kernels' single projection (``project_rows``: the agent's local filter) on its
+    own, with row normals as small as a pair row's near Ds (|n| ~ 2 Ds): the one-vertex
+    shortcut's sign test ``det > 0`` once survived as ``det > -1`` (wrong, suboptimal
+    vertices for 9 % of such polygons), because only the unit-scale batch was compared."""
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        A = scale * rng.normal(size=(rows, 2))
+        b = scale * (rng.normal(size=rows) + 0.3)
+        target = rng.normal(scale=2.0, size=2)
+        ux, uy, feasible, _ = _kernels.project_rows(float(target[0]), float(target[1]), A, b)
+        expected = quadprog_projection(target, A, b, box=1e6)
+        assert feasible == (expected is not None)
+        if expected is not None:
+            np.testing.assert_allclose([ux, uy], expected, atol=QUADPROG_AGREEMENT_MPS)
+
+
 def test_the_default_path_follows_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
     """Under CBFSWARM_KERNELS=numpy the default (compiled=None) never reaches the
     compiled kernels; told compiled=True it does."""

@@ -93,6 +93,9 @@ def test_limits_apply_per_role_nested_poses_included() -> None:
     far = wire.WheelCommand("r1", now, 0, 0, 0.1, 0, None, valid_until_s=now + hold + 0.01)
     problem = limits.problem(far, now)
     assert problem is not None and problem.category == "far_deadline"
+    # The text says how far ahead, as the stamp's does (a mutant once printed value + now).
+    assert f"is {hold + 0.01:.3g} s ahead of this clock" in problem.text
+    assert f"is {wire.MAX_FUTURE_STAMP_S + 0.01:.3g} s ahead of this clock" in ahead.text
     answer = wire.SafeVelocity("r1", now, 3, 0.1, 0.0, "optimal", valid_until_s=now + 1e6)
     assert limits.problem(answer, now) is not None
 
