@@ -265,7 +265,6 @@ def run(args: argparse.Namespace) -> int:
     from cbfswarm import wire
     from cbfswarm.agent.runtime import Agent, AgentOptions
     from cbfswarm.config import SwarmConfig
-    from cbfswarm.wire.session import use_lean_runtime
 
     config = options.config_from_args(args, SwarmConfig)
     agent_options = AgentOptions(
@@ -300,8 +299,6 @@ def run(args: argparse.Namespace) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
-        # A few messages per tick: one Zenoh worker thread, not a pool per role.
-        use_lean_runtime()
         session = options.session_from_args(args)
         try:
             driver = _driver(args, config, session)

@@ -10,7 +10,6 @@ after any fork (processes here are started with ``subprocess``).
 from __future__ import annotations
 
 import json
-import os
 import re
 import socket
 from collections.abc import Sequence
@@ -24,21 +23,6 @@ from cbfswarm.errors import ConfigError, SessionError
 __all__ = ["LOOPBACK_LISTEN", "free_tcp_port", "make_config", "open_session", "zenoh_reason"]
 
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
-
-LEAN_RUNTIME = (
-    "(rx: (handover: app), tx: (handover: app), acc: (handover: app), "
-    "net: (handover: app), app: (worker_threads: 1))"
-)
-"""Zenoh's runtime for a process that sends and receives a few messages per tick (an
-agent): one async worker for everything instead of a pool per role. Measured on this
-project's 2-core machine (benchmarks/README.md section 10): 3 threads instead of 8 for one
-session, no more CPU per message; 32 agents then have ~100 threads between them, not ~380."""
-
-
-def use_lean_runtime() -> None:
-    """Ask for :data:`LEAN_RUNTIME` unless the user set ``ZENOH_RUNTIME``; effective only
-    before this process opens its first session (Zenoh reads it once)."""
-    os.environ.setdefault("ZENOH_RUNTIME", LEAN_RUNTIME)
 
 
 def free_tcp_port(host: str = "127.0.0.1") -> int:
