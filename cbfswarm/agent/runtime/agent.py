@@ -318,11 +318,12 @@ class Agent:
         stopping = asyncio.ensure_future(stop.wait())
         try:
             while not stop.is_set():
-                if self._trigger == "pose":
+                self._localized = self._localized or self.neighbors.get(self.robot) is not None
+                if self._trigger == "pose" or not self._localized:
                     # Step on the next pose; without one for a period, step anyway so
                     # that the own-pose watchdog can brake. Never localized: nothing to
-                    # brake for, the heartbeat is enough (its first pose wakes the loop).
-                    self._localized = self._localized or self.neighbors.get(self.robot) is not None
+                    # brake for, the heartbeat is enough (its first pose wakes the loop,
+                    # and a timer-triggered one starts its timer over from there).
                     waiter = asyncio.ensure_future(woken.wait())
                     await asyncio.wait(
                         {waiter, stopping},
@@ -331,19 +332,6 @@ class Agent:
                     )
                     waiter.cancel()
                     woken.clear()
-                elif not self._localized:
-                    # Never localized: wait for its first pose (it wakes this loop), with
-                    # the heartbeat as the timeout; the timer starts over from then.
-                    woken.clear()
-                    if self.neighbors.get(self.robot) is None:
-                        waiter = asyncio.ensure_future(woken.wait())
-                        await asyncio.wait(
-                            {waiter, stopping},
-                            timeout=IDLE_STATUS_PERIOD_S,
-                            return_when=asyncio.FIRST_COMPLETED,
-                        )
-                        waiter.cancel()
-                    self._localized = self.neighbors.get(self.robot) is not None
                     start, k = time.monotonic(), 0
                 else:
                     k += 1
