@@ -325,8 +325,7 @@ class SwarmConfig:
         "realtime agents: splits agreed with each neighbour and kept whatever the link loses "
         "or delays), half (1/2 each, no messages) or auto (adaptive in-process and in "
         "lockstep, half for realtime agents: agreed splits measured no faster there, at twice "
-        "the latency); unicycles always split half (their executed-motion certificate is "
-        "proven on half rows)",
+        "the latency); unicycles certify what their wheels execute against their own shares",
         choices=RESPONSIBILITIES,
     )
     share_range: ShareRange = setting(
@@ -446,29 +445,21 @@ class SwarmConfig:
     def agrees_splits(self, clock: str) -> bool:
         """Whether a realtime agent splits its rows by agreement with each neighbour
         (:mod:`cbfswarm.agent.splits`): the local filter, ``responsibility`` adaptive,
-        single integrators (unicycles split half: their executed-motion certificate is
-        proven on half rows), the realtime clock. ``auto`` stays half in realtime:
+        either robot model (a unicycle certifies its chord against its agreed fractions of
+        its rows), the realtime clock. ``auto`` stays half in realtime:
         measured on the 16-robot grid permutation (pitch 1.5 Ds), agreed splits had 12 of
         16 at goal after 60 s against half's 13, at over twice the pose-to-command
         latency (every agent decodes every neighbour's message each step)."""
-        return (
-            clock == "realtime"
-            and self.filter == "local"
-            and self.responsibility == "adaptive"
-            and self.dynamics == "single"
-        )
+        return clock == "realtime" and self.filter == "local" and self.responsibility == "adaptive"
 
     @property
     def shares_adaptively(self) -> bool:
         """Whether pairs split their rows adaptively: the local filter, ``responsibility``
         adaptive or auto (realtime agents resolve auto to half first, see
-        :meth:`for_clock`), single integrators. Unicycles split half: the executed-motion
-        certificate (:mod:`cbfswarm.agent.certificate`) is proven on half rows."""
-        return (
-            self.filter == "local"
-            and self.responsibility in ("adaptive", "auto")
-            and self.dynamics == "single"
-        )
+        :meth:`for_clock`), either robot model: a unicycle's executed-motion certificate
+        (:mod:`cbfswarm.agent.certificate`) keeps its own share of each row, and the two
+        shares of a pair add up to at most the row (issue 24)."""
+        return self.filter == "local" and self.responsibility in ("adaptive", "auto")
 
     @property
     def certified(self) -> bool:

@@ -568,6 +568,9 @@ def _adaptive_step(
         fallbacks,
         max_excess,
         min_slack,
+        row_start,
+        row_normal,
+        row_share,
     )
 
 
@@ -583,7 +586,10 @@ def adaptive_step(*args: Any, compiled: bool = True) -> tuple[Any, ...]:
     over-relaxation factor (1: plain ADMM).
 
     Returns (velocities, feasible, rows, blocked, plans, keys, q_lo, q_hi, w_lo, w_hi,
-    s_lo, s_hi, fallbacks, max_pair_excess, min_anchor_slack).
+    s_lo, s_hi, fallbacks, max_pair_excess, min_anchor_slack, row_start, row_normal,
+    row_share): the last three are every robot's share rows ``row_normal[r] u <= row_share[r]``
+    for ``r`` in ``row_start[i]:row_start[i + 1]``, pruned or not (what a unicycle's
+    executed motion is certified against).
     """
     if compiled:
         compile_kernels()

@@ -27,7 +27,7 @@ from cbfswarm.agent.shares import (
     exchange_radius_m,
     sorted_ids,
 )
-from cbfswarm.cbf import ClassK, FilterParams, FilterStatus
+from cbfswarm.cbf import CertificateRows, ClassK, FilterParams, FilterStatus, pad_robot_rows
 from cbfswarm.errors import InvalidParameterError, InvalidStateError
 
 __all__ = ["AdaptiveBatchResult", "AdaptiveLocalFilter"]
@@ -53,6 +53,11 @@ class AdaptiveBatchResult:
         fallbacks: Pair sides that took their lower end (no message for the last tick).
         max_pair_excess: Largest ``(y_ij + y_ji - b) / (1 + |b|)`` (must be <= 0).
         min_anchor_slack: Smallest ``b - lo_ij - lo_ji`` (anchored range; >= 0).
+        share_rows: Every robot's own rows ``-2 (x_i - x_j)ᵀw <= y_ij`` with its share
+            ``y_ij`` of each exchange pair (``y_ij + y_ji <= b``), pruned ones included:
+            what a unicycle's executed motion is certified against
+            (:mod:`cbfswarm.agent.certificate`; pairs beyond the exchange radius are
+            covered by the box, as the filter's own argument).
     """
 
     velocities: FloatArray
@@ -67,6 +72,7 @@ class AdaptiveBatchResult:
     fallbacks: int
     max_pair_excess: float
     min_anchor_slack: float
+    share_rows: CertificateRows
 
     @property
     def infeasible_count(self) -> int:
@@ -204,6 +210,7 @@ class AdaptiveLocalFilter:
             out[:12]
         )
         fallbacks, max_excess, min_slack = int(out[12]), float(out[13]), float(out[14])
+        row_start, row_normal, row_share = out[15], out[16], out[17]
         pairs = len(keys)
         self._keys, self._q_lo, self._q_hi = keys, q_lo, q_hi
         self._w_lo, self._w_hi, self._s_lo, self._s_hi = w_lo, w_hi, s_lo, s_hi
@@ -233,4 +240,11 @@ class AdaptiveLocalFilter:
             fallbacks=fallbacks,
             max_pair_excess=max_excess,
             min_anchor_slack=min_slack,
+            share_rows=pad_robot_rows(
+                count,
+                np.repeat(np.arange(count, dtype=np.int64), np.diff(row_start)),
+                row_normal,
+                row_share,
+                params.max_speed_mps,
+            ),
         )

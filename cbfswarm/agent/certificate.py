@@ -30,6 +30,14 @@ disc with no way out along ``r``) gives ``v = 0``.
   ``d_ij = x_i - x_j``, ``rho_ij + rho_ji <= 1`` (1/2 each), exactly the decentralized
   filter's rows and pruning (:meth:`cbfswarm.agent.local_cbf.LocalFilter.rows`, batched in
   ``LocalFilter.certificate_rows_batch``).
+* *Local filter, adaptive shares* (issue 24): ``-2 d_ijᵀw_i <= y_ij``, the robot's share
+  of the pair's row from the exchange (:mod:`cbfswarm.agent.shares`, zero range:
+  ``0 <= y_ij``, ``y_ij + y_ji <= gamma kappa(h_ij)``; batched in
+  :attr:`cbfswarm.agent.adaptive_batch.AdaptiveBatchResult.share_rows`), or, for realtime
+  agents, its agreed fraction ``rho_ij`` of the row (:mod:`cbfswarm.agent.splits`,
+  ``rho_ij + rho_ji <= 1``). The proof below needs nothing more than that sum: a parked
+  robot that leaves most of a row to a neighbour driving at it lets that neighbour close
+  in up to twice as fast as half rows allow.
 * *Staleness-inflated rows* (realtime, :mod:`cbfswarm.agent.staleness`): the same rows
   with ``Ds`` replaced by ``D_ij >= Ds`` and, for a neighbour that may move without
   cooperating, the robust bound ``rho gamma kappa(h) - 2 ||d|| s_j`` with ``rho = 1``;

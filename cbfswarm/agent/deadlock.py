@@ -26,6 +26,21 @@ A robot goes back to keeping right once it has progressed. Hold times differ sli
 from robot to robot (a stable hash of the id), so robots in a symmetric ring do not act
 in lockstep.
 
+**Unicycles and low gains** (issue 24). Two things looked like a standoff and were not,
+and rotating the robot made them worse (three Duckiebots at gamma 0.15 1/s circled one
+another for a minute):
+
+- *a unicycle turning toward its safe velocity* (:func:`turning_toward`: the velocity
+  lies more than :data:`TURNING_RAD` off its heading) cannot make progress yet, because
+  it cannot move sideways; those steps do not count as time without progress. Each
+  rotation of the desired velocity costs a unicycle a turn, and counting the turn as a
+  stall triggered the next rotation before the first one could act;
+- *slow progress at a low gain*: a pair may close in only as fast as ``gamma h`` allows
+  (at gamma 0.15 1/s and 0.3 m apart, about 1 cm/s with the whole row), so the window
+  stretches by ``slow_gain / gamma`` below :attr:`DeadlockConfig.slow_gain_per_s`
+  (:meth:`DeadlockConfig.for_gain`; :func:`~cbfswarm.agent.parts.make_deadlock_resolver`
+  applies the swarm's gain).
+
 Resolution is measured per *episode*: an episode opens when a robot that was not
 blocked is found blocked, and it is *resolved* once the robot is ``resolved_m`` closer
 to its goal than when the episode opened (or within ``far_m`` of it). Detections of a
@@ -44,7 +59,7 @@ from __future__ import annotations
 import math
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,7 +67,30 @@ from numpy.typing import NDArray
 from cbfswarm import _validation
 from cbfswarm.errors import InvalidParameterError
 
-__all__ = ["DeadlockConfig", "DeadlockResolver"]
+__all__ = [
+    "SLOW_GAIN_PER_S",
+    "TURNING_RAD",
+    "DeadlockConfig",
+    "DeadlockResolver",
+    "turning_toward",
+]
+
+SLOW_GAIN_PER_S = 4.0
+"""Default :attr:`DeadlockConfig.slow_gain_per_s` (1/s); measured in issue 24."""
+TURNING_RAD = math.radians(30.0)
+"""A unicycle whose heading is farther than this from its safe velocity is turning."""
+MOVING_MPS = 1e-3
+
+
+def turning_toward(headings_rad: FloatArray, velocities_mps: FloatArray) -> NDArray[np.bool_]:
+    """Which unicycles are still turning toward their safe velocity: it is not ~0 and
+    lies more than :data:`TURNING_RAD` off the heading."""
+    v = np.asarray(velocities_mps, dtype=np.float64).reshape(-1, 2)
+    h = np.asarray(headings_rad, dtype=np.float64).reshape(-1)
+    speed = np.hypot(v[:, 0], v[:, 1])
+    along = v[:, 0] * np.cos(h) + v[:, 1] * np.sin(h)
+    return (speed > MOVING_MPS) & (along < math.cos(TURNING_RAD) * speed)
+
 
 FloatArray = NDArray[np.float64]
 
@@ -76,6 +114,10 @@ class DeadlockConfig:
             rotation (and got no closer) is wedged: it switches sides (m).
         resolved_m: An episode is resolved once the robot is this much closer to its
             goal than when the episode opened (m).
+        slow_gain_per_s: Below this CBF gain the window stretches to ``window_s *
+            slow_gain / gamma`` (:meth:`for_gain`): a pair may close in only as fast as
+            ``gamma h`` allows, so at a low gain a robot that makes slow progress is
+            not blocked, and rotating it sends it the long way round (issue 24).
     """
 
     window_s: float = 0.2
@@ -88,6 +130,7 @@ class DeadlockConfig:
     hold_spread: float = 0.5
     wedged_m: float = 0.05
     resolved_m: float = 0.17
+    slow_gain_per_s: float = SLOW_GAIN_PER_S
 
     def __post_init__(self) -> None:
         _validation.positive("window_s", self.window_s)
@@ -98,10 +141,18 @@ class DeadlockConfig:
         _validation.non_negative("hold_spread", self.hold_spread)
         _validation.positive("wedged_m", self.wedged_m)
         _validation.positive("resolved_m", self.resolved_m)
+        _validation.positive("slow_gain_per_s", self.slow_gain_per_s)
         for name in ("max_widening", "widen_after"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise InvalidParameterError(name, value, "must be an integer >= 1")
+
+    def for_gain(self, gamma_per_s: float) -> DeadlockConfig:
+        """These thresholds for a swarm whose CBF gain is ``gamma_per_s``: the window
+        stretched by ``slow_gain / gamma`` where that is above 1."""
+        gamma = _validation.positive("gamma_per_s", gamma_per_s)
+        stretch = max(1.0, self.slow_gain_per_s / gamma)
+        return replace(self, window_s=self.window_s * stretch)
 
 
 class DeadlockResolver:
@@ -137,6 +188,7 @@ class DeadlockResolver:
         self.stalled_s = np.zeros(count)
         self.hold_left_s = np.zeros(count)
         self.active_rows = np.zeros(count, dtype=np.int64)
+        self.turning = np.zeros(count, dtype=bool)
         self.events = np.zeros(count, dtype=np.int64)
         """Times each robot was found blocked."""
         self.perturbed_steps = np.zeros(count, dtype=np.int64)
@@ -198,7 +250,8 @@ class DeadlockResolver:
         progressed = distance < self.best_distance_m - cfg.progress_m
         self.progressed_since_event |= progressed
         self.best_distance_m = np.where(progressed, distance, self.best_distance_m)
-        self.stalled_s = np.where(progressed, 0.0, self.stalled_s + self.dt_s)
+        stall = np.where(self.turning, 0.0, self.dt_s)
+        self.stalled_s = np.where(progressed, 0.0, self.stalled_s + stall)
         holding = self.hold_left_s > 0.0
         blocked = (
             ~holding
@@ -247,6 +300,13 @@ class DeadlockResolver:
             ]
         )
 
-    def observe(self, active_rows: NDArray[np.int64]) -> None:
-        """Record how many rows bound in each robot's last filter solve."""
+    def observe(
+        self, active_rows: NDArray[np.int64], turning: NDArray[np.bool_] | None = None
+    ) -> None:
+        """Record how many rows bound in each robot's last filter solve, and which robots
+        were turning toward their safe velocity (unicycles, :func:`turning_toward`)."""
         self.active_rows = np.asarray(active_rows, dtype=np.int64).copy()
+        if turning is None:
+            self.turning = np.zeros(len(self.active_rows), dtype=bool)
+        else:
+            self.turning = np.asarray(turning, dtype=bool).copy()

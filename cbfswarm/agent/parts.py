@@ -19,7 +19,7 @@ from cbfswarm.agent.certificate import (
     certify_motion_batch,
 )
 from cbfswarm.agent.controller import Commander, PController, PDController
-from cbfswarm.agent.deadlock import DeadlockResolver
+from cbfswarm.agent.deadlock import DeadlockConfig, DeadlockResolver
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.agent.mapper import algorithm1_batch, executed_by_wheels_batch, near_identity_batch
 from cbfswarm.agent.shares import AgentShares, ShareConfig, resolve_share_range
@@ -155,10 +155,12 @@ def certify_unicycles(
 def make_deadlock_resolver(
     config: SwarmConfig, robot_ids: tuple[str, ...] | list[str]
 ) -> DeadlockResolver | None:
-    """The deadlock rule for ``robot_ids`` (None with ``deadlock="none"``)."""
+    """The deadlock rule for ``robot_ids`` at the swarm's gain (None with
+    ``deadlock="none"``)."""
     if config.deadlock != "right_hand":
         return None
-    return DeadlockResolver(len(robot_ids), config.dt_s, robot_ids=list(robot_ids))
+    cfg = DeadlockConfig().for_gain(config.gamma_per_s)
+    return DeadlockResolver(len(robot_ids), config.dt_s, cfg, robot_ids=list(robot_ids))
 
 
 def map_to_unicycle(

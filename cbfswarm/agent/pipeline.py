@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfswarm.agent.certificate import Execute, certify_motion, certify_planar
+from cbfswarm.agent.deadlock import turning_toward
 from cbfswarm.agent.local_cbf import LocalFilterResult
 from cbfswarm.agent.parts import (
     certify_unicycles,
@@ -216,7 +217,10 @@ class RobotController:
         the robot's own filter did not compute); without, it is used as is.
         """
         if self.resolver is not None:
-            self.resolver.observe(np.array([active_rows]))
+            turning = None
+            if self.config.dynamics == "unicycle":
+                turning = turning_toward(np.array([heading_rad]), safe.reshape(1, 2))
+            self.resolver.observe(np.array([active_rows]), turning)
         v = omega = 0.0
         turned = clipped = False
         if self.config.dynamics == "unicycle":
@@ -365,6 +369,7 @@ class RobotController:
                 terms,
                 uncooperative,
             )
+        rows = shared.rows if rows is None else rows
         command = self.finish(
             desired=desired,
             safe=safe,
@@ -373,8 +378,11 @@ class RobotController:
             active_rows=blocked,
             solve_time_s=time.perf_counter() - started,
             perturbed=perturbed,
+            # A unicycle certifies its chord against its own shares (they sum to at
+            # most each pair's row); a single integrator keeps the QP's solution.
+            rows=rows if self.config.certified else None,
         )
-        return replace(command, rows=shared.rows if rows is None else rows), shared
+        return replace(command, rows=rows), shared
 
     def _realtime_shares(
         self,

@@ -38,7 +38,9 @@ entries are forgotten. With the two fractions adding up to at most 1, the pair's
 holds wherever the half-shared filter's argument does: the realtime theorem of
 :mod:`cbfswarm.agent.timing`.
 
-Unicycles keep half shares (their executed-motion certificate is proven on half rows).
+Unicycles agree splits too: each certifies its executed chord against its fractions of
+its rows (:mod:`cbfswarm.agent.certificate`), and the fractions of a pair add up to at
+most 1 as above.
 """
 
 from __future__ import annotations

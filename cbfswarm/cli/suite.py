@@ -26,7 +26,11 @@ DESCRIPTION = (
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from cbfswarm.cbf import SPEED_LIMITS
     from cbfswarm.config import CERTIFICATES, RESPONSIBILITIES
-    from cbfswarm.experiments.suite_cases import DEFAULT_COUNT, GOAL_SPACING_FACTOR
+    from cbfswarm.experiments.suite_cases import (
+        DEFAULT_COUNT,
+        DYNAMICS_CHOICES,
+        GOAL_SPACING_FACTOR,
+    )
 
     parser.add_argument(
         "--count",
@@ -67,7 +71,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=RESPONSIBILITIES,
         default="adaptive",
         help="local filter: adaptive or half-shared responsibility (auto is adaptive "
-        "in-process; unicycles always split half) [default: adaptive]",
+        "in-process; unicycles certify their chords against their shares) [default: adaptive]",
     )
     parser.add_argument(
         "--speed-limit",
@@ -80,8 +84,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=("default", "hard"),
         default="default",
         help="default: the deadlock suite (N <= 24, gamma 1); hard: issue 13's families (grid "
-        "permutations at pitch 1.3-2.5 Ds, goals 1.6 Ds apart, circle swaps, grid to circle; "
+        "permutations at pitch 1.3-2.5 Ds, goals 1.6 Ds apart, circle swaps, grid to circle, "
+        "and low-gain grid permutations with a third of the robots parked on their goals; "
         "N 2-48, gamma 0.1-3, dt 0.01-0.05) [default: default]",
+    )
+    parser.add_argument(
+        "--dynamics",
+        choices=DYNAMICS_CHOICES,
+        default=None,
+        help="hard mix: single (as drawn), unicycle (every case as a unicycle, the mappers "
+        "alternating: Algorithm 1 for even cases, near-identity for odd ones) or both (each "
+        "case twice; the summary compares the unicycle makespan with the single "
+        "integrator's on the same case) [default: single; the default mix alternates "
+        "single integrators and unicycles by itself]",
     )
     parser.add_argument(
         "--deadlock",
@@ -122,14 +137,21 @@ def run(args: argparse.Namespace) -> int:
     """``cbfswarm suite``: run the suite, write suite.json and summary.md."""
     from cbfswarm.experiments.reporting import prepare_out_dir, progress_bar
     from cbfswarm.experiments.suite import run_suite
-    from cbfswarm.experiments.suite_cases import draw_suite, named_cases
+    from cbfswarm.experiments.suite_cases import draw_suite, named_cases, with_dynamics
     from cbfswarm.experiments.suite_summary import TARGET_RATE, json_default, markdown, summarize
 
     prepare_out_dir(args.out)
     jobs = args.jobs if args.jobs is not None else max(1, min(2, os.cpu_count() or 1))
     if args.fail_below is not None and not 0.0 <= args.fail_below <= 1.0:
         raise InvalidParameterError("fail_below", args.fail_below, "must be in [0, 1]")
+    if args.dynamics is not None and args.mix != "hard":
+        raise InvalidParameterError(
+            "dynamics", args.dynamics, "applies to --mix hard (the default mix alternates)"
+        )
+    dynamics = args.dynamics or "single"
     cases = draw_suite(args.count, args.seed, args.goal_spacing, args.mix)
+    if args.mix == "hard":
+        cases = with_dynamics(cases, dynamics)  # type: ignore[arg-type]  # argparse checked it
     cases += [] if args.no_named or args.mix == "hard" else named_cases()
     if args.only:
         known = {case.name for case in cases}
@@ -142,7 +164,8 @@ def run(args: argparse.Namespace) -> int:
         f"--filter {args.filter} --responsibility {args.responsibility} "
         f"--speed-limit {args.speed_limit} --certificate {args.certificate} "
         f"--deadlock {args.deadlock} "
-        f"--goal-spacing {args.goal_spacing:g}"
+        + (f"--dynamics {dynamics} " if args.mix == "hard" else "")
+        + f"--goal-spacing {args.goal_spacing:g}"
         + (" --no-named" if args.no_named else "")
         + "".join(f" --only {name}" for name in args.only or [])
         + f" --out {args.out}"
@@ -176,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
         "responsibility": args.responsibility,
         "speed_limit": args.speed_limit,
         "mix": args.mix,
+        "dynamics": dynamics if args.mix == "hard" else "alternating",
         "deadlock": args.deadlock,
         "jobs": jobs,
         "wall_time_s": time.perf_counter() - started,

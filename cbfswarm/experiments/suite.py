@@ -85,7 +85,6 @@ def run_case(
     return {
         **asdict(case),
         "filter": filter_name,
-        # Unicycles split half whatever was asked (SwarmConfig.shares_adaptively).
         "responsibility": (
             ("adaptive" if config.shares_adaptively else "half") if filter_name == "local" else None
         ),

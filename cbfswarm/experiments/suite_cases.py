@@ -37,6 +37,7 @@ N up to 48, gamma 0.1-3 1/s, dt 0.01-0.05 s; see :mod:`.suite_families`), as
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
@@ -54,6 +55,7 @@ __all__ = [
     "ALL_KINDS",
     "BUDGET_FACTOR",
     "DEFAULT_COUNT",
+    "DYNAMICS_CHOICES",
     "GOAL_SPACING_FACTOR",
     "KINDS",
     "MAX_AGENTS",
@@ -68,17 +70,31 @@ __all__ = [
     "draw_suite",
     "named_cases",
     "random_start_goal",
+    "with_dynamics",
 ]
 
 FloatArray = NDArray[np.float64]
-Kind = Literal["random", "circle", "head_on", "antipodal", "crossing", "grid_perm", "grid_circle"]
+Kind = Literal[
+    "random",
+    "circle",
+    "head_on",
+    "antipodal",
+    "crossing",
+    "grid_perm",
+    "grid_circle",
+    "parked_perm",
+]
 Dynamics = Literal["single", "unicycle"]
 Mix = Literal["default", "hard"]
+DynamicsChoice = Literal["single", "unicycle", "both"]
 
 KINDS: tuple[Kind, ...] = ("random", "circle", "head_on", "antipodal", "crossing")
 """Kinds of the default mix."""
-ALL_KINDS: tuple[Kind, ...] = (*KINDS, "grid_perm", "grid_circle")
+ALL_KINDS: tuple[Kind, ...] = (*KINDS, "grid_perm", "grid_circle", "parked_perm")
 MIXES: tuple[Mix, ...] = ("default", "hard")
+DYNAMICS_CHOICES: tuple[DynamicsChoice, ...] = ("single", "unicycle", "both")
+MAPPER_SHORT = {"algorithm1": "a1", "near_identity": "ni"}
+"""Suffix of a hard case's unicycle twin, by mapper."""
 KIND_WEIGHTS = (0.40, 0.25, 0.10, 0.15, 0.10)
 SAFETY_DISTANCE_M = 0.17
 """Ds of every suite run (the default of :class:`~cbfswarm.sim.runner.SimConfig`)."""
@@ -133,7 +149,7 @@ class SuiteCase:
             goals (m).
         distance_m: ``crossing``: distance of each group from the origin (m).
         named: A named extra case, reported apart from the randomized ones.
-        pitch_m: ``grid_perm``/``grid_circle``: grid pitch (m).
+        pitch_m: ``grid_perm``/``grid_circle``/``parked_perm``: grid pitch (m).
     """
 
     name: str
@@ -182,6 +198,9 @@ class SuiteCase:
             scenario = _scenario(self.name, line.start_positions @ turn, line.goals @ turn)
         elif self.kind == "grid_perm":
             starts, goals = hard.grid_permutation_points(rng, self.agents, self.pitch_m)
+            scenario = _scenario(self.name, starts, goals)
+        elif self.kind == "parked_perm":
+            starts, goals = hard.parked_permutation_points(rng, self.agents, self.pitch_m)
             scenario = _scenario(self.name, starts, goals)
         elif self.kind == "grid_circle":
             starts, goals = hard.grid_circle_points(
@@ -401,7 +420,7 @@ def draw_hard_case(suite_seed: int, index: int) -> SuiteCase:
     seed = int(rng.integers(0, 2**31 - 1))
     name = f"h{index:03d}-{kind}{agents}"
     common: dict[str, Any] = {"gamma_per_s": gamma, "dt_s": dt}
-    if kind in ("grid_perm", "grid_circle"):
+    if kind in ("grid_perm", "grid_circle", "parked_perm"):
         pitch = round(float(rng.uniform(*hard.PITCH_RANGE_DS)) * ds, 5)
         case = SuiteCase(name, kind, agents, seed, pitch_m=pitch, **common)
     elif kind == "random":
@@ -446,6 +465,30 @@ def draw_suite(
     if mix == "hard":
         return [draw_hard_case(seed, index) for index in range(count)]
     return [draw_case(seed, index, goal_spacing_factor) for index in range(count)]
+
+
+def with_dynamics(cases: Sequence[SuiteCase], dynamics: DynamicsChoice) -> list[SuiteCase]:
+    """Hard-mix cases as ``dynamics`` asks: ``single`` as drawn; ``unicycle`` each case's
+    unicycle twin (the same starts, goals, gain and step; Algorithm 1 for even
+    positions, near-identity for odd ones, so both mappers get half the cases; the
+    name gets ``-a1`` or ``-ni``); ``both`` each case followed by its twin (the summary
+    compares their makespans pairwise)."""
+    if dynamics not in DYNAMICS_CHOICES:
+        raise InvalidParameterError("dynamics", dynamics, f"must be one of {DYNAMICS_CHOICES}")
+    out: list[SuiteCase] = []
+    for index, case in enumerate(cases):
+        mapper = MAPPERS[index % len(MAPPERS)]
+        twin = _with(
+            case,
+            name=f"{case.name}-{MAPPER_SHORT[mapper]}",
+            dynamics="unicycle",
+            mapper=mapper,
+        )
+        if dynamics in ("single", "both"):
+            out.append(case)
+        if dynamics in ("unicycle", "both"):
+            out.append(twin)
+    return out
 
 
 def named_cases() -> list[SuiteCase]:

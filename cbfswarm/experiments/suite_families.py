@@ -1,7 +1,7 @@
 """The ``hard`` mix of ``cbfswarm suite`` (issue 13's families) and the run verdict.
 
 Case ``i`` of the hard suite with seed ``s`` is drawn from
-``numpy.random.default_rng([s, 13, i])``; the four families have equal weights:
+``numpy.random.default_rng([s, 13, i])``; the five families have equal weights:
 
 - ``grid_perm``: robots on a square grid of pitch 1.3-2.5 Ds, each sent to another grid
   point (a random permutation, mostly a derangement): dense crossings everywhere;
@@ -39,6 +39,7 @@ __all__ = [
     "draw_hard_parameters",
     "grid_circle_points",
     "grid_permutation_points",
+    "parked_permutation_points",
     "stuck_stopper",
     "verdict",
 ]
@@ -46,9 +47,13 @@ __all__ = [
 FloatArray = NDArray[np.float64]
 Verdict = Literal["finished", "stuck", "out_of_time"]
 
-HARD_KINDS = ("grid_perm", "random", "circle", "grid_circle")
+HARD_KINDS = ("grid_perm", "random", "circle", "grid_circle", "parked_perm")
 HARD_MAX_AGENTS = 48
 GAMMA_RANGE_PER_S = (0.1, 3.0)
+LOW_GAMMA_RANGE_PER_S = (0.1, 0.3)
+"""``parked_perm``'s gains (1/s): a pair closes in at most as fast as ``gamma h`` allows."""
+PARKED_SHARE = 1.0 / 3.0
+"""``parked_perm``: the share of robots that start on their goals."""
 DT_RANGE_S = (0.01, 0.05)
 PITCH_RANGE_DS = (1.3, 2.5)
 HARD_GOAL_SPACING_DS = 1.6
@@ -64,6 +69,10 @@ def draw_hard_parameters(rng: np.random.Generator) -> dict[str, float | int | st
     low, high = GAMMA_RANGE_PER_S
     gamma = float(np.exp(rng.uniform(math.log(low), math.log(high))))
     dt = float(rng.uniform(*DT_RANGE_S))
+    if kind == "parked_perm":
+        agents = max(agents, 3)
+        low, high = LOW_GAMMA_RANGE_PER_S
+        gamma = float(np.exp(rng.uniform(math.log(low), math.log(high))))
     return {"kind": kind, "agents": agents, "gamma": round(gamma, 4), "dt": round(dt, 4)}
 
 
@@ -84,6 +93,24 @@ def grid_permutation_points(
     while count > 1 and np.any(perm == np.arange(count)) and rng.uniform() < 0.9:
         perm = rng.permutation(count)
     return starts, starts[perm]
+
+
+def parked_permutation_points(
+    rng: np.random.Generator, count: int, pitch_m: float
+) -> tuple[FloatArray, FloatArray]:
+    """Starts on a square grid of ``pitch_m``; :data:`PARKED_SHARE` of the robots (at
+    least one) keep their point, the others go to one another's points (a derangement
+    of them: none keeps its own)."""
+    starts = _grid(rng, count, pitch_m)
+    parked = max(1, round(PARKED_SHARE * count))
+    moving = np.sort(rng.choice(count, count - parked, replace=False))
+    goals = starts.copy()
+    if len(moving) >= 2:
+        perm = rng.permutation(len(moving))
+        while np.any(perm == np.arange(len(moving))):
+            perm = rng.permutation(len(moving))
+        goals[moving] = starts[moving[perm]]
+    return starts, goals
 
 
 def grid_circle_points(

@@ -63,9 +63,70 @@ def summarize(records: Sequence[dict[str, Any]]) -> dict[str, Any]:
             )
             for mapper in MAPPERS
         },
+        "by_filter_mapper_kind": {
+            f"{filter_name}/{label}/{kind}": block(rows)
+            for filter_name in sorted({r["filter"] for r in randomized})
+            for label, model in _MODELS
+            for kind in ALL_KINDS
+            if (
+                rows := [
+                    r
+                    for r in randomized
+                    if r["filter"] == filter_name and model(r) and r["kind"] == kind
+                ]
+            )
+        },
+        "paired": paired_makespans(randomized),
         "unfinished": [r["name"] for r in records if not r["finished"]],
         "named": {r["name"]: r["finished"] for r in records if r["named"]},
     }
+
+
+_MODELS = (
+    ("single", lambda r: r["dynamics"] == "single"),
+    *(
+        (f"unicycle/{mapper}", lambda r, m=mapper: r["dynamics"] == "unicycle" and r["mapper"] == m)
+        for mapper in MAPPERS
+    ),
+)
+
+
+def paired_makespans(records: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """Unicycle twins against their single-integrator cases (``--dynamics both``): the
+    pairs, the pairs both finished, and the median of the unicycle's makespan over the
+    single integrator's on those (``None`` without twins)."""
+    single = {r["name"]: r for r in records if r["dynamics"] == "single"}
+    pairs = [
+        (single[r["name"].rsplit("-", 1)[0]], r)
+        for r in records
+        if r["dynamics"] == "unicycle" and r["name"].rsplit("-", 1)[0] in single
+    ]
+    if not pairs:
+        return None
+    both = [(s, u) for s, u in pairs if s["finished"] and u["finished"]]
+    ratios = [u["makespan_s"] / s["makespan_s"] for s, u in both if s["makespan_s"] > 0]
+    return {
+        "pairs": len(pairs),
+        "both_finished": len(both),
+        "single_only": sum(1 for s, u in pairs if s["finished"] and not u["finished"]),
+        "unicycle_only": sum(1 for s, u in pairs if u["finished"] and not s["finished"]),
+        "median_ratio": float(np.median(ratios)) if ratios else None,
+        "p90_ratio": float(np.percentile(ratios, 90)) if ratios else None,
+        "median_single_makespan_s": (
+            float(np.median([s["makespan_s"] for s, _ in both])) if both else None
+        ),
+        "median_unicycle_makespan_s": (
+            float(np.median([u["makespan_s"] for _, u in both])) if both else None
+        ),
+    }
+
+
+_TABLE_HEAD = (
+    "| cases | n | finished | stuck | out of time | rate | median makespan | max makespan "
+    "| min distance | collision cases | collision steps | detections | episodes | resolved "
+    "| unresolved | blocked s |",
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+)
 
 
 def markdown(document: dict[str, Any]) -> str:
@@ -120,15 +181,29 @@ def markdown(document: dict[str, Any]) -> str:
         "detections, episodes (a robot found blocked), resolved (it then got "
         "`resolved_m` closer to its goal), unresolved at the end, robot-seconds blocked.",
         "",
-        "| cases | n | finished | stuck | out of time | rate | median makespan | max makespan "
-        "| min distance | collision cases | collision steps | detections | episodes | resolved "
-        "| unresolved | blocked s |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        *_TABLE_HEAD,
         row("all", overall),
     ]
     lines += [row(kind, b) for kind, b in summary["by_kind"].items() if b["cases"]]
     lines += [row(dyn, b) for dyn, b in summary["by_dynamics"].items() if b["cases"]]
     lines += [row(mapper, b) for mapper, b in summary.get("by_mapper", {}).items() if b["cases"]]
+    detail = summary.get("by_filter_mapper_kind", {})
+    if len({key.split("/", 1)[1] for key in detail}) > len(ALL_KINDS):  # more than one model
+        lines += ["", "## Per filter, robot model and family", "", *_TABLE_HEAD]
+        lines += [row(key, b) for key, b in detail.items()]
+    paired = summary.get("paired")
+    if paired:
+        lines += [
+            "",
+            "## Unicycles against single integrators on the same cases",
+            "",
+            f"{paired['pairs']} pairs; both finished {paired['both_finished']}, only the single "
+            f"integrator {paired['single_only']}, only the unicycle {paired['unicycle_only']}. "
+            "Unicycle makespan over the single integrator's, where both finished: median "
+            f"{num(paired['median_ratio'])}, p90 {num(paired['p90_ratio'])} (medians "
+            f"{num(paired['median_unicycle_makespan_s'], 1)} s against "
+            f"{num(paired['median_single_makespan_s'], 1)} s).",
+        ]
     named = [r for r in document["cases"] if r["named"]]
     if named:
         lines += [

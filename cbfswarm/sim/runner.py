@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from cbfswarm.agent.deadlock import turning_toward
 from cbfswarm.agent.pipeline import (
     certify_unicycles,
     filter_points,
@@ -202,7 +203,9 @@ def simulate(
         if observer is not None:
             observer(step, positions, desired, outcome.velocities)
         if resolver is not None:
-            resolver.observe(outcome.active_rows)
+            unicycle = config.dynamics == "unicycle"
+            turning = turning_toward(headings, outcome.velocities) if unicycle else None
+            resolver.observe(outcome.active_rows, turning)
         safe = outcome.velocities
         solve_times.append(outcome.solve_time_s)
         modified_total += outcome.modified_count
@@ -365,7 +368,8 @@ def make_step_filter(config: SwarmConfig, robot_ids: tuple[str, ...] | None = No
 
 
 def _adaptive_step_filter(config: SwarmConfig, robot_ids: tuple[str, ...] | None) -> StepFilter:
-    # Single integrators only (SwarmConfig says so): no headings, no certificate rows.
+    # On the centres for either mapper: unicycles certify their chords against the
+    # shares of these very rows.
     adaptive = make_adaptive_filter(config, robot_ids or None)
 
     def adaptive_step(
@@ -379,6 +383,7 @@ def _adaptive_step_filter(config: SwarmConfig, robot_ids: tuple[str, ...] | None
             result.infeasible_count,
             0,
             result.active_rows,
+            result.share_rows if config.certified else None,
         )
 
     adaptive_step.shares = adaptive  # type: ignore[attr-defined]

@@ -162,6 +162,76 @@ def test_the_simulators_unicycle_step_keeps_every_pair(
     assert_barrier_condition(positions, after, gamma, dt)
 
 
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(
+    seed=seeds,
+    count=st.integers(min_value=2, max_value=8),
+    gamma=gammas,
+    dt=steps_s,
+    mapper=mappers,
+    certificate=certificates,
+)
+def test_adaptive_unicycle_steps_keep_every_pair(
+    seed: int, count: int, gamma: float, dt: float, mapper: str, certificate: str
+) -> None:
+    """Adaptive shares for unicycles (issue 24): several ticks of the in-process local
+    filter with adaptive responsibility (the ADMM state carried from tick to tick, so
+    the shares are uneven), each robot's executed chord certified against its own
+    shares, exact arcs: every tick keeps the one-step barrier condition."""
+    rng = np.random.default_rng(seed)
+    positions = tight_swarm(rng, count)
+    headings = rng.uniform(-np.pi, np.pi, count)
+    config = SimConfig(
+        filter="local",
+        dynamics="unicycle",
+        mapper=mapper,  # type: ignore[arg-type]
+        certificate=certificate,  # type: ignore[arg-type]
+        responsibility="adaptive",
+        gamma_per_s=gamma,
+        dt_s=dt,
+    )
+    assert config.shares_adaptively
+    step = make_step_filter(config)
+    wheels = calibration(rng)
+    # Pushing toward the swarm's centre keeps the rows binding from tick to tick.
+    goals = positions.mean(axis=0) + rng.uniform(-0.05, 0.05, (count, 2))
+    for _ in range(6):
+        desired = np.clip(2.0 * (goals - positions), -ALPHA, ALPHA)
+        outcome = step(positions, desired, headings)
+        assert outcome.rows is not None
+        v, omega = map_to_unicycle(config, outcome.velocities, headings)
+        motion = certify_unicycles(
+            config,
+            outcome.rows,
+            headings,
+            v,
+            omega,
+            lambda v_, w_: executed_by_wheels_batch(v_, w_, wheels),
+        )
+        after, headings = exact_arc(positions, headings, motion.v_mps, motion.omega_radps, dt)
+        assert_barrier_condition(positions, after, gamma, dt)
+        positions = after
+
+
+def test_adaptive_unicycle_shares_are_uneven_and_sum_to_the_pair_row() -> None:
+    """The certificate above is given uneven shares (not half rows in disguise): a
+    parked unicycle leaves most of each row to the one that drives at it, and the two
+    shares of a pair add up to the pair's bound."""
+    config = SimConfig(filter="local", dynamics="unicycle", responsibility="adaptive")
+    step = make_step_filter(config)
+    positions = np.array([[0.0, 0.0], [0.3, 0.0]])
+    headings = np.array([0.0, np.pi])
+    desired = np.array([[0.2, 0.0], [0.0, 0.0]])  # robot 0 drives at parked robot 1
+    for _ in range(20):
+        outcome = step(positions, desired, headings)
+    assert outcome.rows is not None
+    (A0, b0), (A1, b1) = outcome.rows.of_robot(0), outcome.rows.of_robot(1)
+    bound = FilterParams(DS, config.gamma_per_s, ALPHA).pair_terms(positions[:1] - positions[1:])[1]
+    assert b0[0] > 0.8 * bound[0] and b1[0] < 0.2 * bound[0]
+    assert b0[0] + b1[0] <= bound[0]
+    np.testing.assert_allclose(A0[0], -A1[0])
+
+
 @settings(max_examples=300, deadline=None, derandomize=True)
 @given(
     seed=seeds,
@@ -818,7 +888,15 @@ def test_a_robots_own_step_equals_the_batched_one(mapper: str) -> None:
     positions = tight_swarm(rng, count)
     headings = rng.uniform(-np.pi, np.pi, count)
     goals = rng.uniform(-1.0, 1.0, (count, 2))
-    config = SimConfig(filter="local", dynamics="unicycle", mapper=mapper, deadlock="none")  # type: ignore[arg-type]
+    # Half rows: the per-robot step without an exchange (adaptive unicycles' per-robot
+    # twin, step_shared, is checked against the batch by the lockstep launch tests).
+    config = SimConfig(
+        filter="local",
+        dynamics="unicycle",
+        mapper=mapper,  # type: ignore[arg-type]
+        deadlock="none",
+        responsibility="half",
+    )
     desired = make_commander(config).command_batch(positions, goals, config.dt_s)
     outcome = make_step_filter(config)(positions, desired, headings)
     v, omega = map_to_unicycle(config, outcome.velocities, headings)

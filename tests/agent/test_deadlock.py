@@ -11,10 +11,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cbfswarm.agent.deadlock import DeadlockConfig, DeadlockResolver
+from cbfswarm.agent.deadlock import (
+    TURNING_RAD,
+    DeadlockConfig,
+    DeadlockResolver,
+    turning_toward,
+)
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.runner import SimConfig, simulate
-from cbfswarm.sim.scenarios import circle_swap, head_on
+from cbfswarm.sim.scenarios import Scenario, circle_swap, head_on
 
 DS = 0.17
 DT = 0.033
@@ -270,3 +275,87 @@ def test_dense_circle_of_64_finishes() -> None:
     assert metrics.reached_all, f"{metrics.agents_at_goal}/64 at goal"
     assert metrics.min_pair_distance_m >= DS - 1e-9
     assert metrics.deadlock_unresolved == 0
+
+
+# ------------------------------------------------------------- unicycles (issue 24)
+
+
+def test_turning_toward_tells_a_unicycle_that_still_turns() -> None:
+    headings = np.array([0.0, 0.0, 0.0, math.pi / 2, 0.0])
+    velocities = np.array([[0.2, 0.0], [0.0, 0.2], [-0.1, 0.0], [0.0, 0.1], [0.0, 0.0]])
+    np.testing.assert_array_equal(
+        turning_toward(headings, velocities), [False, True, True, False, False]
+    )
+    # Just inside and just outside the threshold.
+    inside = TURNING_RAD * 0.99
+    outside = TURNING_RAD * 1.01
+    near = 0.1 * np.array(
+        [[math.cos(inside), math.sin(inside)], [math.cos(outside), math.sin(outside)]]
+    )
+    np.testing.assert_array_equal(turning_toward(np.zeros(2), near), [False, True])
+
+
+def test_a_unicycle_turning_toward_its_velocity_is_not_blocked() -> None:
+    """Time spent turning toward the safe velocity (a unicycle cannot move sideways) is
+    not time without progress: the rule waits until the robot could have moved."""
+    position, goal = np.zeros(2), np.array([1.0, 0.0])
+    for turning, blocked in ((True, False), (False, True)):
+        resolver = DeadlockResolver(1, DT)
+        perturbed = False
+        for _ in range(round(1.0 / DT)):
+            _, rotated = resolver.adjust(position[None], goal[None], np.array([[0.2, 0.0]]))
+            resolver.observe(np.array([1]), np.array([turning]))
+            perturbed = perturbed or bool(rotated[0])
+        assert perturbed is blocked
+        assert bool(resolver.events[0] > 0) is blocked
+
+
+def _three_robot_orbit(dt: float = 0.036) -> tuple[Scenario, SimConfig]:
+    """Issue 24's orbit: three Duckiebots on a grid of pitch 2.5 Ds, one parked on its
+    goal, the other two swapping beside it; gamma 0.15 1/s, the central filter,
+    Algorithm 1."""
+    pitch = 2.5 * DS
+    cells = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]]) * pitch
+    cells -= np.array([0.5, 0.5]) * pitch
+    starts, goals = cells, cells[[0, 2, 1]]
+    gap = goals - starts
+    headings = np.arctan2(gap[:, 1], gap[:, 0])
+    scenario = Scenario("orbit3", starts, headings, goals, ("r0", "r1", "r2"))
+    config = SimConfig(
+        filter="central",
+        dynamics="unicycle",
+        mapper="algorithm1",
+        gamma_per_s=0.15,
+        dt_s=dt,
+        max_steps=round(60.0 / dt),
+    )
+    return scenario, config
+
+
+def test_the_three_robot_orbit_finishes() -> None:
+    scenario, config = _three_robot_orbit()
+    metrics = simulate(scenario, config, lone_baseline=False).metrics
+    assert metrics.reached_all, metrics.agents_at_goal
+    assert metrics.min_pair_distance_m >= DS - 1e-9
+
+
+def test_the_three_robot_orbit_did_not_finish_before_the_fix(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The same case with the rule before issue 24 (turning counted as time without
+    progress, the window not stretched at a low gain): after 60 s no robot is at its
+    goal; the three orbit one another."""
+    from cbfswarm.sim import runner
+
+    monkeypatch.setattr(
+        runner, "turning_toward", lambda headings, velocities: np.zeros(len(headings), bool)
+    )
+    monkeypatch.setattr(
+        runner,
+        "make_deadlock_resolver",
+        lambda config, ids: DeadlockResolver(len(ids), config.dt_s, robot_ids=list(ids)),
+    )
+    scenario, config = _three_robot_orbit()
+    metrics = simulate(scenario, config, lone_baseline=False).metrics
+    assert not metrics.reached_all
+    assert metrics.agents_at_goal == 0

@@ -32,7 +32,7 @@ from tests.support.launching import (
         ("local", "mesh", "single", "algorithm1", "half", 4),
         ("central", "secure", "single", "algorithm1", "adaptive", 4),
         ("local", "router", "single", "algorithm1", "adaptive", 8),
-        # Unicycles split half whatever is asked (SwarmConfig.shares_adaptively).
+        # Adaptive unicycles (issue 24): shares over Zenoh, chords certified against them.
         ("local", "mesh", "unicycle", "algorithm1", "adaptive", 4),
         ("local", "mesh", "unicycle", "near_identity", "adaptive", 4),
         ("central", "mesh", "unicycle", "algorithm1", "adaptive", 4),
@@ -85,7 +85,7 @@ def test_lockstep_swarm_equals_the_in_process_run(
     assert metrics["collision_steps"] == 0 and metrics["reached_all"]
     assert metrics["min_pair_distance_m"] >= DS - 1e-9
     assert metrics["simulator"]["timeouts"] == 0
-    sharing = filter_name == "local" and responsibility == "adaptive" and dynamics == "single"
+    sharing = filter_name == "local" and responsibility == "adaptive"
     assert (metrics["share_messages"] > 0) is sharing
     assert metrics["share_fallbacks"] == 0 and metrics["agent_decode_errors"] == 0
     multi = Trajectory.load(out / "trajectory.npz")
@@ -200,16 +200,22 @@ def test_lockstep_adaptive_swarm_with_lost_and_late_share_messages(tmp_path: Pat
 
 
 @pytest.mark.realtime_swarm
-def test_realtime_agreed_splits_survive_lost_and_late_share_messages(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("dynamics", "agents"), [("single", 8), ("unicycle", 4)])
+def test_realtime_agreed_splits_survive_lost_and_late_share_messages(
+    tmp_path: Path, dynamics: str, agents: int
+) -> None:
     """Issue 22: realtime agents with adaptive responsibility split their rows by
     agreement; 30 % of the share messages lost and the rest up to 200 ms late: the
     agreements stand most of the time (neighbour-steps at the floor are the minority),
-    every robot arrives and no pair gets closer than Ds."""
+    every robot arrives and no pair gets closer than Ds. Issue 24: unicycles too, each
+    certifying its wheels' chord against its agreed fractions."""
     out = tmp_path / "agreed"
     done = launch(
         out,
+        "--dynamics",
+        dynamics,
         "--agents",
-        "8",
+        str(agents),
         "--scenario",
         "circle",
         "--clock",

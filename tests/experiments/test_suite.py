@@ -233,7 +233,7 @@ def test_hard_cases_are_valid_and_reproducible(index: int) -> None:
     assert scenario.count == case.agents
     if case.agents > 1:
         assert scenario.min_start_distance_m() >= 0.17
-    if case.kind in ("grid_perm", "grid_circle"):
+    if case.kind in ("grid_perm", "grid_circle", "parked_perm"):
         assert 1.3 * 0.17 - 1e-9 <= case.pitch_m <= 2.5 * 0.17 + 1e-9
     again = draw_hard_case(0, index).build()
     np.testing.assert_array_equal(again.start_positions, scenario.start_positions)
@@ -272,3 +272,117 @@ def test_a_stuck_run_stops_early_with_the_stuck_verdict() -> None:
     record = run_case(case, deadlock="none", responsibility="half")
     assert record["verdict"] == "stuck"
     assert record["steps"] < 20000
+
+
+# ------------------------------------------------------- unicycles on the hard mix
+
+
+def test_parked_permutations_park_a_third_at_a_low_gain() -> None:
+    from cbfswarm.experiments.suite_families import LOW_GAMMA_RANGE_PER_S
+
+    cases = [case for case in draw_suite(40, 0, mix="hard") if case.kind == "parked_perm"]
+    assert len(cases) >= 4
+    low, high = LOW_GAMMA_RANGE_PER_S
+    for case in cases:
+        scenario = case.build()
+        assert case.gamma_per_s is not None and low <= case.gamma_per_s <= high
+        assert case.agents >= 3
+        parked = np.all(scenario.goals == scenario.start_positions, axis=1)
+        assert parked.sum() == max(1, round(case.agents / 3)), case.name
+        # The others go to one another's points: the same set of points, none its own.
+        moving = ~parked
+        assert sorted(map(tuple, scenario.goals[moving])) == sorted(
+            map(tuple, scenario.start_positions[moving])
+        )
+
+
+def test_unicycle_twins_keep_the_case_and_alternate_the_mappers() -> None:
+    from cbfswarm.experiments.suite_cases import with_dynamics
+
+    cases = draw_suite(6, 0, mix="hard")
+    both = with_dynamics(cases, "both")
+    assert len(both) == 12
+    singles, twins = both[0::2], both[1::2]
+    assert singles == cases
+    assert [t.mapper for t in twins] == ["algorithm1", "near_identity"] * 3
+    for case, twin in zip(cases, twins, strict=True):
+        assert twin.dynamics == "unicycle" and twin.name.startswith(case.name + "-")
+        assert (twin.gamma_per_s, twin.dt_s, twin.max_steps) == (
+            case.gamma_per_s,
+            case.dt_s,
+            case.max_steps,
+        )
+        np.testing.assert_array_equal(twin.build().goals, case.build().goals)
+    assert with_dynamics(cases, "unicycle") == twins
+    with pytest.raises(InvalidParameterError):
+        with_dynamics(cases, "hovercraft")  # type: ignore[arg-type]
+
+
+def test_the_summary_pairs_unicycles_with_their_single_integrators() -> None:
+    def record(name: str, dynamics: str, mapper: str, finished: bool, makespan: float) -> dict:
+        return {
+            "name": name,
+            "kind": "grid_perm",
+            "dynamics": dynamics,
+            "mapper": mapper,
+            "filter": "local",
+            "named": False,
+            "finished": finished,
+            "makespan_s": makespan if finished else None,
+            "min_distance_m": 0.2,
+            "verdict": "finished" if finished else "out_of_time",
+            "collision_steps": 0,
+            "deadlock_events": 0,
+            "deadlock_episodes": 0,
+            "deadlock_resolved": 0,
+            "deadlock_unresolved": 0,
+            "deadlock_blocked_s": 0.0,
+        }
+
+    records = [
+        record("h000-grid_perm4", "single", "algorithm1", True, 10.0),
+        record("h000-grid_perm4-a1", "unicycle", "algorithm1", True, 12.0),
+        record("h001-grid_perm5", "single", "algorithm1", True, 20.0),
+        record("h001-grid_perm5-ni", "unicycle", "near_identity", True, 30.0),
+        record("h002-grid_perm6", "single", "algorithm1", True, 5.0),
+        record("h002-grid_perm6-a1", "unicycle", "algorithm1", False, 0.0),
+    ]
+    summary = suite_summary.summarize(records)
+    paired = summary["paired"]
+    assert paired["pairs"] == 3 and paired["both_finished"] == 2
+    assert paired["single_only"] == 1 and paired["unicycle_only"] == 0
+    assert paired["median_ratio"] == pytest.approx(1.35)  # median of 1.2 and 1.5
+    detail = summary["by_filter_mapper_kind"]
+    assert detail["local/unicycle/algorithm1/grid_perm"]["finished"] == 1
+    assert detail["local/single/grid_perm"]["cases"] == 3
+    assert suite_summary.summarize(records[:1])["paired"] is None
+
+
+def test_cli_runs_unicycle_twins_and_refuses_dynamics_on_the_default_mix(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "suite"
+    argv = ["suite", "--count", "1", "--jobs", "1", "--out", str(out), "--quiet"]
+    assert main([*argv, "--dynamics", "unicycle"]) == 2
+    assert "--mix hard" in capsys.readouterr().err
+    code = main(
+        [
+            *argv[:2],
+            "7",
+            *argv[3:],
+            "--mix",
+            "hard",
+            "--dynamics",
+            "both",
+            "--only",
+            "h006-random4",
+            "--only",
+            "h006-random4-a1",
+        ]
+    )
+    assert code == 0
+    document = json.loads((out / "suite.json").read_text())
+    assert [r["dynamics"] for r in document["cases"]] == ["single", "unicycle"]
+    assert document["dynamics"] == "both" and "--dynamics both" in document["command"]
+    assert document["summary"]["paired"]["pairs"] == 1
+    assert "Unicycles against single integrators" in (out / "summary.md").read_text()

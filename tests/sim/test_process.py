@@ -17,8 +17,8 @@ import pytest
 import zenoh
 
 from cbfswarm.agent.controller import PController
-from cbfswarm.agent.deadlock import DeadlockResolver
-from cbfswarm.agent.pipeline import certify_unicycles, map_to_unicycle
+from cbfswarm.agent.deadlock import turning_toward
+from cbfswarm.agent.pipeline import certify_unicycles, make_deadlock_resolver, map_to_unicycle
 from cbfswarm.cli import simulator as simulator_cli
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.process import (
@@ -178,7 +178,9 @@ class Mirror:
         self.config = config
         self.controller = PController(config.gain_p_per_s, config.max_speed_mps)
         self.filter = make_step_filter(config)
-        self.resolver = DeadlockResolver(scenario.count, config.dt_s)
+        resolver = make_deadlock_resolver(config, scenario.robot_ids)
+        assert resolver is not None
+        self.resolver = resolver
         self.goals = scenario.goals.astype(np.float64)
 
     def __call__(self, tick: SimTick) -> dict[str, tuple[WheelCommand, AgentStatus]]:
@@ -187,7 +189,10 @@ class Mirror:
         desired = self.controller.command_batch(positions, self.goals)
         desired, _ = self.resolver.adjust(positions, self.goals, desired)
         outcome = self.filter(positions, desired, headings)
-        self.resolver.observe(outcome.active_rows)
+        unicycle = self.config.dynamics == "unicycle"
+        self.resolver.observe(
+            outcome.active_rows, turning_toward(headings, outcome.velocities) if unicycle else None
+        )
         safe = outcome.velocities
         v, omega = map_to_unicycle(self.config, safe, headings)
         # What the wheels execute, certified, as simulate() does.
