@@ -307,7 +307,8 @@ class SwarmConfig:
         None,
         "--point-distance",
         "near_identity: distance in m the filter keeps between the look-ahead points "
-        "(the centres are certified at Ds)",
+        "(the centres are certified at Ds; adaptive shares in-process and in lockstep "
+        "filter the centres, so it applies to half rows and realtime agents)",
         metavar="M",
         shown_default="Ds for the local filter, Ds + projection distance for the central one",
     )

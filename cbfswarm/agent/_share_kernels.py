@@ -587,9 +587,8 @@ def adaptive_step(*args: Any, compiled: bool = True) -> tuple[Any, ...]:
 
     Returns (velocities, feasible, rows, blocked, plans, keys, q_lo, q_hi, w_lo, w_hi,
     s_lo, s_hi, fallbacks, max_pair_excess, min_anchor_slack, row_start, row_normal,
-    row_share): the last three are every robot's share rows ``row_normal[r] u <= row_share[r]``
-    for ``r`` in ``row_start[i]:row_start[i + 1]``, pruned or not (what a unicycle's
-    executed motion is certified against).
+    row_share): robot i's share rows, pruned or not, are ``row_normal[r] u <= row_share[r]``
+    for ``r`` in ``row_start[i]:row_start[i + 1]`` (a unicycle's certificate keeps them).
     """
     if compiled:
         compile_kernels()

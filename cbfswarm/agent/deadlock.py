@@ -36,10 +36,12 @@ another for a minute):
   rotation of the desired velocity costs a unicycle a turn, and counting the turn as a
   stall triggered the next rotation before the first one could act;
 - *slow progress at a low gain*: a pair may close in only as fast as ``gamma h`` allows
-  (at gamma 0.15 1/s and 0.3 m apart, about 1 cm/s with the whole row), so the window
-  stretches by ``slow_gain / gamma`` below :attr:`DeadlockConfig.slow_gain_per_s`
-  (:meth:`DeadlockConfig.for_gain`; :func:`~cbfswarm.agent.parts.make_deadlock_resolver`
-  applies the swarm's gain).
+  (at gamma 0.15 1/s and 0.3 m apart, about 1 cm/s with the whole row), so below
+  :attr:`DeadlockConfig.slow_gain_per_s` (1 1/s) the window stretches, by
+  :attr:`DeadlockConfig.slow_stretch` times ``1/gamma - 1`` (:meth:`DeadlockConfig.for_gain`;
+  :func:`~cbfswarm.agent.parts.make_deadlock_resolver` applies the swarm's gain). From
+  1 1/s on the rule is as before: a stretch there slowed certified unicycle circles
+  under the central filter (32 robots: 1.4x the steps at 0.8 s).
 
 Resolution is measured per *episode*: an episode opens when a robot that was not
 blocked is found blocked, and it is *resolved* once the robot is ``resolved_m`` closer
@@ -68,15 +70,12 @@ from cbfswarm import _validation
 from cbfswarm.errors import InvalidParameterError
 
 __all__ = [
-    "SLOW_GAIN_PER_S",
     "TURNING_RAD",
     "DeadlockConfig",
     "DeadlockResolver",
     "turning_toward",
 ]
 
-SLOW_GAIN_PER_S = 4.0
-"""Default :attr:`DeadlockConfig.slow_gain_per_s` (1/s); measured in issue 24."""
 TURNING_RAD = math.radians(30.0)
 """A unicycle whose heading is farther than this from its safe velocity is turning."""
 MOVING_MPS = 1e-3
@@ -114,10 +113,13 @@ class DeadlockConfig:
             rotation (and got no closer) is wedged: it switches sides (m).
         resolved_m: An episode is resolved once the robot is this much closer to its
             goal than when the episode opened (m).
-        slow_gain_per_s: Below this CBF gain the window stretches to ``window_s *
-            slow_gain / gamma`` (:meth:`for_gain`): a pair may close in only as fast as
-            ``gamma h`` allows, so at a low gain a robot that makes slow progress is
-            not blocked, and rotating it sends it the long way round (issue 24).
+        slow_gain_per_s: Below this CBF gain the window stretches (:meth:`for_gain`):
+            a pair may close in only as fast as ``gamma h`` allows, so at a low gain a
+            robot that makes slow progress is not blocked, and rotating it sends it the
+            long way round (issue 24).
+        slow_stretch: The window is ``window_s * (1 + slow_stretch * (slow_gain /
+            gamma - 1))`` below ``slow_gain``: 24.7 times at gamma 0.15 1/s, 5 times at
+            0.5 1/s, unchanged from 1 1/s on.
     """
 
     window_s: float = 0.2
@@ -130,7 +132,8 @@ class DeadlockConfig:
     hold_spread: float = 0.5
     wedged_m: float = 0.05
     resolved_m: float = 0.17
-    slow_gain_per_s: float = SLOW_GAIN_PER_S
+    slow_gain_per_s: float = 1.0
+    slow_stretch: float = 4.0
 
     def __post_init__(self) -> None:
         _validation.positive("window_s", self.window_s)
@@ -142,6 +145,7 @@ class DeadlockConfig:
         _validation.positive("wedged_m", self.wedged_m)
         _validation.positive("resolved_m", self.resolved_m)
         _validation.positive("slow_gain_per_s", self.slow_gain_per_s)
+        _validation.non_negative("slow_stretch", self.slow_stretch)
         for name in ("max_widening", "widen_after"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -149,9 +153,9 @@ class DeadlockConfig:
 
     def for_gain(self, gamma_per_s: float) -> DeadlockConfig:
         """These thresholds for a swarm whose CBF gain is ``gamma_per_s``: the window
-        stretched by ``slow_gain / gamma`` where that is above 1."""
+        stretched below ``slow_gain_per_s`` (see :attr:`slow_stretch`)."""
         gamma = _validation.positive("gamma_per_s", gamma_per_s)
-        stretch = max(1.0, self.slow_gain_per_s / gamma)
+        stretch = 1.0 + self.slow_stretch * max(0.0, self.slow_gain_per_s / gamma - 1.0)
         return replace(self, window_s=self.window_s * stretch)
 
 

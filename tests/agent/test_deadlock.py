@@ -359,3 +359,18 @@ def test_the_three_robot_orbit_did_not_finish_before_the_fix(
     metrics = simulate(scenario, config, lone_baseline=False).metrics
     assert not metrics.reached_all
     assert metrics.agents_at_goal == 0
+
+
+def test_the_window_stretches_only_below_the_slow_gain() -> None:
+    config = DeadlockConfig()
+    for gamma in (1.0, 2.0, 3.0):
+        assert config.for_gain(gamma) == config  # the rule as before from 1 1/s on
+    assert config.for_gain(0.5).window_s == pytest.approx(config.window_s * 5.0)
+    assert config.for_gain(0.15).window_s == pytest.approx(
+        config.window_s * (1 + 4 * (1 / 0.15 - 1))
+    )
+    assert DeadlockConfig(slow_stretch=0.0).for_gain(0.1).window_s == config.window_s
+    with pytest.raises(InvalidParameterError):
+        config.for_gain(0.0)
+    with pytest.raises(InvalidParameterError):
+        DeadlockConfig(slow_stretch=-1.0)
