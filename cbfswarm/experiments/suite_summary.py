@@ -160,7 +160,7 @@ def markdown(document: dict[str, Any]) -> str:
         f"{overall['cases']} randomized cases ({document.get('mix', 'default')} mix), seed "
         f"{document['seed']}, filter {document['filter']}"
         + (
-            f" ({document.get('responsibility')} responsibility for single integrators)"
+            f" ({document.get('responsibility')} responsibility)"
             if document["filter"] == "local"
             else ""
         )
