@@ -79,13 +79,20 @@ def test_certified_unicycles_never_come_closer_than_ds(
     assert result.metrics.collision_steps == 0
 
 
-def test_uncertified_unicycles_do_breach() -> None:
+@pytest.mark.parametrize(("responsibility", "below_m"), [("half", 1e-3), ("adaptive", 1e-4)])
+def test_uncertified_unicycles_do_breach(responsibility: str, below_m: float) -> None:
     """Why the certificate exists (and a guard that the run above can fail): the same
-    kind of run without it comes closer than Ds."""
-    config = SimConfig(dynamics="unicycle", mapper="near_identity", certificate="none")
+    kind of run without it comes closer than Ds, with half rows on the look-ahead points
+    (by 30 mm) and with adaptive shares on the centres (issue 24; by 0.8 mm)."""
+    config = SimConfig(
+        dynamics="unicycle",
+        mapper="near_identity",
+        certificate="none",
+        responsibility=responsibility,  # type: ignore[arg-type]
+    )
     result = simulate(circle_swap(16, radius_m=1.0), config, lone_baseline=False)
     assert result.metrics.collision_steps > 0
-    assert result.metrics.min_pair_distance_m < DS - 1e-3
+    assert result.metrics.min_pair_distance_m < DS - below_m
 
 
 @pytest.mark.parametrize("filter_name", ["local", "central"])
