@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from hypothesis import strategies as st
 
 from cbfswarm.agent import _kernels
 from cbfswarm.agent.certificate import (
+    CertifiedMotion,
     arc_margin_m,
     arc_step,
     certify_motion,
@@ -102,6 +104,22 @@ def chord_per_unit_speed(headings: np.ndarray, omega: np.ndarray, dt: float) -> 
     return end / dt
 
 
+def mapped_and_certified(
+    config: SimConfig, outcome: Any, headings: np.ndarray, wheels: WheelCalibration
+) -> CertifiedMotion:
+    """The simulator's step after the filter: the mapper, then the certificate on what
+    wheels of calibration ``wheels`` execute."""
+    v, omega = map_to_unicycle(config, outcome.velocities, headings)
+    return certify_unicycles(
+        config,
+        outcome.rows,
+        headings,
+        v,
+        omega,
+        lambda v_, w_: executed_by_wheels_batch(v_, w_, wheels),
+    )
+
+
 def assert_barrier_condition(before: np.ndarray, after: np.ndarray, gamma: float, dt: float):
     slack = barriers(after) - (1.0 - gamma * dt) * barriers(before)
     assert slack.min() >= -ROUNDING, f"worst slack {slack.min():.3e}"
@@ -146,15 +164,7 @@ def test_the_simulators_unicycle_step_keeps_every_pair(
     )
     wheels = calibration(rng)
     outcome = make_step_filter(config)(positions, desired, headings)
-    v, omega = map_to_unicycle(config, outcome.velocities, headings)
-    motion = certify_unicycles(
-        config,
-        outcome.rows,
-        headings,
-        v,
-        omega,
-        lambda v_, w_: executed_by_wheels_batch(v_, w_, wheels),
-    )
+    motion = mapped_and_certified(config, outcome, headings, wheels)
     # What the wheels execute is what was certified (nothing saturates any more).
     again = executed_by_wheels_batch(motion.v_mps, motion.omega_radps, wheels)
     np.testing.assert_allclose(again, (motion.v_mps, motion.omega_radps), atol=1e-12)
@@ -199,15 +209,7 @@ def test_adaptive_unicycle_steps_keep_every_pair(
         desired = np.clip(2.0 * (goals - positions), -ALPHA, ALPHA)
         outcome = step(positions, desired, headings)
         assert outcome.rows is not None
-        v, omega = map_to_unicycle(config, outcome.velocities, headings)
-        motion = certify_unicycles(
-            config,
-            outcome.rows,
-            headings,
-            v,
-            omega,
-            lambda v_, w_: executed_by_wheels_batch(v_, w_, wheels),
-        )
+        motion = mapped_and_certified(config, outcome, headings, wheels)
         after, headings = exact_arc(positions, headings, motion.v_mps, motion.omega_radps, dt)
         assert_barrier_condition(positions, after, gamma, dt)
         positions = after
