@@ -76,9 +76,12 @@ __all__ = [
     "turning_toward",
 ]
 
+FloatArray = NDArray[np.float64]
+
 TURNING_RAD = math.radians(30.0)
 """A unicycle whose heading is farther than this from its safe velocity is turning."""
 MOVING_MPS = 1e-3
+"""A safe velocity slower than this (m/s) is a stop, not a direction to turn toward."""
 
 
 def turning_toward(headings_rad: FloatArray, velocities_mps: FloatArray) -> NDArray[np.bool_]:
@@ -89,9 +92,6 @@ def turning_toward(headings_rad: FloatArray, velocities_mps: FloatArray) -> NDAr
     speed = np.hypot(v[:, 0], v[:, 1])
     along = v[:, 0] * np.cos(h) + v[:, 1] * np.sin(h)
     return (speed > MOVING_MPS) & (along < math.cos(TURNING_RAD) * speed)
-
-
-FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True)

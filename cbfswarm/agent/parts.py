@@ -19,7 +19,7 @@ from cbfswarm.agent.certificate import (
     certify_motion_batch,
 )
 from cbfswarm.agent.controller import Commander, PController, PDController
-from cbfswarm.agent.deadlock import DeadlockConfig, DeadlockResolver
+from cbfswarm.agent.deadlock import DeadlockConfig, DeadlockResolver, turning_toward
 from cbfswarm.agent.local_cbf import LocalFilter
 from cbfswarm.agent.mapper import algorithm1_batch, executed_by_wheels_batch, near_identity_batch
 from cbfswarm.agent.shares import AgentShares, ShareConfig, resolve_share_range
@@ -38,6 +38,7 @@ __all__ = [
     "make_point_filter",
     "make_share_config",
     "map_to_unicycle",
+    "turning_of",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -161,6 +162,17 @@ def make_deadlock_resolver(
         return None
     cfg = DeadlockConfig().for_gain(config.gamma_per_s)
     return DeadlockResolver(len(robot_ids), config.dt_s, cfg, robot_ids=list(robot_ids))
+
+
+def turning_of(
+    config: SwarmConfig, headings_rad: FloatArray, safe: FloatArray
+) -> NDArray[np.bool_] | None:
+    """The deadlock rule's ``turning`` input for N robots' safe velocities: which
+    unicycles still turn toward theirs (:func:`~cbfswarm.agent.deadlock.turning_toward`);
+    ``None`` for single integrators (they never turn)."""
+    if config.dynamics != "unicycle":
+        return None
+    return turning_toward(headings_rad, safe)
 
 
 def map_to_unicycle(

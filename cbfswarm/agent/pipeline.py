@@ -19,7 +19,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cbfswarm.agent.certificate import Execute, certify_motion, certify_planar
-from cbfswarm.agent.deadlock import turning_toward
 from cbfswarm.agent.local_cbf import LocalFilterResult
 from cbfswarm.agent.parts import (
     certify_unicycles,
@@ -33,6 +32,7 @@ from cbfswarm.agent.parts import (
     make_point_filter,
     make_share_config,
     map_to_unicycle,
+    turning_of,
 )
 from cbfswarm.agent.rows import RobotRows, RowTerms
 from cbfswarm.agent.shares import AgentShares, ShareStep
@@ -54,6 +54,7 @@ __all__ = [
     "make_point_filter",
     "make_share_config",
     "map_to_unicycle",
+    "turning_of",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -217,9 +218,7 @@ class RobotController:
         the robot's own filter did not compute); without, it is used as is.
         """
         if self.resolver is not None:
-            turning = None
-            if self.config.dynamics == "unicycle":
-                turning = turning_toward(np.array([heading_rad]), safe.reshape(1, 2))
+            turning = turning_of(self.config, np.array([heading_rad]), safe.reshape(1, 2))
             self.resolver.observe(np.array([active_rows]), turning)
         v = omega = 0.0
         turned = clipped = False

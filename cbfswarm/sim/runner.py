@@ -10,7 +10,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from cbfswarm.agent.deadlock import turning_toward
 from cbfswarm.agent.pipeline import (
     certify_unicycles,
     filter_points,
@@ -20,6 +19,7 @@ from cbfswarm.agent.pipeline import (
     make_local_filter,
     make_point_filter,
     map_to_unicycle,
+    turning_of,
 )
 from cbfswarm.cbf import CertificateRows, FilterParams, FilterStatus, safe_sensing_radius_m
 from cbfswarm.config import SwarmConfig, setting
@@ -203,9 +203,7 @@ def simulate(
         if observer is not None:
             observer(step, positions, desired, outcome.velocities)
         if resolver is not None:
-            unicycle = config.dynamics == "unicycle"
-            turning = turning_toward(headings, outcome.velocities) if unicycle else None
-            resolver.observe(outcome.active_rows, turning)
+            resolver.observe(outcome.active_rows, turning_of(config, headings, outcome.velocities))
         safe = outcome.velocities
         solve_times.append(outcome.solve_time_s)
         modified_total += outcome.modified_count

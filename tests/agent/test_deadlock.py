@@ -348,7 +348,7 @@ def test_the_three_robot_orbit_did_not_finish_before_the_fix(
     from cbfswarm.sim import runner
 
     monkeypatch.setattr(
-        runner, "turning_toward", lambda headings, velocities: np.zeros(len(headings), bool)
+        runner, "turning_of", lambda config, headings, velocities: np.zeros(len(headings), bool)
     )
     monkeypatch.setattr(
         runner,

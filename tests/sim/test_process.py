@@ -17,8 +17,12 @@ import pytest
 import zenoh
 
 from cbfswarm.agent.controller import PController
-from cbfswarm.agent.deadlock import turning_toward
-from cbfswarm.agent.pipeline import certify_unicycles, make_deadlock_resolver, map_to_unicycle
+from cbfswarm.agent.pipeline import (
+    certify_unicycles,
+    make_deadlock_resolver,
+    map_to_unicycle,
+    turning_of,
+)
 from cbfswarm.cli import simulator as simulator_cli
 from cbfswarm.errors import InvalidParameterError
 from cbfswarm.sim.process import (
@@ -189,9 +193,8 @@ class Mirror:
         desired = self.controller.command_batch(positions, self.goals)
         desired, _ = self.resolver.adjust(positions, self.goals, desired)
         outcome = self.filter(positions, desired, headings)
-        unicycle = self.config.dynamics == "unicycle"
         self.resolver.observe(
-            outcome.active_rows, turning_toward(headings, outcome.velocities) if unicycle else None
+            outcome.active_rows, turning_of(self.config, headings, outcome.velocities)
         )
         safe = outcome.velocities
         v, omega = map_to_unicycle(self.config, safe, headings)
